@@ -1,0 +1,47 @@
+"""Domain exceptions of the library.
+
+Each boundary (CLI, REST, gRPC) maps these once, in one place. Messages are meant
+for a user: they name the problem and, where there is one, the fix.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class BreathVLError(Exception):
+    """Base class of every error the library raises on purpose."""
+
+
+class InvalidAirwayMap(BreathVLError):
+    """An airway mesh or centerline tree that cannot be used as it is.
+
+    Attributes:
+        problems: one human-readable line per problem found.
+        repaired: where a repair is possible, the repaired ``trimesh.Trimesh``
+            (offered, never applied silently); otherwise ``None``.
+    """
+
+    def __init__(self, problems: list[str] | str, repaired: Any | None = None) -> None:
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        self.repaired = repaired
+        super().__init__("; ".join(self.problems))
+
+
+class UnknownBranch(BreathVLError, KeyError):
+    """A branch name that the patient's centerline tree does not have."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else "unknown branch"
+
+
+class InvalidCase(BreathVLError):
+    """A case or result folder that is missing files or holds inconsistent data."""
+
+
+class BadFrame(BreathVLError):
+    """A video frame that cannot be used (corrupt, wrong size, wrong type)."""
+
+
+class RenderingUnavailable(BreathVLError):
+    """No offscreen OpenGL platform (EGL or OSMesa) could be started."""

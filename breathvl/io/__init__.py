@@ -1,0 +1,1 @@
+"""File formats on disk: TUM trajectories, case folders, result folders."""

@@ -1,0 +1,195 @@
+"""Case folders (a recorded or generated procedure with ground truth) and result
+folders (what a tracker estimated for a case).
+
+Case folder::
+
+    airway.ply          surface mesh, mm, CT frame (lumen inside)
+    centerline.json     the centerline tree (schema in breathvl.airway.io)
+    camera.json         {"K": 3x3, "distortion": [k1 k2 p1 p2 k3], "width", "height", "fps"}
+    video.mp4           the frames, in order
+    poses_gt.tum        ground-truth camera-to-world poses, one per frame
+    labels.jsonl        one line per frame, see FrameLabel
+    case.json           seed, generator version, counts (free-form, documented by the writer)
+
+Result folder::
+
+    poses.tum           estimated poses; frames matched to the case by timestamp
+    frames.jsonl        one line per frame, see FrameEstimate
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from breathvl.errors import InvalidCase
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.io.tum import read_tum
+
+CASE_FILES = ("airway.ply", "centerline.json", "camera.json", "video.mp4", "poses_gt.tum",
+              "labels.jsonl", "case.json")
+
+
+class LandmarkModel(BaseModel):
+    """A landmark in a frame: branch name and pixel coordinates (corner origin)."""
+
+    model_config = ConfigDict(extra="allow")
+    name: str
+    x: float
+    y: float
+
+
+class FrameLabel(BaseModel):
+    """Ground truth of one frame (a line of ``labels.jsonl``).
+
+    ``has_gt`` is false for frames too degraded to label; every metric skips them.
+    ``branch`` and ``insertion_depth`` are then null.
+    """
+
+    model_config = ConfigDict(extra="allow")
+    t: float
+    frame: int = Field(ge=0)
+    has_gt: bool
+    branch: str | None
+    insertion_depth: float | None = Field(default=None, ge=0.0, le=1.0)
+    landmarks: list[LandmarkModel] = Field(default_factory=list)
+    degradations: list[str] = Field(default_factory=list)
+
+
+class FrameEstimate(BaseModel):
+    """What a tracker estimated for one frame (a line of ``frames.jsonl``)."""
+
+    model_config = ConfigDict(extra="allow")
+    t: float
+    frame: int = Field(ge=0)
+    branch: str | None = None
+    insertion_depth: float | None = None
+    landmarks: list[LandmarkModel] = Field(default_factory=list)
+
+
+class CameraModel(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    K: list[list[float]]
+    distortion: list[float] = Field(default_factory=lambda: [0.0] * 5)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fps: float = Field(gt=0)
+
+
+def write_jsonl(path: str | Path, records: Sequence[BaseModel]) -> None:
+    with open(path, "w") as f:
+        for r in records:
+            f.write(r.model_dump_json() + "\n")
+
+
+def read_jsonl(path: str | Path, model: type[BaseModel]) -> list[Any]:
+    """Parse every non-empty line of ``path`` as ``model``; errors name the line."""
+    p = Path(path)
+    if not p.is_file():
+        raise InvalidCase(f"{p} does not exist")
+    out = []
+    for lineno, line in enumerate(p.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            out.append(model.model_validate_json(line))
+        except ValidationError as e:
+            first = e.errors()[0]
+            loc = ".".join(str(v) for v in first["loc"])
+            raise InvalidCase(f"{p}:{lineno}: {loc}: {first['msg']}") from None
+    return out
+
+
+def write_camera(path: str | Path, intrinsics: Intrinsics, fps: float) -> None:
+    d = intrinsics.to_dict()
+    d["fps"] = float(fps)
+    Path(path).write_text(json.dumps(d, indent=2) + "\n")
+
+
+def read_camera(path: str | Path) -> tuple[Intrinsics, float]:
+    """camera.json -> (intrinsics, fps)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InvalidCase(f"{p} does not exist")
+    try:
+        cam = CameraModel.model_validate_json(p.read_text())
+        return Intrinsics.from_dict(cam.model_dump()), cam.fps
+    except (ValidationError, ValueError) as e:
+        raise InvalidCase(f"{p}: invalid camera description: {e}") from None
+
+
+@dataclass
+class Case:
+    """A case folder read into memory (the map and video are loaded on demand)."""
+
+    path: Path
+    intrinsics: Intrinsics
+    fps: float
+    timestamps: NDArray[np.float64]
+    poses_gt: list[Pose]
+    labels: list[FrameLabel]
+    info: dict[str, Any]
+
+    @property
+    def video_path(self) -> Path:
+        return self.path / "video.mp4"
+
+    def load_map(self, validate: bool = False) -> Any:
+        """The case's AirwayMap (airway.ply + centerline.json)."""
+        from breathvl.airway.io import load_map
+
+        return load_map(self.path / "airway.ply", self.path / "centerline.json",
+                        validate=validate)
+
+
+def read_case(path: str | Path) -> Case:
+    """Read a case folder; raises InvalidCase naming what is missing or inconsistent."""
+    p = Path(path)
+    if not p.is_dir():
+        raise InvalidCase(f"case folder {p} does not exist")
+    missing = [f for f in ("camera.json", "poses_gt.tum", "labels.jsonl") if not (p / f).exists()]
+    if missing:
+        raise InvalidCase(f"case folder {p} lacks {', '.join(missing)}")
+    intrinsics, fps = read_camera(p / "camera.json")
+    ts, poses = read_tum(p / "poses_gt.tum")
+    labels = read_jsonl(p / "labels.jsonl", FrameLabel)
+    if len(labels) != len(poses):
+        raise InvalidCase(f"{p}: {len(labels)} labels but {len(poses)} ground-truth poses")
+    info = json.loads((p / "case.json").read_text()) if (p / "case.json").exists() else {}
+    return Case(p, intrinsics, fps, ts, poses, labels, info)
+
+
+@dataclass
+class Result:
+    """A result folder read into memory."""
+
+    path: Path
+    timestamps: NDArray[np.float64]
+    poses: list[Pose]
+    frames: list[FrameEstimate]
+
+
+def read_result(path: str | Path) -> Result:
+    p = Path(path)
+    if not p.is_dir():
+        raise InvalidCase(f"result folder {p} does not exist")
+    ts, poses = read_tum(p / "poses.tum")
+    frames = read_jsonl(p / "frames.jsonl", FrameEstimate) if (p / "frames.jsonl").exists() else []
+    return Result(p, ts, poses, frames)
+
+
+def write_result(path: str | Path, timestamps: Sequence[float], poses: Sequence[Pose],
+                 frames: Sequence[FrameEstimate]) -> None:
+    from breathvl.io.tum import write_tum
+
+    p = Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    write_tum(p / "poses.tum", timestamps, poses)
+    write_jsonl(p / "frames.jsonl", frames)
