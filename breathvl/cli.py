@@ -40,7 +40,7 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     case.add_argument("--mesh", type=Path, help="render through this airway mesh instead of a "
                       "phantom (STL, PLY, OBJ, VTK, VTP); needs --centerline")
     case.add_argument("--centerline", type=Path, help="centerline.json of --mesh")
-    case.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
+    case.add_argument("--fps", type=float, default=15.0, help="frame rate (default 15)")
     case.add_argument("--width", type=int, default=200, help="image width, px (default 200)")
     case.add_argument("--height", type=int, default=200, help="image height, px (default 200)")
     case.add_argument("--focal", type=float, default=None,
@@ -80,12 +80,116 @@ def _add_map(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     m = sub.add_parser("map", help="check, repair and build airway maps")
     msub = m.add_subparsers(dest="map_command", required=True, metavar="COMMAND")
     # MAP-COMMANDS (owned by the airway helper; parsing only, work in breathvl.airway)
+    chk = msub.add_parser("check", help="list the problems of a mesh and its centerline tree")
+    chk.add_argument("--mesh", type=Path, required=True, help="airway mesh (STL, PLY, OBJ, VTK)")
+    chk.add_argument("--centerline", type=Path, required=True, help="centerline.json")
+    chk.set_defaults(func=_cmd_map_check)
+
+    rep = msub.add_parser("repair", help="write a repaired copy of an airway mesh")
+    rep.add_argument("--mesh", type=Path, required=True, help="input mesh")
+    rep.add_argument("--out", type=Path, required=True, help="output mesh (suffix = format)")
+    rep.add_argument("--scale", type=float, default=1.0,
+                     help="multiply coordinates by this (1000: metres -> mm; default 1)")
+    rep.set_defaults(func=_cmd_map_repair)
+
+    fp = msub.add_parser("from-polylines",
+                         help="build a map (mesh + named tree with landmarks) from "
+                              "root-to-leaf centerline polylines (OBJ)")
+    fp.add_argument("--mesh", type=Path, required=True, help="airway mesh")
+    fp.add_argument("--polylines", type=Path, nargs="+", required=True,
+                    help="one OBJ polyline per root-to-leaf path")
+    fp.add_argument("--out", type=Path, required=True,
+                    help="output folder (airway.ply, centerline.json)")
+    fp.add_argument("--orientation", choices=["LPS", "RAS"], default="LPS",
+                    help="patient frame of the inputs (default LPS, as 3D Slicer writes)")
+    fp.set_defaults(func=_cmd_map_from_polylines)
+
+
+def _cmd_map_check(args: argparse.Namespace) -> int:
+    from breathvl.airway.validation import check_map_files
+
+    problems = check_map_files(args.mesh, args.centerline)
+    for p in problems:
+        print(p)
+    if problems:
+        return 2
+    print(f"{args.mesh} and {args.centerline}: no problems found")
+    return 0
+
+
+def _cmd_map_repair(args: argparse.Namespace) -> int:
+    from breathvl.airway.validation import repair_mesh_file
+
+    for line in repair_mesh_file(args.mesh, args.out, scale=args.scale):
+        print(line)
+    return 0
+
+
+def _cmd_map_from_polylines(args: argparse.Namespace) -> int:
+    from breathvl.airway.polylines import map_from_polylines
+
+    amap = map_from_polylines(args.mesh, args.polylines, args.out, args.orientation)
+    leaves = sum(1 for b in amap.tree if not b.children)
+    print(f"{len(amap.tree)} branches ({leaves} leaves) -> {args.out}")
+    return 0
 
 
 # ---- eval / report -----------------------------------------------------------------
 def _add_eval(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    pass
     # EVAL-COMMANDS (owned by the evaluation helper; parsing only, work in breathvl.evaluation)
+    ev = sub.add_parser(
+        "eval", help="metrics of a result folder against its case (ATE, SR, branch, landmarks)",
+        description="Print the metrics table and write metrics.json (into --out, default the "
+                    "result folder); with --report also write report.html there.")
+    ev.add_argument("--case", type=Path, required=True, help="case folder (ground truth)")
+    ev.add_argument("--result", type=Path, required=True,
+                    help="result folder (poses.tum, frames.jsonl)")
+    ev.add_argument("--out", type=Path, default=None,
+                    help="folder for metrics.json (and report.html); default the result folder")
+    ev.add_argument("--report", action="store_true", help="also write report.html")
+    ev.set_defaults(func=_cmd_eval)
+
+    rep = sub.add_parser(
+        "report", help="HTML report of a case (ground truth only) or of a result",
+        description="Write a self-contained HTML page: trajectory over the airway, errors, "
+                    "branch and degradation timelines, sample frames.")
+    rep.add_argument("--case", type=Path, required=True, help="case folder")
+    rep.add_argument("--result", type=Path, default=None,
+                     help="result folder; without it the page shows the ground truth only")
+    rep.add_argument("--out", type=Path, required=True, help="output .html file")
+    rep.set_defaults(func=_cmd_report)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from breathvl.evaluation.evaluate import evaluate_folders, format_metrics_table
+
+    metrics = evaluate_folders(args.case, args.result, args.out)
+    out = args.out if args.out is not None else args.result
+    print(format_metrics_table(metrics))
+    print(f"metrics -> {out / 'metrics.json'}")
+    if args.report:
+        from breathvl.evaluation.report import write_report
+        from breathvl.io.case import read_case, read_result
+
+        path = write_report(read_case(args.case), read_result(args.result), metrics,
+                            out / "report.html")
+        print(f"report -> {path}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from breathvl.evaluation.evaluate import evaluate
+    from breathvl.evaluation.report import write_case_report, write_report
+    from breathvl.io.case import read_case, read_result
+
+    case = read_case(args.case)
+    if args.result is None:
+        path = write_case_report(case, args.out)
+    else:
+        result = read_result(args.result)
+        path = write_report(case, result, evaluate(case, result), args.out)
+    print(f"report -> {path}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,1 @@
+"""Phantom patients and synthetic bronchoscopy videos with ground truth."""
