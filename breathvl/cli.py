@@ -65,7 +65,8 @@ def _cmd_sim_case(args: argparse.Namespace) -> int:
     from breathvl.sim.case import CaseSettings, generate_case
 
     if (args.mesh is None) != (args.centerline is None):
-        raise SystemExit("breathvl sim case: --mesh and --centerline go together")
+        print("breathvl sim case: error: --mesh and --centerline go together", file=sys.stderr)
+        return 2
     settings = CaseSettings(seed=args.seed, frames=args.frames, degradations=args.degradations,
                             fps=args.fps, width=args.width, height=args.height,
                             focal=args.focal, write_depth=args.depth)

@@ -118,9 +118,16 @@ def write_centerline(path: str | Path, tree: CenterlineTree) -> None:
 def read_mesh(path: str | Path) -> trimesh.Trimesh:
     """Read a triangle surface, mm, without repairing or reorienting anything.
 
+    Legacy ``.vtk`` POLYDATA and ``.vtp`` go through
+    :mod:`breathvl.airway.vtk_formats`; legacy UNSTRUCTURED_GRID ``.vtk`` and ``.vtu``
+    (triangle cells) through meshio; everything else through trimesh.
+
     Raises:
-        InvalidAirwayMap: a missing file, an unknown suffix, no triangles.
+        InvalidAirwayMap: a missing file, an unknown suffix, a corrupt file (naming
+            it and the problem), no triangles.
     """
+    from breathvl.airway import vtk_formats
+
     p = Path(path)
     if not p.is_file():
         raise InvalidAirwayMap(f"mesh file {p} does not exist")
@@ -129,7 +136,11 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
         raise InvalidAirwayMap(f"{p}: unsupported mesh format {suffix!r}; "
                                f"use one of {', '.join(MESH_SUFFIXES)}")
     try:
-        if suffix in (".vtk", ".vtp", ".vtu"):
+        if suffix == ".vtp" or vtk_formats.is_vtk_polydata(p):
+            reader = vtk_formats.read_vtp if suffix == ".vtp" else vtk_formats.read_vtk_polydata
+            vertices, faces = reader(p)
+            mesh = trimesh.Trimesh(vertices, faces, process=False)
+        elif suffix in (".vtk", ".vtu"):
             import meshio
 
             m = meshio.read(str(p))
@@ -156,12 +167,25 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
 
 
 def write_mesh(path: str | Path, mesh: trimesh.Trimesh) -> None:
-    """Write a mesh; the format follows the suffix (binary PLY recommended)."""
+    """Write a mesh; the format follows the suffix (binary PLY recommended).
+
+    ``.vtk`` is legacy binary POLYDATA and ``.vtp`` zlib-compressed XML PolyData
+    (:mod:`breathvl.airway.vtk_formats`, float64 points), ``.vtu`` goes through meshio,
+    everything else through trimesh.
+    """
+    from breathvl.airway import vtk_formats
+
     p = Path(path)
-    if p.suffix.lower() in (".vtk", ".vtp"):
+    suffix = p.suffix.lower()
+    if suffix == ".vtk":
+        vtk_formats.write_vtk_polydata(p, mesh.vertices, mesh.faces)
+    elif suffix == ".vtp":
+        vtk_formats.write_vtp(p, mesh.vertices, mesh.faces)
+    elif suffix == ".vtu":
         import meshio
 
-        meshio.write(str(p), meshio.Mesh(mesh.vertices, [("triangle", mesh.faces)]))
+        meshio.write(str(p), meshio.Mesh(np.asarray(mesh.vertices, dtype=np.float64),
+                                         [("triangle", np.asarray(mesh.faces))]))
     else:
         mesh.export(str(p))
 

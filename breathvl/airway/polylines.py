@@ -76,11 +76,11 @@ def read_polyline_obj(path: str | Path) -> FloatArray:
     v = np.asarray(verts, dtype=np.float64)
     if not order:
         return v
-    idx = np.asarray(order)
-    idx = np.where(idx > 0, idx - 1, len(v) + idx)
-    if idx.min() < 0 or idx.max() >= len(v):
+    raw = np.asarray(order, dtype=np.int64)
+    rows = np.where(raw > 0, raw - 1, len(v) + raw)
+    if rows.min() < 0 or rows.max() >= len(v):
         raise InvalidAirwayMap(f"{p}: 'l' index out of range 1..{len(v)}")
-    return v[idx]
+    return v[rows]
 
 
 def _resample(points: FloatArray, step: float) -> FloatArray:
@@ -264,7 +264,7 @@ def map_from_polylines(mesh_path: str | Path, polyline_paths: list[str | Path],
     from breathvl.airway.io import save_map
     from breathvl.airway.landmarks import compute_landmarks
     from breathvl.airway.validation import validate_map
-    from breathvl.airway.vtk_legacy import read_surface
+    from breathvl.airway.vtk_formats import read_surface
 
     mesh = read_surface(mesh_path)
     polylines = [read_polyline_obj(p) for p in polyline_paths]

@@ -171,8 +171,8 @@ def _fill_holes(m: trimesh.Trimesh) -> trimesh.Trimesh:
         if a in nxt:  # a vertex on two boundary loops: not a simple hole
             return m
         nxt[int(a)] = int(b)
-    vertices = [m.vertices]
-    faces = [m.faces]
+    vertices: list[np.ndarray] = [np.asarray(m.vertices)]
+    faces: list[np.ndarray] = [np.asarray(m.faces)]
     n_vert = len(m.vertices)
     seen: set[int] = set()
     for start in list(nxt):
@@ -251,7 +251,7 @@ def check_map_files(mesh_path: str | Path, centerline_path: str | Path) -> list[
     """Every problem of a mesh file and its ``centerline.json`` (reading errors
     included, one line each); empty when the map is fine."""
     from breathvl.airway.io import read_centerline
-    from breathvl.airway.vtk_legacy import read_surface
+    from breathvl.airway.vtk_formats import read_surface
 
     problems: list[str] = []
     mesh = tree = None
@@ -284,7 +284,7 @@ def repair_mesh_file(mesh_path: str | Path, out_path: str | Path, scale: float =
         InvalidAirwayMap: an unreadable input.
     """
     from breathvl.airway.io import write_mesh
-    from breathvl.airway.vtk_legacy import read_surface
+    from breathvl.airway.vtk_formats import read_surface
 
     mesh = read_surface(mesh_path)
     before = check_mesh(mesh)

@@ -25,7 +25,7 @@ def write_tum(path: str | Path, timestamps: Sequence[float] | NDArray[np.float64
     for t, pose in zip(timestamps, poses, strict=True):
         w, x, y, z = pose.quaternion_wxyz
         tx, ty, tz = pose.position
-        lines.append(f"{float(t):.6f} {tx:.9g} {ty:.9g} {tz:.9g} {x:.12g} {y:.12g} {z:.12g} {w:.12g}")
+        lines.append(f"{float(t):.9f} {tx:.9g} {ty:.9g} {tz:.9g} {x:.12g} {y:.12g} {z:.12g} {w:.12g}")
     Path(path).write_text("\n".join(lines) + "\n")
 
 
@@ -56,5 +56,5 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], list[Pose]]:
         if not np.all(np.isfinite(vals)) or np.linalg.norm(q) < 1e-9:
             raise InvalidCase(f"{p}:{lineno}: non-finite value or zero quaternion")
         ts.append(vals[0])
-        poses.append(Pose.from_quaternion(vals[1:4], q / np.linalg.norm(q)))
+        poses.append(Pose.from_quaternion(np.asarray(vals[1:4]), q / np.linalg.norm(q)))
     return np.asarray(ts, dtype=np.float64), poses

@@ -95,7 +95,7 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
     traj = generate_trajectory(amap, settings.frames, settings.fps, settings.seed,
                                contact_episodes=plan.of_kind("wall_contact"))
     degrader = Degrader(plan, k, settings.seed)
-    writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
+    writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"),
                              settings.fps, (k.width, k.height))
     if not writer.isOpened():
         raise InvalidCase(f"cannot write {out / 'video.mp4'} (OpenCV has no mp4v encoder?)")

@@ -203,8 +203,8 @@ class Degrader:
             return rgb, centre
         # out of focus and red-out: a scope focuses from about 3 mm
         strength = float(np.clip((4.0 - centre) / 3.0, 0.0, 1.0))
-        img = rgb.astype(np.float32) / 255.0
-        img = cv2.GaussianBlur(img, (0, 0), 0.5 + 5.0 * strength)
+        img: np.ndarray = cv2.GaussianBlur(rgb.astype(np.float32) / 255.0, (0, 0),
+                                           0.5 + 5.0 * strength)
         red = np.array([0.85, 0.32, 0.25], dtype=np.float32) * (0.5 + 0.5 * img.mean())
         out = img * (1 - 0.6 * strength) + 0.6 * strength * red
         return (np.clip(out, 0, 1) * 255 + 0.5).astype(np.uint8), centre

@@ -15,7 +15,10 @@ its depth buffer; the shading is then computed per pixel in numpy:
 
 The offscreen platform is EGL unless ``PYOPENGL_PLATFORM`` says otherwise
 (``osmesa`` needs PyOpenGL 3.1.10). Depth is z-depth along the optical axis, mm,
-0 where no surface is hit.
+0 where no surface is hit; it is ray-cast (Embree) through each pixel centre rather
+than read from the GL depth buffer, because pyrender resolves its 4x multisampled
+depth to an arbitrary sample, which puts up to half a pixel of position noise (about
+0.5 % of depth on walls seen at grazing angles) into the ground truth.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import trimesh
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from breathvl.airway.raycast import RayCaster
 from breathvl.errors import RenderingUnavailable
 from breathvl.geometry import Intrinsics, Pose
 
@@ -46,6 +50,27 @@ def _import_pyrender():  # type: ignore[no-untyped-def]
             f"cannot import pyrender with PYOPENGL_PLATFORM={os.environ['PYOPENGL_PLATFORM']}: "
             f"{e}; install Mesa (make setup) or set PYOPENGL_PLATFORM=osmesa") from None
     return pyrender
+
+
+_OFFSCREEN: dict[tuple[int, int], object] = {}
+
+
+def _offscreen(pyrender, width: int, height: int):  # type: ignore[no-untyped-def]
+    """One OffscreenRenderer per image size for the whole process.
+
+    pyrender's EGL platform terminates the process-wide EGL display when any
+    OffscreenRenderer is deleted, which breaks every other live renderer; so GL
+    contexts are shared and kept until the process exits.
+    """
+    key = (width, height)
+    if key not in _OFFSCREEN:
+        try:
+            _OFFSCREEN[key] = pyrender.OffscreenRenderer(width, height)
+        except Exception as e:  # noqa: BLE001
+            raise RenderingUnavailable(
+                f"cannot start offscreen OpenGL ({os.environ.get('PYOPENGL_PLATFORM')}): {e}; "
+                "install Mesa's EGL/OSMesa (make setup)") from None
+    return _OFFSCREEN[key]
 
 
 @dataclass(frozen=True)
@@ -154,13 +179,9 @@ class BronchoscopeRenderer:
         k = intrinsics
         cam = pyrender.IntrinsicsCamera(k.fx, k.fy, k.cx, k.cy, znear=znear, zfar=zfar)
         self._cam_node = self._scene.add(cam, pose=np.eye(4))
-        try:
-            self._renderer = pyrender.OffscreenRenderer(k.width, k.height)
-        except Exception as e:  # noqa: BLE001
-            raise RenderingUnavailable(
-                f"cannot start offscreen OpenGL ({os.environ.get('PYOPENGL_PLATFORM')}): {e}; "
-                "install Mesa's EGL/OSMesa (make setup)") from None
+        self._renderer = _offscreen(pyrender, k.width, k.height)
         self._rays = intrinsics.pixel_rays().reshape(k.height, k.width, 3)
+        self._raycaster = RayCaster(mesh)
         yy, xx = np.mgrid[0:k.height, 0:k.width]
         r2 = (((xx + 0.5 - k.cx) / k.fx) ** 2 + ((yy + 0.5 - k.cy) / k.fy) ** 2)
         cos4 = 1.0 / (1.0 + r2) ** 2
@@ -183,7 +204,8 @@ class BronchoscopeRenderer:
         return m[..., 0], m[..., 1]
 
     def close(self) -> None:
-        self._renderer.delete()
+        """Release the scene (the GL context is shared by the process, see _offscreen)."""
+        self._scene.clear()
 
     def __enter__(self) -> BronchoscopeRenderer:
         return self
@@ -191,25 +213,27 @@ class BronchoscopeRenderer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _rasterize(self, pose: Pose, depth_only: bool = False
-                   ) -> tuple[NDArray[np.uint8] | None, NDArray[np.float32]]:
-        pr = self._pyrender
+    def _rasterize(self, pose: Pose) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+        """World normals encoded as colours, and the GL depth (used only as a hit mask)."""
         self._scene.set_pose(self._cam_node, pose.matrix @ _GL_FROM_CV)
-        if depth_only:
-            depth = self._renderer.render(self._scene, flags=pr.RenderFlags.DEPTH_ONLY)
-            return None, np.asarray(depth, dtype=np.float32)
-        color, depth = self._renderer.render(self._scene, flags=pr.RenderFlags.FLAT)
+        color, depth = self._renderer.render(self._scene, flags=self._pyrender.RenderFlags.FLAT)
         return color, np.asarray(depth, dtype=np.float32)
 
     def render_depth(self, pose: Pose) -> NDArray[np.float32]:
-        """(H, W) z-depth at ``pose``, mm (0 where nothing is hit); undistorted pinhole."""
-        return self._rasterize(pose, depth_only=True)[1]
+        """(H, W) z-depth at ``pose`` through each pixel centre, mm (0 where nothing is
+        hit); undistorted pinhole."""
+        k = self.intrinsics
+        rays = self._rays.reshape(-1, 3)
+        dist, _ = self._raycaster.cast(np.broadcast_to(pose.position, rays.shape),
+                                       rays @ pose.rotation.T)
+        z = np.where(np.isfinite(dist), dist * rays[:, 2], 0.0)
+        return z.reshape(k.height, k.width).astype(np.float32)
 
     def radiance(self, pose: Pose) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Linear radiance (H, W, 3) and z-depth (H, W) at ``pose`` (pinhole, undistorted)."""
-        color, depth = self._rasterize(pose)
-        assert color is not None
-        hit = depth > 0
+        color, raster_depth = self._rasterize(pose)
+        depth = self.render_depth(pose)
+        hit = (depth > 0) & (raster_depth > 0)
         n_cam = np.zeros(depth.shape + (3,), dtype=np.float64)
         n_world = color[hit].astype(np.float64) / 255.0 * 2.0 - 1.0
         n_world /= np.maximum(np.linalg.norm(n_world, axis=1, keepdims=True), 1e-9)
@@ -249,9 +273,12 @@ class BronchoscopeRenderer:
             import cv2
 
             mx, my = self._distortion_map
-            rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0))
-            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderValue=0)
-            rad = cv2.remap(rad, mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+            rgb = np.asarray(cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0)),
+                             dtype=np.uint8)
+            depth = np.asarray(cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderValue=0),
+                               dtype=np.float32)
+            rad = np.asarray(cv2.remap(rad, mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0)),
+                             dtype=np.float32)
         return RenderedFrame(rgb=rgb, depth=depth, radiance=rad)
 
 

@@ -18,7 +18,7 @@ from breathvl.airway.landmarks import compute_landmarks
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.polylines import map_from_polylines, read_polyline_obj, tree_from_polylines
 from breathvl.airway.validation import check_map
-from breathvl.airway.vtk_legacy import read_surface
+from breathvl.airway.vtk_formats import read_surface
 
 REAL = Path(os.environ.get("BREATHVL_REAL_DATA")
             or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real")
