@@ -1,6 +1,7 @@
 """Reading and writing airway maps.
 
-Meshes: STL, PLY, OBJ (trimesh) and legacy VTK / VTP / VTU surfaces (meshio).
+Meshes: STL, PLY, OBJ (trimesh); legacy VTK POLYDATA and VTK XML PolyData (.vtp) by
+breathvl.airway.vtk_formats; legacy UNSTRUCTURED_GRID .vtk and .vtu (meshio).
 
 ``centerline.json`` schema (version 1; extra keys are allowed and kept out of the
 library's way)::

@@ -1,0 +1,28 @@
+"""The README's main command, run as a user would: `make demo` on the embedded
+defaults, into a temporary output folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_make_demo_writes_case_and_report(tmp_path: Path) -> None:
+    env = dict(os.environ)
+    res = subprocess.run(["make", "demo", f"OUT={tmp_path}"], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    case = tmp_path / "demo" / "case"
+    labels = (case / "labels.jsonl").read_text().splitlines()
+    assert len(labels) == 300
+    assert json.loads(labels[0])["branch"] == "Trachea"
+    report = (tmp_path / "demo" / "report.html").read_text()
+    assert "<img" in report and "Trachea" in report
+    assert "demo: open" in res.stdout
