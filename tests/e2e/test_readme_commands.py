@@ -24,5 +24,5 @@ def test_make_demo_writes_case_and_report(tmp_path: Path) -> None:
     assert len(labels) == 300
     assert json.loads(labels[0])["branch"] == "Trachea"
     report = (tmp_path / "demo" / "report.html").read_text()
-    assert "<img" in report and "Trachea" in report
+    assert report.count("<img") >= 3 and "data:image/png;base64," in report
     assert "demo: open" in res.stdout
