@@ -25,6 +25,7 @@ import binascii
 import lzma
 import re
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -183,13 +184,18 @@ def read_vtk_polydata(path: str | Path) -> Surface:
     Raises:
         InvalidAirwayMap: a file that is not a readable legacy POLYDATA surface.
     """
+    return _parse_file(path, _read_legacy, "VTK POLYDATA")
+
+
+def _parse_file(path: str | Path, parse: Callable[[bytes], Surface], what: str) -> Surface:
+    """Run ``parse`` on the file's bytes; any parsing failure becomes InvalidAirwayMap."""
     p = Path(path)
     try:
-        return _read_legacy(p.read_bytes())
+        return parse(p.read_bytes())
     except InvalidAirwayMap:
         raise
     except Exception as e:  # corrupt files raise anything from the parsing
-        raise InvalidAirwayMap(f"{p}: cannot read VTK POLYDATA: {e}") from None
+        raise InvalidAirwayMap(f"{p}: cannot read {what}: {e}") from None
 
 
 def _legacy_cells(cur: _Cursor, binary: bool, n: int, size: int
@@ -460,13 +466,7 @@ def read_vtp(path: str | Path) -> Surface:
     Raises:
         InvalidAirwayMap: a file that is not a readable VTP surface, naming the problem.
     """
-    p = Path(path)
-    try:
-        return _read_vtp(p.read_bytes())
-    except InvalidAirwayMap:
-        raise
-    except Exception as e:  # corrupt files raise anything from the parsing
-        raise InvalidAirwayMap(f"{p}: cannot read VTP: {e}") from None
+    return _parse_file(path, _read_vtp, "VTP")
 
 
 def _read_vtp(data: bytes) -> Surface:

@@ -225,18 +225,13 @@ class Degrader:
             kinds.append("wall_contact")
             severe |= centre < self.severe_contact_mm
         cover = 0.0
-        e = self.plan.active("bubbles", frame)
-        if e is not None:
-            rgb, c = self._bubble_layer(e, frame, rgb)
-            if c > 0.01:
-                kinds.append("bubbles")
-            cover = max(cover, c)
-        e = self.plan.active("fluid", frame)
-        if e is not None:
-            rgb, c = self._fluid_layer(e, frame, rgb)
-            if c > 0.01:
-                kinds.append("fluid")
-            cover = max(cover, c)
+        for kind, layer in (("bubbles", self._bubble_layer), ("fluid", self._fluid_layer)):
+            e = self.plan.active(kind, frame)
+            if e is not None:
+                rgb, c = layer(e, frame, rgb)
+                if c > 0.01:
+                    kinds.append(kind)
+                cover = max(cover, c)
         severe |= cover > self.severe_cover
         for kind in ("overexposure", "underexposure"):
             if self.plan.active(kind, frame) is not None:
