@@ -40,7 +40,8 @@ class DegradationPlan:
     Attributes:
         level: ``none``, ``default`` or ``heavy``.
         episodes: frame spans of bubbles, fluid, over/under-exposure, wall contact.
-        blur_exposure: exposure time as a fraction of the frame interval (0 = no blur).
+        blur_exposure: exposure time as a fraction of the frame interval (0 = no blur;
+            default 0.3, about a 1/50 s shutter at 15 fps; heavy 0.9).
     """
 
     level: str
@@ -70,7 +71,7 @@ def plan_degradations(level: str, frames: int, fps: float, seed: int) -> Degrada
     eps += _episodes(rng, frames, fps, 2.0 * k, (0.4, 1.5), "underexposure")
     eps += _episodes(rng, frames, fps, 1.5 * k, (0.4, 1.2), "wall_contact")
     return DegradationPlan(level, sorted(eps, key=lambda e: e.start),
-                           blur_exposure=0.5 if level == "default" else 0.9)
+                           blur_exposure=0.3 if level == "default" else 0.9)
 
 
 @dataclass
