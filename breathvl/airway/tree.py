@@ -262,6 +262,13 @@ class CenterlineTree:
         c = self.closest(points)
         return [self.names[i] for i in c.branch_index], c.insertion_depth
 
+    def _arclength_at(self, name: str, p: float | FloatArray
+                      ) -> tuple[Branch, FloatArray, FloatArray]:
+        """The branch, its cumulative arclength, and depth ``p`` (clipped) as arclength, mm."""
+        branch = self[name]
+        s = branch.arclength
+        return branch, s, np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0) * s[-1]
+
     def point_at_depth(self, name: str, p: float | FloatArray) -> FloatArray:
         """Centerline point(s) at normalized insertion depth ``p`` along ``name``.
 
@@ -270,26 +277,21 @@ class CenterlineTree:
         Returns:
             (3,) for a scalar ``p``, else (N, 3); mm, CT frame.
         """
-        branch = self[name]
-        s = branch.arclength
-        target = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0) * s[-1]
+        branch, s, target = self._arclength_at(name, p)
         out = np.stack([np.interp(target, s, branch.points[:, k]) for k in range(3)], axis=-1)
         return out
 
     def tangent_at_depth(self, name: str, p: float | FloatArray) -> FloatArray:
         """Unit distal tangent(s) of the centerline at depth ``p``, shaped as
         :meth:`point_at_depth`."""
-        branch = self[name]
-        s = branch.arclength
-        target = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0) * s[-1]
+        branch, s, target = self._arclength_at(name, p)
         seg = np.clip(np.searchsorted(s, target, side="right") - 1, 0, len(s) - 2)
         d = branch.points[seg + 1] - branch.points[seg]
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
     def radius_at_depth(self, name: str, p: float | FloatArray) -> FloatArray:
-        branch = self[name]
-        s = branch.arclength
-        return np.interp(np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0) * s[-1], s,
+        branch, s, target = self._arclength_at(name, p)
+        return np.interp(target, s,
                          branch.radii)
 
 

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter
 
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.sim.trajectory import Episode, _episodes
+from breathvl.sim.trajectory import Episode, active_episode, draw_episodes
 
 LEVELS = ("none", "default", "heavy")
 
@@ -49,8 +49,7 @@ class DegradationPlan:
     blur_exposure: float = 0.0
 
     def active(self, kind: str, frame: int) -> Episode | None:
-        return next((e for e in self.episodes if e.kind == kind and e.start <= frame < e.end),
-                    None)
+        return active_episode(self.of_kind(kind), frame)
 
     def of_kind(self, kind: str) -> list[Episode]:
         return [e for e in self.episodes if e.kind == kind]
@@ -65,11 +64,11 @@ def plan_degradations(level: str, frames: int, fps: float, seed: int) -> Degrada
     k = 1.0 if level == "default" else 3.0
     rng = np.random.default_rng(seed + 7_919)
     eps: list[Episode] = []
-    eps += _episodes(rng, frames, fps, 3.0 * k, (0.6, 2.5), "bubbles")
-    eps += _episodes(rng, frames, fps, 2.0 * k, (0.6, 2.0), "fluid")
-    eps += _episodes(rng, frames, fps, 2.0 * k, (0.4, 1.5), "overexposure")
-    eps += _episodes(rng, frames, fps, 2.0 * k, (0.4, 1.5), "underexposure")
-    eps += _episodes(rng, frames, fps, 1.5 * k, (0.4, 1.2), "wall_contact")
+    eps += draw_episodes(rng, frames, fps, 3.0 * k, (0.6, 2.5), "bubbles")
+    eps += draw_episodes(rng, frames, fps, 2.0 * k, (0.6, 2.0), "fluid")
+    eps += draw_episodes(rng, frames, fps, 2.0 * k, (0.4, 1.5), "overexposure")
+    eps += draw_episodes(rng, frames, fps, 2.0 * k, (0.4, 1.5), "underexposure")
+    eps += draw_episodes(rng, frames, fps, 1.5 * k, (0.4, 1.2), "wall_contact")
     return DegradationPlan(level, sorted(eps, key=lambda e: e.start),
                            blur_exposure=0.3 if level == "default" else 0.9)
 

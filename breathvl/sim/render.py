@@ -194,12 +194,12 @@ class BronchoscopeRenderer:
         import cv2
 
         k = self.intrinsics
+        # OpenCV (and cv2.remap) put pixel centres at integers: the corner-origin
+        # principal point moves by half a pixel, and pixel (i, j) is the point (j, i)
+        k_cv = k.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
         yy, xx = np.mgrid[0:k.height, 0:k.width].astype(np.float64)
-        # OpenCV works with pixel centres at integers: shift the corner origin by 0.5
-        pts = np.stack([xx.ravel() + 0.5, yy.ravel() + 0.5], axis=1)[:, None, :] - 0.5
-        und = cv2.undistortPoints(pts, k.K - np.array([[0, 0, .5], [0, 0, .5], [0, 0, 0]]),
-                                  np.asarray(k.distortion),
-                                  P=k.K - np.array([[0, 0, .5], [0, 0, .5], [0, 0, 0]]))
+        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)[:, None, :]
+        und = cv2.undistortPoints(pts, k_cv, np.asarray(k.distortion), P=k_cv)
         m = und.reshape(k.height, k.width, 2).astype(np.float32)
         return m[..., 0], m[..., 1]
 

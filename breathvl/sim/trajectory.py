@@ -173,8 +173,10 @@ def _smooth_noise(rng: np.random.Generator, n: int, sigma_frames: float) -> Floa
     return x / max(float(np.std(x)), 1e-9)
 
 
-def _episodes(rng: np.random.Generator, n: int, fps: float, per_minute: float,
+def draw_episodes(rng: np.random.Generator, n: int, fps: float, per_minute: float,
               dur_s: tuple[float, float], kind: str) -> list[Episode]:
+    """Poisson-many episodes of ``kind`` (``per_minute`` of video), each lasting a uniform
+    draw from ``dur_s`` seconds, clipped to the ``n`` frames."""
     out = []
     expected = per_minute * n / fps / 60.0
     for _ in range(rng.poisson(expected)):
@@ -182,6 +184,11 @@ def _episodes(rng: np.random.Generator, n: int, fps: float, per_minute: float,
         length = max(1, int(rng.uniform(*dur_s) * fps))
         out.append(Episode(kind, start, min(n, start + length)))
     return out
+
+
+def active_episode(episodes: list[Episode], frame: int) -> Episode | None:
+    """The first episode spanning ``frame``, or None."""
+    return next((e for e in episodes if e.start <= frame < e.end), None)
 
 
 def _clearance(amap: AirwayMap, points: FloatArray) -> FloatArray:
@@ -251,14 +258,11 @@ def generate_trajectory(amap: AirwayMap, frames: int, fps: float, seed: int,
     radius_class = speed
 
     # -- episodes of the operator's hand
-    pauses = _episodes(rng, frames, fps, cfg.pause_rate, (0.4, 1.5), "pause")
-    jogs = _episodes(rng, frames, fps, cfg.jog_rate, (0.6, 1.6), "jog")
-    jerks = _episodes(rng, frames, fps, cfg.jerk_rate, (0.15, 0.4), "jerk")
-    glances = _episodes(rng, frames, fps, cfg.glance_rate, (0.8, 2.0), "glance")
+    pauses = draw_episodes(rng, frames, fps, cfg.pause_rate, (0.4, 1.5), "pause")
+    jogs = draw_episodes(rng, frames, fps, cfg.jog_rate, (0.6, 1.6), "jog")
+    jerks = draw_episodes(rng, frames, fps, cfg.jerk_rate, (0.15, 0.4), "jerk")
+    glances = draw_episodes(rng, frames, fps, cfg.glance_rate, (0.8, 2.0), "glance")
     contacts = list(contact_episodes or [])
-
-    def active(eps: list[Episode], f: int) -> Episode | None:
-        return next((e for e in eps if e.start <= f < e.end), None)
 
     # -- arclength along the route over time
     s = np.zeros(frames)
@@ -277,12 +281,12 @@ def generate_trajectory(amap: AirwayMap, frames: int, fps: float, seed: int,
         elif next_target < len(route.target_at) and i >= route.target_at[next_target - 1]:
             dwell_left = float(rng.uniform(0.5, 1.5))  # look around at the target
             next_target += 1
-        if active(pauses, f) or active(contacts, f):
+        if active_episode(pauses, f) or active_episode(contacts, f):
             v = 0.0
-        jog = active(jogs, f)
+        jog = active_episode(jogs, f)
         if jog is not None:
             v = -v if (f - jog.start) < (jog.end - jog.start) / 2 else v
-        if active(jerks, f):
+        if active_episode(jerks, f):
             v = 3.0 * abs(v) + 10.0
         v_smooth += (v - v_smooth) * min(1.0, dt / 0.12)  # the hand has inertia
         pos = float(np.clip(pos + v_smooth * dt, 0.0, route_len))
