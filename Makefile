@@ -11,7 +11,8 @@ help:
 	@echo "make setup  - Debian packages + .venv with pinned Python packages (idempotent)"
 	@echo "make demo   - generate the bundled phantom case and write its report into $(OUT)/demo"
 	@echo "make test   - lint (ruff, mypy) and the whole test suite"
-	@echo "make bench  - timed measurements (case generation speed), printed, not asserted"
+	@echo "make bench  - timed measurements, printed, not asserted: case generation speed; every"
+	@echo "              tracking method on five cached phantom cases -> $(OUT)/bench/tracking/bench.md"
 
 setup:
 	@bash scripts/setup.sh
@@ -30,6 +31,7 @@ test: lint
 
 bench: setup
 	$(BIN)/python bench/case_generation.py --frames 1000 --out $(OUT)/bench
+	$(BIN)/python bench/tracking.py --out $(OUT)/bench
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -11,9 +11,13 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from breathvl import __version__
 from breathvl.errors import BreathVLError
+
+if TYPE_CHECKING:
+    from breathvl.tracking.run import TrackOptions
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -193,6 +197,110 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_track_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--live", action="store_true",
+                   help="run the semantic loop in its own thread (latest frame wins; not "
+                        "reproducible); default: replay, deterministic")
+    p.add_argument("--every", type=int, default=None,
+                   help="replay: request a proposal every N frames (default: the paper's "
+                        "240 ms at the case's fps; semantic-only: every frame)")
+    p.add_argument("--delay", type=int, default=None,
+                   help="replay: a proposal arrives N frames after its frame (default as --every)")
+    p.add_argument("--backend", default="atlas", help="semantic backend (default atlas)")
+    p.add_argument("--no-motion-context", action="store_true",
+                   help="do not give the semantic backend the motion context (ablation)")
+    p.add_argument("--depth-backend", choices=["shading", "onnx"], default="shading",
+                   help="relative depth estimator (default shading)")
+    p.add_argument("--depth-model", default=None, help="ONNX depth model (with its .json card)")
+    p.add_argument("--landmark-model", default=None,
+                   help="ONNX landmark model (with its .json card); default: lumens only")
+    p.add_argument("--providers", default=None,
+                   help="onnxruntime execution providers, comma-separated "
+                        "(default CPUExecutionProvider)")
+    p.add_argument("--optimizer", choices=["powell", "batched"], default="powell",
+                   help="FAM optimizer (default powell, as in the paper)")
+    p.add_argument("--max-evaluations", type=int, default=60,
+                   help="cost evaluations per frame (default 60)")
+    p.add_argument("--render-width", type=int, default=24,
+                   help="registration depth grid width, px (default 24)")
+    p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
+
+
+def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
+    from breathvl.tracking.run import TrackOptions
+    from breathvl.tracking.tracker import TrackerSettings
+
+    return TrackOptions(
+        method=method, live=args.live, every=args.every, delay=args.delay,
+        backend=args.backend, depth_backend=args.depth_backend, depth_model=args.depth_model,
+        landmark_model=args.landmark_model,
+        providers=args.providers.split(",") if args.providers else None,
+        optimizer=args.optimizer, max_evaluations=args.max_evaluations,
+        settings=TrackerSettings(render_width=args.render_width,
+                                 use_motion_context=not args.no_motion_context),
+        frames=args.frames)
+
+
+def _add_track(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from breathvl.tracking.methods import METHODS
+
+    tr = sub.add_parser(
+        "track", help="track a case's video: poses.tum, frames.jsonl, metrics.json",
+        description="Track the video of a case folder with one method. Reads camera.json, "
+                    "airway.ply, centerline.json and video.mp4 only; when the case has "
+                    "ground truth, metrics.json is written too.")
+    tr.add_argument("--case", type=Path, required=True, help="case folder")
+    tr.add_argument("--method", choices=list(METHODS), default="breath-vl",
+                    help="tracking method (default breath-vl)")
+    tr.add_argument("--out", type=Path, required=True, help="result folder")
+    _add_track_options(tr)
+    tr.set_defaults(func=_cmd_track)
+
+    be = sub.add_parser(
+        "bench", help="every method on every case: bench.json and bench.md",
+        description="Track each case with each method (replay mode), evaluate, and write "
+                    "OUT/bench.json and OUT/bench.md (mean ± std per method, per case, "
+                    "per-stage timing p50/p95, frames per second).")
+    be.add_argument("--cases", type=Path, nargs="+", required=True, help="case folders")
+    be.add_argument("--methods", default=",".join(METHODS),
+                    help=f"comma-separated methods (default {','.join(METHODS)})")
+    be.add_argument("--out", type=Path, required=True, help="output folder")
+    be.add_argument("--no-context-ablation", action="store_true",
+                    help="skip the semantic-only run without motion context")
+    _add_track_options(be)
+    be.set_defaults(func=_cmd_bench)
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from breathvl.evaluation.evaluate import format_metrics_table
+    from breathvl.tracking.run import track_case
+
+    s = track_case(args.case, args.out, _track_options(args, args.method), progress=True)
+    t = s.timing_ms
+    stages = ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in t.items())
+    print(f"{s.method}: {s.frames} frames at {s.fps:.1f} frames/s; semantic init on "
+          f"{s.semantic_valid} of {s.proposals} proposals; {s.held} held")
+    print(f"timing ms p50/p95: {stages}")
+    if s.metrics is not None:
+        print(format_metrics_table(s.metrics))
+    print(f"result -> {args.out}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from breathvl.evaluation.bench import run_bench
+    from breathvl.tracking.methods import get_method
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        get_method(m)
+    run_bench(args.cases, methods, args.out, _track_options(args, methods[0]),
+              ablate_context=not args.no_context_ablation, progress=True)
+    print((args.out / "bench.md").read_text())
+    print(f"bench -> {args.out / 'bench.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="breathvl",
@@ -204,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_map(sub)
     _add_eval(sub)
+    _add_track(sub)
     return parser
 
 

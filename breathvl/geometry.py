@@ -213,6 +213,13 @@ class Intrinsics:
         d = np.stack([gx, gy, np.ones_like(gx)], axis=-1).reshape(-1, 3)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
+    def resized(self, width: int, height: int) -> Intrinsics:
+        """The same camera seen at another image size (pixels scale, corner origin
+        kept), without distortion: for low-resolution work on undistorted images."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy,
+                          width=width, height=height)
+
     def to_dict(self) -> dict[str, object]:
         return {"K": self.K.tolist(), "distortion": list(self.distortion),
                 "width": self.width, "height": self.height}

@@ -242,9 +242,26 @@ class CenterlineTree:
             point=self._seg_a[best] + best_t[:, None] * self._seg_dir[best],
             tangent=self._seg_dir[best].copy(), radius=radius)
 
-    def closest(self, points: FloatArray) -> ClosestPoints:
-        """Closest centerline point over the whole tree for (N, 3) points, mm."""
-        return self._closest(points, None)
+    def closest(self, points: FloatArray, segments: NDArray[np.bool_] | None = None
+                ) -> ClosestPoints:
+        """Closest centerline point over the whole tree for (N, 3) points, mm.
+
+        ``segments`` (from :meth:`segments_near`) restricts the search to part of the
+        tree, for many queries around one place.
+        """
+        return self._closest(points, segments)
+
+    def segments_near(self, center: FloatArray, radius: float) -> NDArray[np.bool_]:
+        """Mask of the centerline segments within ``radius`` mm of ``center`` (3,),
+        for many :meth:`closest` queries around one place: a query point ``q`` gets
+        the whole tree's answer when ``|q - center| + distance(q, tree) <= radius``.
+        Never empty: when no segment is that close, all are kept."""
+        c = np.asarray(center, dtype=np.float64).reshape(3)
+        rel = c - self._seg_a
+        t = np.clip(np.einsum("mk,mk->m", rel, self._seg_dir), 0.0, self._seg_len)
+        d = np.linalg.norm(rel - t[:, None] * self._seg_dir, axis=1)
+        mask = d <= radius
+        return mask if mask.any() else np.ones(len(d), dtype=bool)
 
     def closest_on_branch(self, points: FloatArray, name: str) -> ClosestPoints:
         """Closest point on one branch's centerline for (N, 3) points, mm."""

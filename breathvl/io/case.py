@@ -64,7 +64,14 @@ class FrameLabel(BaseModel):
 
 
 class FrameEstimate(BaseModel):
-    """What a tracker estimated for one frame (a line of ``frames.jsonl``)."""
+    """What a tracker estimated for one frame (a line of ``frames.jsonl``).
+
+    Only ``t`` and ``frame`` are required (results of other trackers need not have
+    the rest). ``semantic_valid`` is δ_t (the frame started from a semantic pose),
+    ``status`` is ``ok``, ``held:<why>`` or ``semantic-only``, ``cost`` the FAM cost
+    at the estimate, ``timing_ms`` wall time per stage, ``proposal`` the semantic
+    proposal that arrived for this frame (SemanticProposal.to_dict()).
+    """
 
     model_config = ConfigDict(extra="allow")
     t: float
@@ -72,6 +79,11 @@ class FrameEstimate(BaseModel):
     branch: str | None = None
     insertion_depth: float | None = None
     landmarks: list[LandmarkModel] = Field(default_factory=list)
+    semantic_valid: bool | None = None
+    status: str | None = None
+    cost: float | None = None
+    timing_ms: dict[str, float] = Field(default_factory=dict)
+    proposal: dict[str, Any] | None = None
 
 
 class CameraModel(BaseModel):

@@ -1,0 +1,58 @@
+"""The tracking benchmark of the engine issue: five phantom cases (seeds 101-105,
+900 frames, default degradations), generated once and cached, then every method.
+
+    python bench/tracking.py --out out/bench [--seeds 101,102] [--frames 900]
+
+Writes OUT/cases/seed-<S>/ (reused when its case.json matches) and
+OUT/tracking/bench.json + bench.md (see breathvl.evaluation.bench).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from breathvl.evaluation.bench import run_bench
+from breathvl.sim.case import CaseSettings, generate_case
+from breathvl.tracking.methods import METHODS
+from breathvl.tracking.run import TrackOptions
+
+
+def cached_case(root: Path, seed: int, frames: int) -> Path:
+    """The case folder of ``seed``, generated unless a matching one is there."""
+    out = root / f"seed-{seed}"
+    settings = CaseSettings(seed=seed, frames=frames, degradations="default")
+    info = out / "case.json"
+    if info.is_file():
+        got = json.loads(info.read_text()).get("settings", {})
+        if got.get("seed") == seed and got.get("frames") == frames and \
+                got.get("degradations") == "default" and (out / "video.mp4").is_file():
+            return out
+    t0 = time.perf_counter()
+    print(generate_case(out, settings, progress=False), f"({time.perf_counter() - t0:.0f} s)",
+          flush=True)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("out/bench"))
+    ap.add_argument("--seeds", default="101,102,103,104,105")
+    ap.add_argument("--frames", type=int, default=900)
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--optimizer", default="powell", choices=["powell", "batched"])
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    cases = [cached_case(args.out / "cases", s, args.frames) for s in seeds]
+    methods = [m for m in args.methods.split(",") if m]
+    run_bench(cases, methods, args.out / "tracking", TrackOptions(optimizer=args.optimizer),
+              progress=False)
+    print((args.out / "tracking" / "bench.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""The benchmark: every method on every case, in the layout of the paper's tables.
+
+``OUT/bench.json``::
+
+    {"machine": {...},
+     "methods": {M: {"per_case": {CASE: METRICS}, "mean": METRICS, "std": METRICS,
+                     "timing_ms": {"perception": {"p50", "p95"}, "registration": {...},
+                                   "semantic": {...}, "frame": {...}},
+                     "fps": float}}}
+
+METRICS has the keys of ``metrics.json``. ``fps`` is frames tracked per second of
+wall time over all cases (the semantic backend included, since replay runs it
+in line). The variant ``semantic-only/no-context`` is ``semantic-only`` with the
+motion context switched off (the ablation of the paper's Table 4).
+``OUT/bench.md`` holds the same numbers as Markdown tables; tracked results are
+kept in ``OUT/results/<method>/<case>/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from breathvl.evaluation.evaluate import METRIC_KEYS, aggregate_metrics
+from breathvl.tracking.run import TrackOptions, track_case
+
+NO_CONTEXT = "/no-context"
+STAGES = ("perception", "registration", "semantic", "frame")
+
+
+def _machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version()}
+
+
+def _pooled(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p95": None}
+    a = np.asarray(values)
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))}
+
+
+def _stage_values(result_dir: Path) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {s: [] for s in STAGES}
+    with open(result_dir / "frames.jsonl") as f:
+        for line in f:
+            rec = json.loads(line)
+            for k, v in (rec.get("timing_ms") or {}).items():
+                if k in out and not (k == "semantic" and v < 0.05):
+                    out[k].append(float(v))
+    return out
+
+
+def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: str | Path,
+              options: TrackOptions | None = None, ablate_context: bool = True,
+              progress: bool = False) -> dict[str, Any]:
+    """Track every case with every method, evaluate, write bench.json and bench.md.
+
+    Args:
+        case_dirs: case folders with ground truth.
+        methods: method names; with ``ablate_context`` and ``semantic-only`` among
+            them, ``semantic-only/no-context`` is added.
+        options: common tracking options (the method is replaced per run).
+    """
+    base = options or TrackOptions()
+    out = Path(out_dir)
+    runs = list(methods)
+    if ablate_context and "semantic-only" in runs:
+        runs.insert(runs.index("semantic-only") + 1, "semantic-only" + NO_CONTEXT)
+    report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
+                              "methods": {}}
+    for run in runs:
+        method, _, variant = run.partition("/")
+        opts = replace(base, method=method)
+        if variant == "no-context":
+            opts = replace(opts, settings=replace(opts.settings, use_motion_context=False))
+        per_case: dict[str, Any] = {}
+        stages: dict[str, list[float]] = {s: [] for s in STAGES}
+        frames, wall = 0, 0.0
+        for case in case_dirs:
+            name = Path(case).name
+            res_dir = out / "results" / run.replace("/", "_") / name
+            summary = track_case(case, res_dir, opts, progress=progress)
+            m = summary.metrics or {}
+            per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
+            for k, v in _stage_values(res_dir).items():
+                stages[k].extend(v)
+            frames += summary.frames
+            wall += summary.wall_s
+        agg = aggregate_metrics(list(per_case.values()))
+        report["methods"][run] = {
+            "per_case": per_case,
+            "mean": {k: agg[k]["mean"] if k in agg else None for k in METRIC_KEYS},
+            "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
+            "timing_ms": {s: _pooled(v) for s, v in stages.items()},
+            "fps": frames / wall if wall > 0 else None,
+        }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    (out / "bench.md").write_text(format_bench(report))
+    return report
+
+
+_COLUMNS = (("ate_trans_mm", "ATE trans (mm)", 1.0, 2), ("ate_rot_deg", "ATE rot (deg)", 1.0, 1),
+            ("sr5", "SR-5 (%)", 100.0, 1), ("sr10", "SR-10 (%)", 100.0, 1),
+            ("branch_acc", "branch acc", 1.0, 3), ("branch_f1", "branch F1", 1.0, 3),
+            ("depth_mae", "depth MAE", 1.0, 3), ("depth_rmse", "depth RMSE", 1.0, 3),
+            ("lmk_f1_0.1", "lmk F1@0.1", 1.0, 3), ("lmk_f1_1", "lmk F1@1", 1.0, 3))
+
+
+def _fmt(v: Any, scale: float, digits: int) -> str:
+    return "–" if v is None else f"{v * scale:.{digits}f}"
+
+
+def format_bench(report: dict[str, Any]) -> str:
+    """bench.json as Markdown: mean ± std per method, per-case tables, timing."""
+    lines = ["# Benchmark", ""]
+    mach = report.get("machine", {})
+    lines += [f"Machine: {mach.get('platform')}, {mach.get('cpus')} CPUs, Python "
+              f"{mach.get('python')}. Cases: {', '.join(Path(c).name for c in report['cases'])}.",
+              "", "## Mean ± std over cases", ""]
+    head = "| method | " + " | ".join(c[1] for c in _COLUMNS) + " |"
+    lines += [head, "|" + "---|" * (len(_COLUMNS) + 1)]
+    for run, r in report["methods"].items():
+        cells = [f"{_fmt(r['mean'].get(k), s, d)} ± {_fmt(r['std'].get(k), s, d)}"
+                 for k, _, s, d in _COLUMNS]
+        lines.append(f"| {run} | " + " | ".join(cells) + " |")
+    lines += ["", "## Timing per frame (ms, p50 / p95) and throughput", "",
+              "| method | perception | registration | semantic | frame | fps |",
+              "|---|---|---|---|---|---|"]
+    for run, r in report["methods"].items():
+        t = r["timing_ms"]
+        cells = [f"{_fmt(t[s]['p50'], 1, 1)} / {_fmt(t[s]['p95'], 1, 1)}" for s in STAGES]
+        lines.append(f"| {run} | " + " | ".join(cells) + f" | {_fmt(r['fps'], 1, 1)} |")
+    lines += ["", "## Per case", ""]
+    for run, r in report["methods"].items():
+        lines += [f"### {run}", "", "| case | " + " | ".join(c[1] for c in _COLUMNS) + " |",
+                  "|" + "---|" * (len(_COLUMNS) + 1)]
+        for case, m in r["per_case"].items():
+            lines.append(f"| {case} | " + " | ".join(_fmt(m.get(k), s, d)
+                                                     for k, _, s, d in _COLUMNS) + " |")
+        lines.append("")
+    return "\n".join(lines) + "\n"

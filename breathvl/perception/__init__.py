@@ -1,0 +1,1 @@
+"""Perception: what a frame shows (relative depth, lumens, anatomical landmarks)."""

@@ -1,0 +1,74 @@
+"""The small interfaces of the perception stage and the values they return.
+
+Frames are ``(H, W, 3) uint8`` RGB arrays as sent by the scope (distorted). Pixel
+coordinates have their origin at the top-left pixel's corner, in the frame's own
+pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.errors import BadFrame
+
+
+def check_frame(frame: object, width: int | None = None, height: int | None = None
+                ) -> NDArray[np.uint8]:
+    """The frame as a (H, W, 3) uint8 array, or BadFrame naming what is wrong.
+
+    When ``width``/``height`` are given the frame must have exactly that size.
+    """
+    if not isinstance(frame, np.ndarray):
+        raise BadFrame(f"a frame must be a numpy array, got {type(frame).__name__}")
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise BadFrame(f"a frame must be (H, W, 3) RGB, got shape {frame.shape}")
+    if frame.dtype != np.uint8:
+        raise BadFrame(f"a frame must be uint8, got {frame.dtype}")
+    h, w = frame.shape[:2]
+    if (width is not None and w != width) or (height is not None and h != height):
+        raise BadFrame(f"frame is {w}x{h} px but the camera is {width}x{height} px")
+    return frame
+
+
+class DepthEstimator(Protocol):
+    """frame -> relative depth."""
+
+    name: str
+
+    def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """(H, W, 3) uint8 RGB -> (H, W) float32 relative z-depth: positive, larger is
+        farther, unknown scale (only ratios mean something). Raises BadFrame."""
+        ...
+
+
+@dataclass(frozen=True)
+class LandmarkDetection:
+    """An anatomical landmark found in a frame.
+
+    Attributes:
+        name: branch name whose lumen centre this is (SPEC.md names).
+        x, y: pixel coordinates in the frame, corner origin.
+        visibility: detector confidence that the landmark is visible, in [0, 1].
+        source: ``model`` (a landmark detector) or ``lumen`` (a tracked lumen mapped
+            onto the airway tree).
+    """
+
+    name: str
+    x: float
+    y: float
+    visibility: float
+    source: str = "model"
+
+
+class LandmarkDetector(Protocol):
+    """frame -> anatomical landmarks."""
+
+    name: str
+
+    def detect(self, frame: NDArray[np.uint8]) -> list[LandmarkDetection]:
+        """Landmarks in the (H, W, 3) uint8 RGB frame, any visibility. Raises BadFrame."""
+        ...

@@ -1,0 +1,104 @@
+"""Relative depth from a bronchoscopy frame.
+
+Backends:
+- ``shading`` (no weights): a bronchoscope's light sits at the camera, so the
+  radiance of a Lambertian wall at distance d falls as cos(θ)/d². Ignoring the
+  cosine (walls of a tube are seen at grazing angles that vary slowly), relative
+  depth is ``1/sqrt(I_linear)``. Steps: undistort; take the red channel (mucosa
+  is red: its red albedo varies least across vessels and mottling); undo the
+  display gamma; divide by the scope's vignetting (cos⁴ of the ray angle, strength
+  configurable); suppress specular highlights (pixels far above their smoothed
+  neighbourhood are replaced by it); smooth; then depth = 1/sqrt(I) with I floored
+  at a fraction of its robust maximum, which caps the depth of black lumens.
+- ``onnx``: a model file that follows docs/model-card.md (breathvl.perception.onnx_models).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.errors import BreathVLError
+from breathvl.geometry import Intrinsics
+from breathvl.perception.base import DepthEstimator, check_frame
+
+
+@dataclass(frozen=True)
+class ShadingSettings:
+    """Parameters of the shading model.
+
+    Attributes:
+        gamma: display gamma of the video (2.2 for sRGB-like scopes).
+        vignetting: 0 = none, 1 = full cos⁴ fall-off of the optics.
+        highlight_ratio: a pixel brighter than this multiple of its smoothed
+            neighbourhood is a specular highlight.
+        smooth_px: Gaussian sigma of the smoothing, px at the frame's size.
+        floor: intensities below this fraction of the 99th percentile are floored,
+            so relative depth is at most 1/sqrt(floor) times the nearest wall's.
+    """
+
+    gamma: float = 2.2
+    vignetting: float = 0.7
+    highlight_ratio: float = 1.25
+    smooth_px: float = 2.0
+    floor: float = 0.002
+
+
+class ShadingDepthEstimator:
+    """Relative depth from the inverse-square fall-off of the scope's own light."""
+
+    name = "shading"
+
+    def __init__(self, intrinsics: Intrinsics, settings: ShadingSettings | None = None) -> None:
+        self.intrinsics = intrinsics
+        self.settings = settings or ShadingSettings()
+        rays = intrinsics.pixel_rays().reshape(intrinsics.height, intrinsics.width, 3)
+        cos4 = rays[..., 2] ** 4
+        v = self.settings.vignetting
+        self._vignette = ((1.0 - v) + v * cos4).astype(np.float32)
+        self._undistort: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
+        if intrinsics.has_distortion:
+            k = intrinsics.K
+            self._undistort = cv2.initUndistortRectifyMap(  # type: ignore[assignment]
+                k, np.asarray(intrinsics.distortion), None, k,
+                (intrinsics.width, intrinsics.height), cv2.CV_32FC1)
+
+    def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """(H, W, 3) uint8 RGB -> (H, W) float32 relative z-depth (undistorted pinhole
+        view, nearest wall about 1)."""
+        k = self.intrinsics
+        frame = check_frame(frame, k.width, k.height)
+        s = self.settings
+        if self._undistort is not None:
+            frame = np.asarray(cv2.remap(frame, self._undistort[0], self._undistort[1],
+                                         cv2.INTER_LINEAR), dtype=np.uint8)
+        red = frame[..., 0].astype(np.float32) / 255.0
+        lin = np.power(red, s.gamma) / self._vignette
+        smooth = cv2.GaussianBlur(lin, (0, 0), 3.0 * s.smooth_px)
+        lin = np.minimum(lin, s.highlight_ratio * smooth)
+        lin = cv2.GaussianBlur(lin, (0, 0), s.smooth_px)
+        ref = float(np.percentile(lin, 99.0))
+        if ref <= 0:
+            return np.full(lin.shape, 1.0 / np.sqrt(s.floor), dtype=np.float32)
+        lin = np.maximum(lin / ref, s.floor)
+        return (1.0 / np.sqrt(lin)).astype(np.float32)
+
+
+def make_depth_estimator(backend: str, intrinsics: Intrinsics, model: str | Path | None = None,
+                         providers: list[str] | None = None) -> DepthEstimator:
+    """The depth estimator named ``backend`` (``shading`` or ``onnx``)."""
+    if backend == "shading":
+        if model is not None:
+            raise BreathVLError("the shading depth backend takes no model file")
+        return ShadingDepthEstimator(intrinsics)
+    if backend == "onnx":
+        if model is None:
+            raise BreathVLError("the onnx depth backend needs a model file (--depth-model)")
+        from breathvl.perception.onnx_models import OnnxDepthEstimator
+
+        return OnnxDepthEstimator(model, providers=providers)  # type: ignore[no-any-return]
+    raise BreathVLError(f"unknown depth backend {backend!r}; known: shading, onnx")

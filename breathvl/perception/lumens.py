@@ -1,0 +1,526 @@
+"""Lumens: the dark regions of a bronchoscopy frame are the airways ahead (no weights).
+
+The scope carries its own light, so brightness falls off with distance: the wall
+nearby is bright and the openings of the branches ahead are dark, darker the deeper
+they go. :class:`LumenDetector` finds them as a hierarchy of dark regions and tracks
+them over frames; :func:`assign_branches` and :class:`LumenBranchTracker` name them
+after the airway tree's branches projected at the current pose estimate (the
+BronchoTrack idea), which makes them landmarks for the registration
+(``source = "lumen"``).
+
+Pixels: frame pixels, origin at the top-left pixel's corner (pixel (i, j) has its
+centre at x = j + 0.5, y = i + 0.5).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from breathvl.perception.base import LandmarkDetection, check_frame
+
+DEFAULT_LEVELS: tuple[float, ...] = (0.60, 0.45, 0.30, 0.20, 0.10)
+
+
+@dataclass(frozen=True)
+class Lumen:
+    """A lumen (the opening of an airway ahead) found in a frame.
+
+    Attributes:
+        track_id: identifier, stable over frames while the lumen is tracked.
+        x, y: centre, frame pixels, corner origin: the centroid of the lumen's
+            deepest (darkest) region before it splits, i.e. its far end.
+        area: px², area of the lumen's outermost dark region (its apparent size).
+        level: depth in the lumen hierarchy: 0 = a top dark region, 1 = a darker
+            region nested in a level-0 lumen that splits (a bifurcation), ...
+        parent_id: track id of the enclosing lumen, None at level 0.
+        darkness: mean darkness of the outermost region, in [0, 1] (1 - intensity
+            normalized by the frame's robust maximum).
+        age: number of frames this track has been detected in, this one included.
+    """
+
+    track_id: int
+    x: float
+    y: float
+    area: float
+    level: int
+    parent_id: int | None
+    darkness: float
+    age: int
+
+
+@dataclass(frozen=True)
+class _Raw:
+    x: float
+    y: float
+    area: float
+    level: int
+    parent: int | None  # index into the frame's raw list
+    darkness: float
+
+
+@dataclass(frozen=True)
+class _Level:
+    """The dark regions of one threshold level, indexed by component label (0 = none).
+
+    ``cx``, ``cy``: centroids in working-image pixels, corner origin; ``parent``: label
+    of the enclosing region at the level above."""
+
+    kept: NDArray[np.bool_]
+    area: NDArray[np.float64]
+    cx: NDArray[np.float64]
+    cy: NDArray[np.float64]
+    parent: NDArray[np.int64]
+    mean_dark: NDArray[np.float64]
+
+
+@dataclass
+class _Track:
+    track_id: int
+    x: float
+    y: float
+    age: int = 1
+    missed: int = 0
+
+
+class LumenDetector:
+    """Hierarchical multi-threshold lumen detector with frame-to-frame tracking.
+
+    Per frame:
+
+    1. Intensity = the red channel. Airway mucosa is red: the vessel network and the
+       mottled texture modulate green and blue much more than red, so red follows
+       the illumination (distance to the wall) with the least texture, and the
+       lumens stand out by their distance alone.
+    2. A grey opening (elliptic kernel of ``opening_fraction`` of the frame's shorter
+       side, 7 px at 200 px) removes bright structures thinner than the kernel:
+       specular highlights and the thin bright rings of bubbles. It does not move
+       the dark regions. A Gaussian blur (σ = ``blur_fraction`` of the shorter side)
+       removes noise.
+    3. Normalization by a robust maximum (the ``robust_percentile`` of the blurred
+       image) makes the thresholds independent of the auto exposure.
+    4. The normalized intensity is thresholded at each of ``levels`` (decreasing:
+       darker and darker regions; these are nested) and split into 8-connected
+       components of at least ``min_area_fraction`` of the frame. With
+       ``fill_holes`` a region's holes are filled first: a dark ring around a
+       brighter far wall (a short branch whose next carina is lit) is one lumen.
+       Below the first level, a region must also be compact (solidity, area over
+       convex-hull area, at least ``min_solidity``): the dark crescents along a
+       lumen's rim are not lumens; darker regions inside a rejected one are ignored.
+    5. Containment tree: every region at a darker level lies in exactly one region
+       of the level above. A region with one darker region inside is the same lumen
+       seen deeper (the chain is collapsed, its centre is the deepest centroid: the
+       lumen's far end); a region with two or more disjoint darker regions is a
+       bifurcation and those are its child lumens (``level`` + 1).
+
+    The default ``levels`` (60, 45, 30, 20, 10 % of the robust maximum) are higher
+    than a real scope's nearly black lumens need: in the simulated cases the
+    openings ahead sit at 25-45 % of the wall's red, and starting at 35 % found 44 %
+    of the ground-truth landmarks of a 300-frame case against 78 % with these.
+    Frames whose robust maximum is below ``min_brightness`` (0-255) are too dark to
+    tell lumens from walls and give no lumens.
+
+    Frames larger than ``working_size`` (longer side, px) are reduced first
+    (cv2.INTER_AREA) for speed; positions and areas are reported in frame pixels.
+
+    Tracking: the lumens of a frame are matched to the tracks of the previous frames
+    by centroid distance (Hungarian assignment, ``scipy.optimize.
+    linear_sum_assignment``), gated at ``gate_fraction`` of the shorter side;
+    unmatched lumens start new tracks; a track unseen for more than ``max_missed``
+    frames is dropped.
+    """
+
+    def __init__(self, min_area_fraction: float = 0.0015,
+                 levels: Sequence[float] = DEFAULT_LEVELS,
+                 blur_fraction: float = 0.01, opening_fraction: float = 0.035,
+                 robust_percentile: float = 99.0, gate_fraction: float = 0.12,
+                 max_missed: int = 3, working_size: int = 256, fill_holes: bool = True,
+                 min_solidity: float = 0.75, min_brightness: int = 20) -> None:
+        lv = [float(v) for v in levels]
+        if not lv or any(not 0.0 < v < 1.0 for v in lv) or any(
+                b >= a for a, b in zip(lv, lv[1:], strict=False)):
+            raise ValueError(f"levels must be strictly decreasing fractions in (0, 1), got {lv}")
+        if not 0.0 < min_area_fraction < 1.0:
+            raise ValueError(f"min_area_fraction must be in (0, 1), got {min_area_fraction}")
+        if not 50.0 <= robust_percentile <= 100.0:
+            raise ValueError(f"robust_percentile must be in [50, 100], got {robust_percentile}")
+        self.levels = tuple(lv)
+        self.min_area_fraction = float(min_area_fraction)
+        self.blur_fraction = float(blur_fraction)
+        self.opening_fraction = float(opening_fraction)
+        self.robust_percentile = float(robust_percentile)
+        self.gate_fraction = float(gate_fraction)
+        self.max_missed = int(max_missed)
+        self.working_size = int(working_size)
+        self.fill_holes = bool(fill_holes)
+        self.min_solidity = float(min_solidity)
+        self.min_brightness = int(min_brightness)
+        self._tracks: list[_Track] = []
+        self._next_id = 1
+        self._kernels: dict[int, NDArray[np.uint8]] = {}
+
+    def reset(self) -> None:
+        """Forget every track (a new video, or after a cut); ids start again at 1."""
+        self._tracks = []
+        self._next_id = 1
+
+    # -- single frame ---------------------------------------------------------------
+
+    def _intensity(self, frame: NDArray[np.uint8]
+                   ) -> tuple[NDArray[np.uint8], tuple[float, float]]:
+        """Opened, blurred red channel at working size, and the frame px per working px
+        along x and y."""
+        h, w = frame.shape[:2]
+        red = np.ascontiguousarray(frame[..., 0])
+        scale = (1.0, 1.0)
+        if max(h, w) > self.working_size:
+            f = max(h, w) / self.working_size
+            size = (max(1, round(w / f)), max(1, round(h / f)))
+            red = np.asarray(cv2.resize(red, size, interpolation=cv2.INTER_AREA), np.uint8)
+            scale = (w / size[0], h / size[1])
+        short = min(red.shape)
+        k = max(3, 2 * int(self.opening_fraction * short / 2) + 1)  # odd, px
+        kernel = self._kernels.get(k)
+        if kernel is None:
+            kernel = np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)), np.uint8)
+            self._kernels[k] = kernel
+        img = np.asarray(cv2.morphologyEx(red, cv2.MORPH_OPEN, kernel), np.uint8)
+        sigma = self.blur_fraction * short
+        if sigma > 0.3:
+            img = np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), np.uint8)
+        return img, scale
+
+    def detect_regions(self, frame: NDArray[np.uint8]) -> list[Lumen]:
+        """Lumens of one frame, without tracking: ``track_id`` is the index in the
+        returned list, ``parent_id`` the parent's index, ``age`` 0. Parents come
+        before their children. Raises BadFrame."""
+        raws = self._regions(check_frame(frame))
+        return [Lumen(track_id=i, x=r.x, y=r.y, area=r.area, level=r.level,
+                      parent_id=r.parent, darkness=r.darkness, age=0)
+                for i, r in enumerate(raws)]
+
+    def _regions(self, frame: NDArray[np.uint8]) -> list[_Raw]:
+        img, (sx, sy) = self._intensity(frame)
+        hist = np.bincount(img.ravel(), minlength=256)
+        cdf = np.cumsum(hist)
+        top = int(np.searchsorted(cdf, self.robust_percentile / 100.0 * cdf[-1]))
+        if top < self.min_brightness:  # nearly black: nothing to tell lumens from walls
+            return []
+        robust_max = float(top)
+        flat_dark = 1.0 - np.minimum(np.arange(256, dtype=np.float64) / robust_max, 1.0)
+        dark = flat_dark[img]
+        min_area = self.min_area_fraction * img.size
+
+        h, w = img.shape
+        dark_flat = dark.ravel()
+        mask_prev: NDArray[np.uint8] | None = None
+        labels_prev: NDArray[np.int32] | None = None
+        per_level: list[_Level] = []
+        for level in self.levels:
+            mask = (img < level * robust_max).view(np.uint8)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            if not contours:
+                break
+            if self.fill_holes:  # a dark ring around a brighter far wall is one lumen
+                mask = np.zeros_like(mask)
+                cv2.drawContours(mask, contours, -1, 1, cv2.FILLED)
+                if mask_prev is not None:
+                    mask &= mask_prev  # keep the levels nested despite rasterization
+            n, lab_img = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+            labels: NDArray[np.int32] = np.asarray(lab_img, np.int32)
+            flat = labels.ravel()
+            idx = np.flatnonzero(flat)
+            lab_of = flat[idx]
+            area = np.bincount(lab_of, minlength=n).astype(np.float64)
+            safe = np.maximum(area, 1.0)
+            cx = np.bincount(lab_of, weights=(idx % w).astype(np.float64), minlength=n) / safe + 0.5
+            cy = np.bincount(lab_of, weights=(idx // w).astype(np.float64), minlength=n) / safe + 0.5
+            mean_dark = np.bincount(lab_of, weights=dark_flat[idx], minlength=n) / safe
+            kept = area >= min_area
+            kept[0] = False
+            if labels_prev is not None and self.min_solidity > 0:
+                for c in contours:  # one outer contour per component
+                    x0, y0 = c[0, 0]
+                    cl = int(labels[y0, x0])
+                    if kept[cl] and _solidity(np.asarray(c), area[cl]) < self.min_solidity:
+                        kept[cl] = False
+            if not kept.any():
+                break
+            parent = np.zeros(n, dtype=np.int64)
+            if labels_prev is not None:
+                parent[lab_of] = labels_prev.ravel()[idx]
+            per_level.append(_Level(kept, area, cx, cy, parent, mean_dark))
+            labels_prev, mask_prev = labels, mask
+
+        if not per_level:
+            return []
+        children: list[dict[int, list[int]]] = [dict() for _ in per_level]
+        for k in range(1, len(per_level)):
+            lv = per_level[k]
+            for c_lab in np.flatnonzero(lv.kept):
+                children[k - 1].setdefault(int(lv.parent[c_lab]), []).append(int(c_lab))
+
+        raws: list[_Raw] = []
+
+        def emit(k: int, lab: int, depth: int, parent_idx: int | None) -> None:
+            top_k, top_lab = k, lab
+            while True:
+                ch = children[k].get(lab, []) if k < len(children) else []
+                if len(ch) != 1:
+                    break
+                k, lab = k + 1, ch[0]
+            deep, top = per_level[k], per_level[top_k]
+            raws.append(_Raw(x=float(deep.cx[lab] * sx), y=float(deep.cy[lab] * sy),
+                             area=float(top.area[top_lab] * sx * sy), level=depth,
+                             parent=parent_idx, darkness=float(top.mean_dark[top_lab])))
+            idx = len(raws) - 1
+            if len(ch) >= 2:
+                for c in ch:
+                    emit(k + 1, c, depth + 1, idx)
+
+        for root in np.flatnonzero(per_level[0].kept):
+            emit(0, int(root), 0, None)
+        return raws
+
+    # -- tracking -------------------------------------------------------------------
+
+    def detect(self, frame: NDArray[np.uint8]) -> list[Lumen]:
+        """Lumens of the (H, W, 3) uint8 RGB frame, tracked over the previous frames.
+
+        Returns one Lumen per region found (parents before their children), with
+        ``track_id`` stable over frames, ``age`` counting the frames it was seen in.
+        Raises BadFrame.
+        """
+        frame = check_frame(frame)
+        raws = self._regions(frame)
+        gate = self.gate_fraction * min(frame.shape[:2])
+        track_of: list[_Track | None] = [None] * len(raws)
+        if raws and self._tracks:
+            pos = np.array([[r.x, r.y] for r in raws])
+            prev = np.array([[t.x, t.y] for t in self._tracks])
+            d = np.linalg.norm(pos[:, None, :] - prev[None, :, :], axis=2)
+            cost = np.where(d <= gate, d, gate * 1e3 + d)
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows, cols, strict=True):
+                if d[r, c] <= gate:
+                    track_of[r] = self._tracks[c]
+        seen: set[int] = set()
+        new_tracks: list[_Track] = []
+        for i, r in enumerate(raws):
+            t = track_of[i]
+            if t is None:
+                t = _Track(track_id=self._next_id, x=r.x, y=r.y)
+                self._next_id += 1
+                track_of[i] = t
+            else:
+                t.x, t.y, t.age, t.missed = r.x, r.y, t.age + 1, 0
+            seen.add(t.track_id)
+            new_tracks.append(t)
+        for t in self._tracks:
+            if t.track_id not in seen:
+                t.missed += 1
+                if t.missed <= self.max_missed:
+                    new_tracks.append(t)
+        self._tracks = new_tracks
+        out = []
+        for i, r in enumerate(raws):
+            t = track_of[i]
+            assert t is not None
+            pt = track_of[r.parent] if r.parent is not None else None
+            out.append(Lumen(track_id=t.track_id, x=r.x, y=r.y, area=r.area, level=r.level,
+                             parent_id=pt.track_id if pt is not None else None,
+                             darkness=r.darkness, age=t.age))
+        return out
+
+
+def _solidity(contour: NDArray[np.int32], area: float) -> float:
+    """Pixel area over convex-hull area of a component (1 = convex; an arc is low).
+
+    The hull runs through boundary pixel centres, so half its perimeter (plus one
+    pixel) is added back to compare it with a pixel count.
+    """
+    hull = cv2.convexHull(contour)
+    hull_area = float(cv2.contourArea(hull)) + 0.5 * float(cv2.arcLength(hull, True)) + 1.0
+    return min(1.0, float(area) / hull_area)
+
+
+# -- naming lumens after branches -------------------------------------------------------
+
+
+class Candidate(Protocol):
+    """A branch's landmark projected into the frame (e.g. ``VisibleLandmark``)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+
+
+def age_factor(age: int) -> float:
+    """Trust in a lumen track seen in ``age`` frames: 1 - 0.5**age (0.5 for a new one,
+    0.875 after three frames, -> 1)."""
+    return 1.0 - 0.5 ** max(int(age), 0)
+
+
+def _distances(lumens: Sequence[Lumen], candidates: Sequence[Candidate]) -> NDArray[np.float64]:
+    a = np.array([[lu.x, lu.y] for lu in lumens], dtype=np.float64).reshape(-1, 2)
+    b = np.array([[c.x, c.y] for c in candidates], dtype=np.float64).reshape(-1, 2)
+    out: NDArray[np.float64] = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return out
+
+
+def _gate_sigma(image_size: tuple[int, int], max_distance_fraction: float,
+                sigma_fraction: float | None) -> tuple[float, float]:
+    w, h = image_size
+    gate = max_distance_fraction * min(w, h)
+    sigma = (sigma_fraction * min(w, h)) if sigma_fraction is not None else gate / 2.0
+    return gate, max(sigma, 1e-9)
+
+
+def _match(cost: NDArray[np.float64], allowed: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    if cost.size == 0 or not allowed.any():
+        return []
+    big = float(np.abs(cost[allowed]).max()) * 10.0 + 1e6
+    c = np.where(allowed, cost, big)
+    rows, cols = linear_sum_assignment(c)
+    return [(int(r), int(k)) for r, k in zip(rows, cols, strict=True) if allowed[r, k]]
+
+
+def assign_branches(lumens: Sequence[Lumen], candidates: Sequence[Candidate],
+                    image_size: tuple[int, int], max_distance_fraction: float = 0.25,
+                    sigma_fraction: float | None = None) -> list[LandmarkDetection]:
+    """Name lumens after the candidate branches projected nearest to them, one-to-one.
+
+    Args:
+        lumens: this frame's lumens (frame pixels).
+        candidates: objects with ``.name, .x, .y`` (frame pixels, corner origin),
+            e.g. ``AirwayMap.visible_branches(pose, intrinsics)`` at the current pose
+            estimate, usually restricted to the children of the current branch.
+        image_size: (width, height) of the frame, px.
+        max_distance_fraction: gate, as a fraction of min(width, height): a lumen
+            farther than this from a candidate is never matched to it.
+        sigma_fraction: σ of the match quality, fraction of min(width, height);
+            None = half the gate.
+    Returns:
+        One detection per matched pair (Hungarian assignment on the pixel distance),
+        at the lumen's position, ``source = "lumen"``, visibility
+        ``exp(-d² / 2σ²) * age_factor(lumen.age)``.
+    """
+    if not lumens or not candidates:
+        return []
+    gate, sigma = _gate_sigma(image_size, max_distance_fraction, sigma_fraction)
+    d = _distances(lumens, candidates)
+    out = []
+    for i, j in _match(d, d <= gate):
+        lu, ca = lumens[i], candidates[j]
+        q = math.exp(-d[i, j] ** 2 / (2.0 * sigma * sigma))
+        out.append(LandmarkDetection(name=ca.name, x=lu.x, y=lu.y,
+                                     visibility=q * age_factor(lu.age), source="lumen"))
+    return out
+
+
+@dataclass
+class _Votes:
+    scores: dict[str, float] = field(default_factory=dict)
+    missed: int = 0
+
+
+class LumenBranchTracker:
+    """Names tracked lumens after branches, keeping a lumen's name over frames.
+
+    Evidence: every frame, the stateless one-to-one match of :func:`assign_branches`
+    (distance only). Each lumen track keeps a vote per branch name: every frame its
+    votes decay by ``decay`` and the name of its stateless match gains the match
+    quality ``q = exp(-d² / 2σ²)``.
+
+    Decision: the Hungarian assignment on the cost
+    ``d² / 2σ² - prior_weight * log p`` with the track's prior for the name
+    ``p = (vote[name] + pseudo_count) / (total votes + pseudo_count)`` (1 for every
+    name of a track without votes, so a new track is named by distance alone), gated
+    at ``max_distance_fraction`` of min(W, H) like the evidence.
+
+    So a lumen keeps its name when the projected candidates jitter or swap for a
+    frame or two (the pose estimate wobbles), and takes the new name once the
+    evidence has pointed there for a few frames in a row (the old votes decay). The
+    votes of a track unseen for more than ``forget_after`` frames are dropped.
+    Detections: at the lumen's position, ``source = "lumen"``, visibility
+    ``q * age_factor(age)`` with ``q`` the quality of the decided match.
+    """
+
+    def __init__(self, max_distance_fraction: float = 0.25, sigma_fraction: float | None = None,
+                 decay: float = 0.8, pseudo_count: float = 0.1, prior_weight: float = 1.0,
+                 forget_after: int = 5) -> None:
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"decay must be in [0, 1), got {decay}")
+        if pseudo_count <= 0.0:
+            raise ValueError(f"pseudo_count must be > 0, got {pseudo_count}")
+        self.max_distance_fraction = float(max_distance_fraction)
+        self.sigma_fraction = sigma_fraction
+        self.decay = float(decay)
+        self.pseudo_count = float(pseudo_count)
+        self.prior_weight = float(prior_weight)
+        self.forget_after = int(forget_after)
+        self._votes: dict[int, _Votes] = {}
+
+    def reset(self) -> None:
+        """Forget every vote."""
+        self._votes = {}
+
+    def votes(self, track_id: int) -> dict[str, float]:
+        """The current votes of a track (a copy; empty for an unknown track)."""
+        v = self._votes.get(track_id)
+        return dict(v.scores) if v is not None else {}
+
+    def update(self, lumens: Sequence[Lumen], candidates: Sequence[Candidate],
+               image_size: tuple[int, int]) -> list[LandmarkDetection]:
+        """Name this frame's lumens (from ``LumenDetector.detect``) after ``candidates``.
+
+        Args and result as :func:`assign_branches`; the votes are updated.
+        """
+        present = {lu.track_id for lu in lumens}
+        for tid in list(self._votes):
+            v = self._votes[tid]
+            for name in v.scores:
+                v.scores[name] *= self.decay
+            if tid in present:
+                v.missed = 0
+            else:
+                v.missed += 1
+                if v.missed > self.forget_after:
+                    del self._votes[tid]
+        if not lumens or not candidates:
+            return []
+        gate, sigma = _gate_sigma(image_size, self.max_distance_fraction, self.sigma_fraction)
+        d = _distances(lumens, candidates)
+        allowed = d <= gate
+        nll = d ** 2 / (2.0 * sigma * sigma)
+        prior = np.zeros_like(d)
+        for i, lu in enumerate(lumens):
+            tv = self._votes.get(lu.track_id)
+            if tv is None or not tv.scores:
+                continue
+            total = sum(tv.scores.values()) + self.pseudo_count
+            for j, ca in enumerate(candidates):
+                p = (tv.scores.get(ca.name, 0.0) + self.pseudo_count) / total
+                prior[i, j] = -self.prior_weight * math.log(p)
+        decided = _match(nll + prior, allowed)
+        for i, j in _match(d, allowed):  # the evidence of this frame alone
+            tv = self._votes.setdefault(lumens[i].track_id, _Votes())
+            name = candidates[j].name
+            tv.scores[name] = tv.scores.get(name, 0.0) + math.exp(-float(nll[i, j]))
+        out = []
+        for i, j in decided:
+            lu, ca = lumens[i], candidates[j]
+            q = math.exp(-float(nll[i, j]))
+            out.append(LandmarkDetection(name=ca.name, x=lu.x, y=lu.y,
+                                         visibility=q * age_factor(lu.age), source="lumen"))
+        return out

@@ -1,0 +1,1 @@
+"""Registration: depth rendering at candidate poses, the FAM cost, the optimizers."""

@@ -1,0 +1,116 @@
+"""FAM: the cost of a candidate pose given what one frame shows.
+
+:class:`FrameObservation` is what perception extracted from a frame;
+:class:`FamCost` evaluates the weighted FAM cost of SPEC.md at any batch of poses
+(one render call per batch).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.airway.map import AirwayMap
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.base import LandmarkDetection
+from breathvl.registration.cost import (
+    CostWeights,
+    centerline_term,
+    depth_term,
+    landmark_term,
+)
+from breathvl.registration.depth_render import DepthRenderer
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FrameObservation:
+    """What perception extracted from one frame.
+
+    Attributes:
+        depth: (h, w) relative depth on the renderer's grid (see :meth:`FamCost.observe`).
+        landmarks: landmarks in the frame's pixels (already filtered by visibility ×
+            consistency).
+        segments: the centerline segments near the search region (None = all).
+    """
+
+    depth: NDArray[np.float32]
+    landmarks: tuple[LandmarkDetection, ...] = field(default_factory=tuple)
+    segments: NDArray[np.bool_] | None = None
+
+
+@dataclass(frozen=True)
+class CostBreakdown:
+    """Per-pose values of each term and the weighted total, all (N,)."""
+
+    total: FloatArray
+    depth: FloatArray
+    landmarks: FloatArray
+    centerline: FloatArray
+
+
+class FamCost:
+    """The weighted FAM cost for one patient map and camera.
+
+    Args:
+        amap: the patient's airway map (mesh for depth, tree for centerline and
+            landmark points).
+        intrinsics: the scope's full-resolution camera.
+        weights: term weights; a zero weight skips the term's computation.
+        render_width: width of the depth grid, px.
+    """
+
+    def __init__(self, amap: AirwayMap, intrinsics: Intrinsics,
+                 weights: CostWeights | None = None, render_width: int = 32,
+                 renderer: DepthRenderer | None = None) -> None:
+        self.amap = amap
+        self.intrinsics = intrinsics
+        self.weights = weights or CostWeights()
+        self.renderer = renderer or DepthRenderer(amap, intrinsics, width=render_width)
+
+    def observe(self, depth_full: NDArray[np.floating],
+                landmarks: Sequence[LandmarkDetection] = (),
+                near: Pose | None = None, reach: float = 25.0) -> FrameObservation:
+        """A FrameObservation from a full-resolution (H, W) relative depth map.
+
+        Landmarks whose branch is not in the map, or has no landmark point, are
+        dropped. With ``near``, the centerline term searches only the segments that
+        can be closest to poses within ``reach`` mm of it.
+        """
+        h, w = self.renderer.shape
+        small = np.asarray(cv2.resize(np.asarray(depth_full, dtype=np.float32), (w, h),
+                                      interpolation=cv2.INTER_AREA), dtype=np.float32)
+        tree = self.amap.tree
+        kept = tuple(d for d in landmarks if d.name in tree and tree[d.name].landmark is not None)
+        segments = None
+        if near is not None:
+            gap = float(tree.closest(near.position[None, :]).distance[0])
+            segments = tree.segments_near(near.position, 2.0 * reach + gap)
+        return FrameObservation(depth=small, landmarks=kept, segments=segments)
+
+    def evaluate(self, rotations: FloatArray, positions: FloatArray,
+                 observation: FrameObservation) -> CostBreakdown:
+        """Cost of N poses: (N, 3, 3) camera-to-world rotations, (N, 3) positions, mm."""
+        rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        n = len(rot)
+        w = self.weights
+        zeros = np.zeros(n)
+        l_depth = zeros
+        if w.depth != 0:
+            l_depth = depth_term(observation.depth, self.renderer.render(rot, pos))
+        l_lmk = zeros
+        if w.landmarks != 0 and observation.landmarks:
+            tree = self.amap.tree
+            pts = np.stack([tree[d.name].landmark for d in observation.landmarks])  # type: ignore[misc]
+            l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks, pts)
+        l_ctr = zeros
+        if w.centerline != 0:
+            l_ctr = centerline_term(rot, pos, self.amap.tree, segments=observation.segments)
+        total = w.depth * l_depth + w.landmarks * l_lmk + w.centerline * l_ctr
+        return CostBreakdown(total=total, depth=l_depth, landmarks=l_lmk, centerline=l_ctr)

@@ -1,0 +1,541 @@
+"""The embedded semantic backend ("atlas"): no weights, works for any patient's map.
+
+Construction (once per map). A patient-specific *atlas* of virtual views is
+rendered along every branch's centerline: points every ``spacing`` mm, at each the
+centerline point and lateral offsets (fractions of the local radius), each looking
+along the tangent and along a ring of tilted directions. A view is not a full image
+but ``rings × angles`` rays on a polar grid about the principal point, inside the
+image's inscribed circle: a roll of the scope about its optical axis is then a cyclic
+shift along the angle, so every roll (steps of 360°/``angles``) is scored without
+being rendered. All rays of a chunk of views go to Embree in one call, chunks on
+parallel threads. What a view stores is the *expected response of the depth
+estimator* there (:data:`SHADING_RESPONSE` for the shading estimator, z-depth for
+any other), as a descriptor: log, clipped at ``log(max_depth_ratio)`` above its
+minimum (relative depth has no scale and black lumens saturate), zero-mean.
+
+Run time (every proposal). The frame's relative depth (the injected
+:class:`~breathvl.perception.base.DepthEstimator`) is sampled at the same polar rays
+(where the undistorted rays land in the frame: this is the undistortion) and made
+into the same descriptor. Its distance to an atlas entry at its best roll is the
+mean squared difference ``msd`` of the log-depths; the entry likelihood is
+``exp(-(msd - msd_min) / temperature)``. Scoring every entry at every roll would be
+``angles`` matrix products; instead a roll-invariant lower bound (the distance of
+the angular Fourier magnitudes, Parseval) is one product, and only the entries whose
+bound lies within ``prune_cutoff`` temperatures of the best are scored exactly (the
+others' likelihood, below e^-cutoff each, is taken as 0).
+
+A branch's likelihood is the sum over its entries: every atlas position is an
+equally likely place for the scope, so a long branch weighs more, as the scope
+spends more time in it. The posterior multiplies that by the motion-context prior
+(:meth:`AtlasBackend.prior`: by tree distance from the context's current branch;
+uniform without a context). The proposal: the branch of highest posterior; its
+insertion depth the likelihood-weighted mean ``p`` of that branch's ``top_k`` best
+entries; landmarks the branches visible from the best entry's pose (defined as the
+ground-truth labels are); confidence the winner's posterior mass.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from breathvl.airway.landmarks import densify
+from breathvl.airway.map import AirwayMap
+from breathvl.airway.tree import CenterlineTree
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.base import DepthEstimator, check_frame
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
+
+FloatArray = NDArray[np.float64]
+NAME = "atlas"
+
+Z_DEPTH_RESPONSE = (1.0, 0.0, 1.0)
+"""``depth_response`` of z-depth (distance along the optical axis): what a depth
+network estimates, up to scale."""
+
+SHADING_RESPONSE = (0.80, -0.32, 0.0)
+"""``depth_response`` of :class:`~breathvl.perception.depth.ShadingDepthEstimator`:
+it returns about d^0.80 · cos(incidence)^-0.32 (d = distance along the ray). A
+least-squares fit of log(estimate) on log d and log cos (per frame zero-mean) over
+the clean frames of phantom cases 102 and 103 (residual 0.004 against a variance of
+0.195, log units²); the ideal 1/sqrt(cos/d²) = d · cos^-0.5 is bent by the scope's
+tone curve and the estimator's smoothing. With it the atlas matches shading depth
+far better than with z-depth (branch accuracy without context 0.19 -> 0.72 on case
+102 in one measurement). Refit when the renderer or the estimator changes."""
+
+_MAX_DEPTH = 120.0
+"""Distance given to rays that leave the mesh (open ends) and the cap on every
+distance, mm (as DepthRenderer)."""
+_FIRST = 256
+"""Entries of lowest bound scored exactly first, to fix the pruning cut-off."""
+_MIN_INCIDENCE_COS = 0.03
+"""Floor of cos(incidence) in the shading response (grazing walls)."""
+
+
+@dataclass(frozen=True)
+class AtlasSettings:
+    """Parameters of the atlas backend (defaults measured on phantom cases 102-103).
+
+    Attributes:
+        spacing: distance between atlas points along each centerline, mm.
+        min_per_branch: fewest atlas points on a branch.
+        lateral: offsets of the extra positions from the centerline, in local radii.
+        lateral_azimuths: positions per offset, evenly spread around the centerline.
+        tilt_deg: tilts of the extra view directions from the tangent, degrees.
+        tilt_azimuths: directions per tilt (0 = tangent only).
+        rings, angles: the polar grid of a view; ``angles`` also sets the roll
+            resolution (360° / angles).
+        max_depth_ratio: relative depth is clipped at this multiple of the nearest
+            sample before the log (the shading estimator floors black lumens so).
+        frame_blur_px: Gaussian blur of the estimated depth before sampling, px.
+        temperature: the entry likelihood is exp(-Δmsd / temperature); calibrates
+            the confidence.
+        prune_cutoff: entries whose lower bound is more than this many temperatures
+            worse than the best are not scored exactly (likelihood 0). 8 against 12:
+            the same branch accuracy on case 105, a third less latency.
+        prior_hops: prior weight of a branch by its tree distance (edges) from the
+            context's current branch: index 0 = the current branch, 1 = its parent
+            and children, 2 = two hops; farther branches get ``prior_far``. The
+            scope rarely changes branch between proposals, so the current branch
+            dominates. Stronger weights (toward echoing the context) score higher
+            against ground-truth contexts but would lock in a tracker's errors.
+        prior_far: prior weight of every branch beyond ``prior_hops``; > 0 so that a
+            proposal can still leave a wrong context.
+        top_k: best entries of the winning branch averaged for the insertion depth.
+        min_frame_std: a frame whose grey level varies less than this (std at a
+            quarter of its size, 0-255) is rejected as ``flat_frame`` (blank, black,
+            saturated); labelled phantom frames have at least 10.
+        min_contrast: a frame whose descriptor varies less than this (std, log units)
+            is rejected as ``uninformative_depth``. (A uniform frame still gives 0.083
+            through the shading estimator, from its vignetting correction; about 1 %
+            of the labelled phantom frames fall below 0.1.)
+        landmark_max_distance, min_lumen_px: which visible branches are proposed as
+            landmarks (the ground-truth labels use 60 mm and 3 px).
+        threads: ray-casting threads at construction; ``None`` = one per CPU.
+    """
+
+    spacing: float = 1.5
+    min_per_branch: int = 3
+    lateral: tuple[float, ...] = (0.2, 0.4, 0.6)
+    lateral_azimuths: int = 6
+    tilt_deg: tuple[float, ...] = (12.0,)
+    tilt_azimuths: int = 4
+    rings: int = 8
+    angles: int = 24
+    max_depth_ratio: float = 20.0
+    frame_blur_px: float = 1.5
+    temperature: float = 0.005
+    prune_cutoff: float = 8.0
+    prior_hops: tuple[float, ...] = (1.0, 0.2, 0.02)
+    prior_far: float = 0.002
+    top_k: int = 8
+    min_frame_std: float = 4.0
+    min_contrast: float = 0.05
+    landmark_max_distance: float = 60.0
+    min_lumen_px: float = 3.0
+    threads: int | None = None
+
+
+@dataclass(frozen=True)
+class AtlasMatch:
+    """The posterior of one depth map and the entry scores behind it.
+
+    Attributes:
+        posterior: (B,) over the tree's branches (order of ``tree.names``), sums to 1.
+        likelihood: (N,) entry likelihoods, 1 for the best entry, 0 where pruned.
+        roll_index: (N,) best roll of each entry, in steps of 360°/angles.
+        contrast: std of the frame's descriptor, log units.
+    """
+
+    posterior: FloatArray
+    likelihood: FloatArray
+    roll_index: NDArray[np.int64]
+    contrast: float
+
+
+class AtlasBackend:
+    """Semantic proposals by matching the frame's depth against rendered views.
+
+    Args:
+        amap: the patient's airway map (with landmark points, for the landmarks).
+        intrinsics: the scope's camera (full resolution, with its distortion).
+        depth_estimator: frame -> relative depth; ``None`` = the shading estimator
+            (:class:`breathvl.perception.depth.ShadingDepthEstimator`).
+        settings: see :class:`AtlasSettings`.
+        undistort_depth: whether the estimator's map is in the distorted frame's
+            geometry (then the polar rays are looked up through the distortion);
+            ``None`` = yes when the camera has distortion, except for an estimator
+            named ``shading`` (it returns an undistorted pinhole view).
+        depth_response: exponents (a, b, c) of what the estimator returns,
+            d^a · cos(incidence)^b · cos(ray angle)^c; ``None`` =
+            :data:`SHADING_RESPONSE` for an estimator named ``shading``, else
+            :data:`Z_DEPTH_RESPONSE`.
+
+    Attributes:
+        build_seconds: wall time of the construction (rendering the atlas), s.
+    """
+
+    name = NAME
+
+    def __init__(self, amap: AirwayMap, intrinsics: Intrinsics,
+                 depth_estimator: DepthEstimator | None = None,
+                 settings: AtlasSettings | None = None,
+                 undistort_depth: bool | None = None,
+                 depth_response: tuple[float, float, float] | None = None) -> None:
+        t0 = time.perf_counter()
+        self.amap = amap
+        self.tree: CenterlineTree = amap.tree
+        self.intrinsics = intrinsics
+        self.settings = s = settings or AtlasSettings()
+        if depth_estimator is None:
+            from breathvl.perception.depth import ShadingDepthEstimator
+
+            depth_estimator = ShadingDepthEstimator(intrinsics)
+        self.depth_estimator = depth_estimator
+        shading = getattr(depth_estimator, "name", "") == "shading"
+        if undistort_depth is None:
+            undistort_depth = not shading
+        self._undistort = bool(undistort_depth) and intrinsics.has_distortion
+        if depth_response is None:
+            depth_response = SHADING_RESPONSE if shading else Z_DEPTH_RESPONSE
+        self.depth_response = tuple(float(v) for v in depth_response)
+        self._rays, self._sample_maps = _polar_grid(intrinsics, s.rings, s.angles,
+                                                    distorted=self._undistort)
+        self._hops = hop_matrix(self.tree)
+        rot, pos, branch, depth = self._view_poses()
+        desc = self._render(rot, pos)
+        self._rotations = rot
+        self._positions = pos
+        self._branch = branch
+        self._depth = depth
+        self._desc = desc
+        self._sq_norms = np.einsum("ij,ij->i", desc, desc, dtype=np.float64)
+        self._spectra = self._spectrum(desc).astype(np.float32)
+        self.build_seconds = time.perf_counter() - t0
+
+    @property
+    def size(self) -> int:
+        """Number of atlas entries (positions × directions; rolls come free)."""
+        return len(self._branch)
+
+    # -- construction ---------------------------------------------------------------
+    def _view_poses(self) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
+        """Every atlas view: (N, 3, 3) rotations at roll 0, (N, 3) positions (mm),
+        (N,) branch index and (N,) insertion depth p of the nearest centerline point
+        (the labelling rule of the ground truth)."""
+        s = self.settings
+        pts, tans, rads = [], [], []
+        for b in self.tree:
+            n = max(s.min_per_branch, int(round(b.length / s.spacing)))
+            ps = (np.arange(n) + 0.5) / n
+            pts.append(self.tree.point_at_depth(b.name, ps))
+            tans.append(self.tree.tangent_at_depth(b.name, ps))
+            rads.append(self.tree.radius_at_depth(b.name, ps))
+        x, t, r = np.concatenate(pts), np.concatenate(tans), np.concatenate(rads)
+        t = t / np.linalg.norm(t, axis=1, keepdims=True)
+        ref = np.where((np.abs(t[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        u = np.cross(t, ref)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        v = np.cross(t, u)
+        # directions in the local (t, u, v) frame: the tangent, then staggered tilt rings
+        local_dirs = [(1.0, 0.0, 0.0)]
+        for j, tilt_deg in enumerate(s.tilt_deg):
+            tilt = np.deg2rad(tilt_deg)
+            for k in range(s.tilt_azimuths):
+                phi = 2.0 * np.pi * (k + 0.5 * j) / s.tilt_azimuths
+                local_dirs.append((np.cos(tilt), np.sin(tilt) * np.cos(phi),
+                                   np.sin(tilt) * np.sin(phi)))
+        local_offsets = [(0.0, 0.0)]  # in radii, in the (u, v) plane
+        for frac in s.lateral:
+            for k in range(s.lateral_azimuths):
+                phi = 2.0 * np.pi * k / s.lateral_azimuths
+                local_offsets.append((frac * np.cos(phi), frac * np.sin(phi)))
+        ld = np.asarray(local_dirs)       # (K, 3)
+        lo = np.asarray(local_offsets)    # (L, 2)
+        fwd = (ld[None, :, 0, None] * t[:, None] + ld[None, :, 1, None] * u[:, None]
+               + ld[None, :, 2, None] * v[:, None])                        # (M, K, 3)
+        off = ((lo[None, :, 0, None] * u[:, None] + lo[None, :, 1, None] * v[:, None])
+               * r[:, None, None])                                          # (M, L, 3)
+        n_dirs, n_offs = len(ld), len(lo)
+        places = (x[:, None] + off).reshape(-1, 3)                          # (M * L, 3)
+        # label every place as the ground truth labels frames (nearest centerline),
+        # and drop places outside the lumen (offsets at narrowings and bends)
+        place_branch, place_depth = _nearest_centerline(self.tree, places)
+        keep = self.amap.contains(places)
+        place_branch, place_depth = place_branch[keep], place_depth[keep]
+        place_up = np.repeat(u, n_offs, axis=0)[keep]
+        place_fwd = np.repeat(fwd, n_offs, axis=0)[keep]                    # (P, K, 3)
+        places = places[keep]
+        z = place_fwd.reshape(-1, 3)
+        up = np.repeat(place_up, n_dirs, axis=0)
+        y = -(up - np.sum(up * z, axis=1, keepdims=True) * z)   # image-down = -up
+        y /= np.linalg.norm(y, axis=1, keepdims=True)
+        rot = np.stack([np.cross(y, z), y, z], axis=2)             # columns x, y, z
+        return (rot, np.repeat(places, n_dirs, axis=0), np.repeat(place_branch, n_dirs),
+                np.repeat(place_depth, n_dirs))
+
+    def _render(self, rotations: FloatArray, positions: FloatArray,
+                chunk: int = 2048) -> NDArray[np.float32]:
+        """(N, rings * angles) descriptors of N views: the expected estimator response
+        d^a · cos(incidence)^b · cos(ray angle)^c at the polar rays, ``(a, b, c) =
+        depth_response``, d the distance along the ray (mm, misses ``_MAX_DEPTH``),
+        through :meth:`_describe`. Chunks run on parallel threads (Embree and numpy
+        release the GIL)."""
+        a_exp, b_exp, c_exp = self.depth_response
+        rays = self._rays
+        caster = self.amap.raycaster
+        normals = np.asarray(self.amap.mesh.face_normals, dtype=np.float64)
+        ray_term = rays[:, 2] ** c_exp
+        out = np.empty((len(rotations), len(rays)), dtype=np.float32)
+
+        def one(start: int) -> None:
+            rot = rotations[start:start + chunk]
+            dirs = np.einsum("nij,mj->nmi", rot, rays).reshape(-1, 3)
+            origins = np.repeat(positions[start:start + chunk], len(rays), axis=0)
+            dist, prim = caster.cast(origins, dirs)
+            q = np.minimum(dist, _MAX_DEPTH) ** a_exp
+            if b_exp != 0.0:
+                hit = prim >= 0
+                cos = np.ones(len(dirs))
+                cos[hit] = np.abs(np.einsum("ij,ij->i", normals[prim[hit]], dirs[hit]))
+                q = q * np.maximum(cos, _MIN_INCIDENCE_COS) ** b_exp
+            desc, _ = self._describe(q.reshape(len(rot), -1) * ray_term[None, :])
+            out[start:start + chunk] = desc
+
+        caster.cast(positions[:1], rotations[:1, :, 2])  # commits the BVH once
+        workers = self.settings.threads or os.cpu_count() or 1
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(one, range(0, len(rotations), chunk)))
+        return out
+
+    # -- descriptors ----------------------------------------------------------------
+    def _describe(self, samples: NDArray[np.floating[Any]]) -> tuple[FloatArray, FloatArray]:
+        """(N, D) positive relative depth at the polar rays (any scale per row) ->
+        (N, D) descriptors (clipped, zero-mean log) and their (N,) std."""
+        logz = np.log(np.maximum(np.asarray(samples, dtype=np.float64), 1e-9))
+        logz = np.minimum(logz, logz.min(axis=1, keepdims=True)
+                          + np.log(self.settings.max_depth_ratio))
+        logz -= logz.mean(axis=1, keepdims=True)
+        return logz, logz.std(axis=1)
+
+    def _spectrum(self, desc: NDArray[np.floating[Any]]) -> FloatArray:
+        """(N, D) descriptors -> (N, rings * (angles // 2 + 1)) angular Fourier
+        magnitudes, weighted so that Euclidean distances equal Parseval's."""
+        s = self.settings
+        mag = np.abs(np.fft.rfft(desc.reshape(len(desc), s.rings, s.angles), axis=2))
+        w = np.full(s.angles // 2 + 1, 2.0)
+        w[0] = 1.0
+        if s.angles % 2 == 0:
+            w[-1] = 1.0
+        return (mag * np.sqrt(w / s.angles)).reshape(len(desc), -1)
+
+    def frame_samples(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """The frame's relative depth at the atlas's polar rays, (D,) float32.
+
+        The estimator's map is blurred and looked up where the undistorted rays land
+        in it: in the distorted frame when ``undistort_depth`` (this is the
+        undistortion, at the samples only), else on the pinhole grid."""
+        z = np.asarray(self.depth_estimator.estimate(frame), dtype=np.float32)
+        blur = self.settings.frame_blur_px
+        if blur > 0:
+            z = np.asarray(cv2.GaussianBlur(z, (0, 0), blur), dtype=np.float32)
+        mx, my = self._sample_maps
+        out = cv2.remap(z, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return np.asarray(out, dtype=np.float32).reshape(-1)
+
+    # -- matching -------------------------------------------------------------------
+    def _msd(self, desc: FloatArray, entries: NDArray[np.int64]
+             ) -> tuple[FloatArray, NDArray[np.int64]]:
+        """Mean squared difference of ``desc`` to ``entries`` at their best roll, and
+        that roll (the frame equals the entry shifted by that many angle steps)."""
+        s = self.settings
+        grid = desc.reshape(s.rings, s.angles)
+        shifts = np.stack([np.roll(grid, -k, axis=1).ravel() for k in range(s.angles)],
+                          axis=1).astype(np.float32)                # (D, angles)
+        dot = self._desc[entries] @ shifts                           # (n, angles)
+        roll = np.argmax(dot, axis=1)
+        best = dot[np.arange(len(dot)), roll].astype(np.float64)
+        msd = (self._sq_norms[entries] + float(desc @ desc) - 2.0 * best) / len(desc)
+        return msd, roll.astype(np.int64)
+
+    def match(self, samples: NDArray[np.floating[Any]], context: MotionContext | None
+              ) -> AtlasMatch:
+        """Posterior over branches for (D,) relative depth at the polar rays
+        (:meth:`frame_samples`) and a motion context (``None``: uniform prior)."""
+        s = self.settings
+        desc2, contrast = self._describe(np.asarray(samples).reshape(1, -1))
+        desc = desc2[0]
+        n, d = self.size, len(desc)
+        spec = self._spectrum(desc2)[0].astype(np.float32)
+        bound = (self._sq_norms + float(spec @ spec) - 2.0 * (self._spectra @ spec)) / d
+        # exact scores for the most promising entries fix the cut-off for the rest
+        first = np.argpartition(bound, min(n - 1, _FIRST))[: min(n, _FIRST)]
+        msd_first, _ = self._msd(desc, first)
+        cut = float(msd_first.min()) + s.prune_cutoff * s.temperature
+        cand = np.flatnonzero(bound <= cut)
+        msd, roll = self._msd(desc, cand)
+        lik = np.zeros(n)
+        lik[cand] = np.exp(-(msd - msd.min()) / s.temperature)
+        rolls = np.zeros(n, dtype=np.int64)
+        rolls[cand] = roll
+        branch_lik = np.bincount(self._branch, weights=lik, minlength=len(self.tree))
+        post = branch_lik * self.prior(context)
+        total = float(post.sum())
+        post = post / total if total > 0 else np.full(len(post), 1.0 / len(post))
+        return AtlasMatch(post, lik, rolls, float(contrast[0]))
+
+    def prior(self, context: MotionContext | None) -> FloatArray:
+        """(B,) prior over the tree's branches (order of ``tree.names``), sums to 1.
+
+        Uniform without a context (or one whose current branch the tree lacks);
+        else ``prior_hops[h]`` for branches ``h`` tree edges from the context's
+        current branch, ``prior_far`` beyond."""
+        s = self.settings
+        b = len(self.tree)
+        current = context.current if context is not None else None
+        if current is None or current not in self.tree:
+            return np.full(b, 1.0 / b)
+        hops = self._hops[self.tree.index(current)]
+        weights = np.full(b, s.prior_far)
+        for h, w in enumerate(s.prior_hops):
+            weights[hops == h] = w
+        return weights / weights.sum()
+
+    def entry_pose(self, entry: int, roll_index: int = 0) -> Pose:
+        """Camera pose of atlas entry ``entry`` rolled by ``roll_index`` angle steps:
+        a frame whose polar samples equal the entry's shifted by k steps was taken
+        with the camera rolled by -k steps about its optical axis."""
+        roll = -2.0 * np.pi * roll_index / self.settings.angles
+        rot = self._rotations[entry] @ Rotation.from_rotvec([0.0, 0.0, roll]).as_matrix()
+        return Pose(rot, self._positions[entry])
+
+    def entry(self, entry: int) -> tuple[str, float]:
+        """(branch name, insertion depth p) of atlas entry ``entry``."""
+        return self.tree.names[int(self._branch[entry])], float(self._depth[entry])
+
+    # -- the backend protocol -------------------------------------------------------
+    def propose(self, frame: NDArray[np.uint8], frame_index: int,
+                context: MotionContext | None) -> SemanticProposal:
+        """See :class:`breathvl.semantic.backend.SemanticBackend`. Raises BadFrame."""
+        t0 = time.perf_counter()
+        k = self.intrinsics
+        frame = check_frame(frame, k.width, k.height)
+        s = self.settings
+        small = cv2.resize(frame.mean(axis=2, dtype=np.float32),
+                           (max(1, k.width // 4), max(1, k.height // 4)),
+                           interpolation=cv2.INTER_AREA)
+        if float(np.std(small)) < s.min_frame_std:
+            return SemanticProposal.rejection(
+                "flat_frame", frame_index, (time.perf_counter() - t0) * 1e3, NAME,
+                description="the frame is blank, black or saturated")
+        m = self.match(self.frame_samples(frame), context)
+        if not np.isfinite(m.contrast) or m.contrast < s.min_contrast:
+            return SemanticProposal.rejection(
+                "uninformative_depth", frame_index, (time.perf_counter() - t0) * 1e3, NAME,
+                description="the frame's depth is flat (blank, saturated or wall contact)")
+        bi = int(np.argmax(m.posterior))
+        name = self.tree.names[bi]
+        mine = np.flatnonzero(self._branch == bi)
+        best = mine[np.argsort(-m.likelihood[mine])[: s.top_k]]
+        w = m.likelihood[best]
+        if float(w.sum()) > 0:
+            p = float(np.sum(w * self._depth[best]) / float(w.sum()))
+        else:  # every entry of the branch pruned: the prior alone chose it
+            p = 0.5
+        top = int(best[0])
+        landmarks = self._landmarks(name, self.entry_pose(top, int(m.roll_index[top])))
+        ahead = ", ".join(lm.name for lm in landmarks[:3])
+        description = f"In {name} at {p:.0%} of its length; " + (
+            f"lumens of {ahead} in view." if ahead else "no branch lumen in view.")
+        return SemanticProposal(
+            branch=name, insertion_depth=p, landmarks=tuple(landmarks),
+            description=description, confidence=float(m.posterior[bi]), frame=frame_index,
+            latency_ms=(time.perf_counter() - t0) * 1e3, backend=NAME)
+
+    def _landmarks(self, branch: str, pose: Pose) -> list[ProposedLandmark]:
+        """Branches visible from ``pose`` other than ``branch`` and its ancestors whose
+        lumen would look at least ``min_lumen_px`` wide (as the labels are made)."""
+        s = self.settings
+        k = self.intrinsics
+        exclude = {branch, *self.tree.ancestors(branch)}
+        out = []
+        for v in self.amap.visible_branches(pose, k, max_distance=s.landmark_max_distance,
+                                            exclude=exclude):
+            radius = float(self.tree[v.name].radii.min())
+            if 2.0 * radius * k.fx / max(v.distance, 1e-6) >= s.min_lumen_px:
+                out.append(ProposedLandmark(v.name, v.x, v.y))
+        return out
+
+
+def _nearest_centerline(tree: CenterlineTree, points: FloatArray, step: float = 0.2
+                    ) -> tuple[NDArray[np.int64], FloatArray]:
+    """(branch index, insertion depth p) of the nearest centerline point of each of
+    (N, 3) points, as :meth:`CenterlineTree.locate` (to within ``step`` / 2 mm)
+    but through a k-d tree of the centerlines sampled every ``step`` mm."""
+    samples, branch, depth = [], [], []
+    for i, b in enumerate(tree):
+        pts, s = densify(b, step)
+        samples.append(pts)
+        branch.append(np.full(len(pts), i, dtype=np.int64))
+        depth.append(s / max(s[-1], 1e-12))
+    _, j = cKDTree(np.concatenate(samples)).query(points)
+    return np.concatenate(branch)[j], np.concatenate(depth)[j]
+
+
+def _polar_grid(intr: Intrinsics, rings: int, angles: int, distorted: bool
+                ) -> tuple[FloatArray, tuple[NDArray[np.float32], NDArray[np.float32]]]:
+    """The polar grid of the descriptor about the principal point, inside the
+    inscribed circle of the image, ring-major (ring r, angle a at r * angles + a).
+
+    Returns (D, 3) unit camera-frame rays (undistorted pinhole) and the OpenCV remap
+    coordinates, two (rings, angles) float32, of where they land in the estimator's
+    map: the distorted frame when ``distorted``, else the pinhole image."""
+    radius = 0.95 * min(intr.cx, intr.width - intr.cx, intr.cy, intr.height - intr.cy)
+    r = radius * (np.arange(rings) + 0.5) / rings
+    a = 2.0 * np.pi * np.arange(angles) / angles
+    x = (r[:, None] * np.cos(a)[None, :]).ravel() / intr.fx
+    y = (r[:, None] * np.sin(a)[None, :]).ravel() / intr.fy
+    rays = np.stack([x, y, np.ones_like(x)], axis=1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    if distorted:
+        uv, _ = intr.project(rays)
+    else:
+        uv = np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], axis=1)
+    # OpenCV puts pixel centres at integers; ours have the image corner at 0
+    mx = (uv[:, 0] - 0.5).reshape(rings, angles).astype(np.float32)
+    my = (uv[:, 1] - 0.5).reshape(rings, angles).astype(np.float32)
+    return rays, (mx, my)
+
+
+def hop_matrix(tree: CenterlineTree) -> NDArray[np.int64]:
+    """(B, B) number of tree edges between every pair of branches (order of
+    ``tree.names``); equals ``len(tree.path_between(a, b)) - 1``."""
+    names = tree.names
+    idx = {n: i for i, n in enumerate(names)}
+    b = len(names)
+    hops = np.full((b, b), -1, dtype=np.int64)
+    neighbours = [[idx[c] for c in tree[n].children]
+                  + ([idx[p]] if (p := tree[n].parent) is not None else []) for n in names]
+    for start in range(b):
+        hops[start, start] = 0
+        frontier, d = [start], 0
+        while frontier:
+            d += 1
+            nxt = []
+            for i in frontier:
+                for j in neighbours[i]:
+                    if hops[start, j] < 0:
+                        hops[start, j] = d
+                        nxt.append(j)
+            frontier = nxt
+    return hops

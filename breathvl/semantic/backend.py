@@ -1,0 +1,100 @@
+"""Semantic backends: frame + motion context -> :class:`SemanticProposal`.
+
+A backend is anything with a ``name`` and a ``propose`` method (the
+:class:`SemanticBackend` protocol). :func:`make_backend` builds one by name for a
+patient's map and the scope's camera; new backends (an OpenAI-compatible VLM
+server, ...) register a factory with :func:`register_backend` and need nothing
+from the others.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.errors import BreathVLError
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.proposal import SemanticProposal
+
+if TYPE_CHECKING:
+    from breathvl.airway.map import AirwayMap
+    from breathvl.geometry import Intrinsics
+
+
+class UnknownBackend(BreathVLError):
+    """A semantic backend name that no factory is registered for."""
+
+
+class BackendUnavailable(BreathVLError):
+    """A known semantic backend that cannot be used here (not implemented yet, or a
+    server/model it needs is missing)."""
+
+
+class SemanticBackend(Protocol):
+    """The slow loop's model: one frame (plus where the scope has been) -> proposal."""
+
+    name: str
+
+    def propose(self, frame: NDArray[np.uint8], frame_index: int,
+                context: MotionContext | None) -> SemanticProposal:
+        """Propose branch, insertion depth and landmarks for one frame.
+
+        Args:
+            frame: (H, W, 3) uint8 RGB as sent by the scope (distorted).
+            frame_index: index of ``frame`` in the stream; copied to the proposal.
+            context: the motion context built from *estimated* poses; ``None`` (or
+                an empty context) means none is available (the ablation).
+        Returns:
+            the proposal; a backend that cannot answer returns a proposal with
+            ``rejected`` set rather than raising. Raises BadFrame on a malformed
+            frame.
+        """
+        ...
+
+
+BackendFactory = Callable[..., SemanticBackend]
+"""``factory(amap, intrinsics, **options) -> SemanticBackend``."""
+
+
+def _atlas(amap: AirwayMap, intrinsics: Intrinsics, **options: Any) -> SemanticBackend:
+    from breathvl.semantic.atlas import AtlasBackend
+
+    return AtlasBackend(amap, intrinsics, **options)
+
+
+def _openai(amap: AirwayMap, intrinsics: Intrinsics, **options: Any) -> SemanticBackend:
+    raise BackendUnavailable(
+        "the 'openai' semantic backend (an OpenAI-compatible vision-language model "
+        "server) is not implemented yet; it is a separate issue. Use backend 'atlas'.")
+
+
+_REGISTRY: dict[str, BackendFactory] = {"atlas": _atlas, "openai": _openai}
+
+
+def register_backend(name: str, factory: BackendFactory) -> None:
+    """Make ``make_backend(name, ...)`` call ``factory`` (replaces an existing one)."""
+    _REGISTRY[name] = factory
+
+
+def backend_names() -> tuple[str, ...]:
+    """The names :func:`make_backend` knows, sorted."""
+    return tuple(sorted(_REGISTRY))
+
+
+def make_backend(name: str, amap: AirwayMap, intrinsics: Intrinsics,
+                 **options: Any) -> SemanticBackend:
+    """The semantic backend ``name`` for one patient's map and the scope's camera.
+
+    Raises:
+        UnknownBackend: no backend of that name (the message lists the known ones).
+        BackendUnavailable: the backend exists but cannot be used here.
+    """
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise UnknownBackend(f"unknown semantic backend {name!r}; known backends: "
+                             f"{', '.join(backend_names())}") from None
+    return factory(amap, intrinsics, **options)

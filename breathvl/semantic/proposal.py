@@ -1,0 +1,96 @@
+"""The semantic proposal: what the slow loop says about one frame (SPEC.md).
+
+Names are the same everywhere (dataclass, JSON, wire): ``branch``,
+``insertion_depth``, ``landmarks``, ``description``, ``confidence``, ``frame``,
+``latency_ms``, ``backend``, ``rejected``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ProposedLandmark:
+    """A branch lumen the backend sees in the frame.
+
+    Attributes:
+        name: branch name (SPEC.md names).
+        x, y: pixel coordinates in the frame as sent (corner origin, distorted).
+    """
+
+    name: str
+    x: float
+    y: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "x": float(self.x), "y": float(self.y)}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> ProposedLandmark:
+        return ProposedLandmark(str(d["name"]), float(d["x"]), float(d["y"]))
+
+
+@dataclass(frozen=True)
+class SemanticProposal:
+    """A backend's answer for one frame.
+
+    Attributes:
+        branch: the branch the scope is in, or ``None`` when the backend could not
+            answer (then ``rejected`` says why and ``confidence`` is 0).
+        insertion_depth: normalized arclength ``p`` in [0, 1] along ``branch``.
+        landmarks: branch lumens visible in the frame, in frame pixels.
+        description: a short scene description (free text).
+        confidence: in [0, 1]; for the atlas backend the posterior mass of
+            ``branch``.
+        frame: index of the frame the proposal was made from.
+        latency_ms: wall time the backend took, ms.
+        backend: the backend's name (``atlas``, ``openai``, ...).
+        rejected: why the backend could not answer, else ``None``.
+    """
+
+    branch: str | None
+    insertion_depth: float
+    landmarks: tuple[ProposedLandmark, ...]
+    description: str
+    confidence: float
+    frame: int
+    latency_ms: float
+    backend: str
+    rejected: str | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "landmarks", tuple(self.landmarks))
+        object.__setattr__(self, "insertion_depth",
+                           min(1.0, max(0.0, float(self.insertion_depth))))
+        object.__setattr__(self, "confidence", min(1.0, max(0.0, float(self.confidence))))
+        if self.rejected is not None:
+            object.__setattr__(self, "branch", None)
+            object.__setattr__(self, "confidence", 0.0)
+
+    @staticmethod
+    def rejection(reason: str, frame: int, latency_ms: float, backend: str,
+                  description: str = "") -> SemanticProposal:
+        """The proposal of a backend that could not answer for ``reason``."""
+        return SemanticProposal(branch=None, insertion_depth=0.0, landmarks=(),
+                                description=description, confidence=0.0, frame=frame,
+                                latency_ms=latency_ms, backend=backend, rejected=reason)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict with the field names above."""
+        return {"branch": self.branch, "insertion_depth": float(self.insertion_depth),
+                "landmarks": [lm.to_dict() for lm in self.landmarks],
+                "description": self.description, "confidence": float(self.confidence),
+                "frame": int(self.frame), "latency_ms": float(self.latency_ms),
+                "backend": self.backend, "rejected": self.rejected}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> SemanticProposal:
+        return SemanticProposal(
+            branch=d.get("branch"), insertion_depth=float(d.get("insertion_depth", 0.0)),
+            landmarks=tuple(ProposedLandmark.from_dict(lm) for lm in d.get("landmarks", ())),
+            description=str(d.get("description", "")),
+            confidence=float(d.get("confidence", 0.0)), frame=int(d["frame"]),
+            latency_ms=float(d.get("latency_ms", 0.0)), backend=str(d.get("backend", "")),
+            rejected=d.get("rejected"))

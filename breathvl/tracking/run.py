@@ -1,0 +1,194 @@
+"""Tracking a recorded case folder end to end: the ``breathvl track`` command.
+
+Reads only what a live system would have: ``camera.json``, the map
+(``airway.ply`` + ``centerline.json``) and ``video.mp4``. Ground truth
+(``poses_gt.tum``, ``labels.jsonl``) is read afterwards, by the evaluation only,
+when it is there. Frame timestamps are ``index / fps``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from breathvl.airway.io import load_map
+from breathvl.errors import InvalidCase
+from breathvl.io.case import FrameEstimate, LandmarkModel, read_camera, write_result
+from breathvl.io.video import read_frames
+from breathvl.perception.base import DepthEstimator, LandmarkDetector
+from breathvl.perception.depth import make_depth_estimator
+from breathvl.registration.optimizer import make_optimizer
+from breathvl.tracking.methods import get_method
+from breathvl.tracking.schedule import LiveSchedule, ReplaySchedule, SemanticSchedule, paper_frames
+from breathvl.tracking.tracker import FrameUpdate, Tracker, TrackerSettings
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """How to track a case.
+
+    Attributes:
+        method: a name of :data:`breathvl.tracking.methods.METHODS`.
+        live: the semantic loop in its own thread (not reproducible); default replay.
+        every, delay: replay schedule in frames; None = the paper's 240 ms at the
+            case's fps (``semantic-only`` defaults to every frame, no delay, so
+            that every frame gets its own proposal).
+        backend: semantic backend name.
+        backend_options: passed to the backend's constructor.
+        depth_backend, depth_model: depth estimator (``shading`` or ``onnx`` + file).
+        landmark_model: optional ONNX landmark model file.
+        providers: onnxruntime execution providers.
+        optimizer: ``powell`` or ``batched``; ``max_evaluations`` its budget.
+        settings: tracker settings.
+        frames: track only the first N frames (None = all).
+    """
+
+    method: str = "breath-vl"
+    live: bool = False
+    every: int | None = None
+    delay: int | None = None
+    backend: str = "atlas"
+    backend_options: dict[str, Any] = field(default_factory=dict)
+    depth_backend: str = "shading"
+    depth_model: str | None = None
+    landmark_model: str | None = None
+    providers: list[str] | None = None
+    optimizer: str = "powell"
+    max_evaluations: int = 60
+    settings: TrackerSettings = field(default_factory=TrackerSettings)
+    frames: int | None = None
+
+
+@dataclass(frozen=True)
+class TrackSummary:
+    """What ``track_case`` did: counts and per-stage timing (ms) percentiles."""
+
+    method: str
+    frames: int
+    semantic_valid: int
+    proposals: int
+    held: int
+    timing_ms: dict[str, dict[str, float]]
+    fps: float
+    wall_s: float
+    metrics: dict[str, Any] | None
+
+
+def _timing_stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p95": float("nan"), "mean": float("nan")}
+    a = np.asarray(values)
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+            "mean": float(a.mean())}
+
+
+def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float]:
+    """The tracker for a case folder (map, camera, method, backends) and its fps."""
+    method = get_method(options.method)
+    intrinsics, fps = read_camera(case_dir / "camera.json")
+    amap = load_map(case_dir / "airway.ply", case_dir / "centerline.json", validate=False)
+    depth: DepthEstimator = make_depth_estimator(options.depth_backend, intrinsics,
+                                                 options.depth_model, options.providers)
+    landmarks: LandmarkDetector | None = None
+    if options.landmark_model is not None:
+        from breathvl.perception.landmarks import OnnxLandmarkDetector
+
+        landmarks = OnnxLandmarkDetector(options.landmark_model, providers=options.providers)
+    schedule: SemanticSchedule | None = None
+    if method.semantic:
+        from breathvl.semantic.backend import make_backend
+
+        backend = make_backend(options.backend, amap, intrinsics, **options.backend_options)
+        if options.live:
+            schedule = LiveSchedule(backend)
+        else:
+            default = 1 if not method.registers else paper_frames(fps)
+            every = options.every if options.every is not None else default
+            delay = options.delay if options.delay is not None else (
+                0 if not method.registers else paper_frames(fps))
+            schedule = ReplaySchedule(backend, every=every, delay=delay)
+    optimizer = make_optimizer(options.optimizer, max_evaluations=options.max_evaluations)
+    tracker = Tracker(amap, intrinsics, method, depth, schedule=schedule,
+                      landmark_detector=landmarks, optimizer=optimizer,
+                      settings=options.settings)
+    return tracker, fps
+
+
+def frame_estimate(u: FrameUpdate) -> FrameEstimate:
+    """The ``frames.jsonl`` record of one tracked frame."""
+    proposal = u.proposal
+    if u.status == "semantic-only":
+        lms = [] if proposal is None else [
+            LandmarkModel(name=lm.name, x=lm.x, y=lm.y) for lm in proposal.landmarks]
+    else:
+        lms = [LandmarkModel(name=d.name, x=d.x, y=d.y) for d in u.landmarks]
+    return FrameEstimate(
+        t=u.timestamp, frame=u.frame, branch=u.branch, insertion_depth=u.insertion_depth,
+        landmarks=lms, semantic_valid=u.semantic_valid, status=u.status,
+        cost=u.cost, timing_ms={k: round(v, 3) for k, v in u.timing_ms.items()},
+        proposal=None if proposal is None else proposal.to_dict())
+
+
+def track_case(case_dir: str | Path, out_dir: str | Path,
+               options: TrackOptions | None = None, progress: bool = False) -> TrackSummary:
+    """Track the case at ``case_dir`` and write ``poses.tum``, ``frames.jsonl`` (and
+    ``metrics.json`` when the case has ground truth) into ``out_dir``."""
+    options = options or TrackOptions()
+    case = Path(case_dir)
+    if not case.is_dir():
+        raise InvalidCase(f"case folder {case} does not exist")
+    tracker, fps = build_tracker(case, options)
+    updates: list[FrameUpdate] = []
+    t0 = time.perf_counter()
+    try:
+        frames = read_frames(case / "video.mp4")
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(desc=f"track {options.method}", unit="frame", total=options.frames)
+        for i, frame in enumerate(frames):
+            if options.frames is not None and i >= options.frames:
+                break
+            updates.append(tracker.process(frame, i, i / fps))
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+    finally:
+        tracker.close()
+    wall = time.perf_counter() - t0
+    if not updates:
+        raise InvalidCase(f"{case / 'video.mp4'} has no frames")
+    out = Path(out_dir)
+    write_result(out, [u.timestamp for u in updates], [u.pose for u in updates],
+                 [frame_estimate(u) for u in updates])
+    stages: dict[str, list[float]] = {}
+    for u in updates:
+        for k, v in u.timing_ms.items():
+            if k == "semantic" and v < 0.05:
+                continue  # frames on which the semantic loop did not run
+            stages.setdefault(k, []).append(v)
+    latencies = list(getattr(tracker.schedule, "latencies_ms", []))
+    if latencies:
+        stages["semantic"] = latencies
+    metrics = None
+    if (case / "poses_gt.tum").exists() and (case / "labels.jsonl").exists():
+        from breathvl.evaluation.evaluate import evaluate_folders
+
+        metrics = evaluate_folders(case, out)
+    summary = TrackSummary(
+        method=options.method, frames=len(updates),
+        semantic_valid=sum(u.semantic_valid for u in updates),
+        proposals=sum(u.proposal is not None for u in updates),
+        held=sum(u.status.startswith("held") for u in updates),
+        timing_ms={k: _timing_stats(v) for k, v in stages.items()},
+        fps=len(updates) / wall, wall_s=wall, metrics=metrics)
+    (out / "track.json").write_text(json.dumps(
+        {k: v for k, v in asdict(summary).items() if k != "metrics"}, indent=2) + "\n")
+    return summary

@@ -1,0 +1,135 @@
+"""When the slow semantic loop runs and when its proposals reach the fast loop.
+
+Two schedules with one interface (:class:`SemanticSchedule`):
+
+- :class:`ReplaySchedule` (deterministic, for benchmarks): a proposal is requested
+  on every ``every``-th frame and becomes available ``delay`` frames later, as if
+  the backend needed ``delay`` frame intervals to answer. Defaults come from the
+  paper's timings (BREA-VL answers in 240 ms): ``every = delay = ceil(0.240 · fps)``,
+  i.e. 4 frames at 15 fps. The backend itself runs synchronously at request time.
+- :class:`LiveSchedule` (a session with a real clock): the backend runs in its own
+  thread on the latest frame submitted while it was idle; frames that arrive while
+  it is busy are not queued (latest frame wins, nothing grows).
+
+Either way a proposal is handed out once: the tracker uses it for the first frame
+after it arrives.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.semantic.backend import SemanticBackend
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.proposal import SemanticProposal
+
+PAPER_SEMANTIC_LATENCY_S = 0.240
+
+
+def paper_frames(fps: float) -> int:
+    """Frames the paper's semantic latency spans at ``fps`` (at least 1)."""
+    return max(1, math.ceil(PAPER_SEMANTIC_LATENCY_S * fps - 1e-9))
+
+
+class SemanticSchedule(Protocol):
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+        """Offer frame ``index`` to the semantic loop (it may ignore it)."""
+        ...
+
+    def poll(self, index: int) -> SemanticProposal | None:
+        """The newest proposal that has arrived by frame ``index`` and was not handed
+        out yet, or None."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class _Pending:
+    arrival: int
+    proposal: SemanticProposal
+
+
+class ReplaySchedule:
+    """Deterministic schedule: request every ``every`` frames, arrive ``delay`` later."""
+
+    def __init__(self, backend: SemanticBackend, every: int, delay: int) -> None:
+        if every < 1 or delay < 0:
+            raise ValueError(f"need every >= 1 and delay >= 0, got every={every}, delay={delay}")
+        self.backend = backend
+        self.every = every
+        self.delay = delay
+        self._pending: list[_Pending] = []
+        self.latencies_ms: list[float] = []
+
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+        if index % self.every != 0:
+            return
+        proposal = self.backend.propose(frame, index, context)
+        self.latencies_ms.append(proposal.latency_ms)
+        self._pending.append(_Pending(index + self.delay, proposal))
+
+    def poll(self, index: int) -> SemanticProposal | None:
+        arrived = [p for p in self._pending if p.arrival <= index]
+        if not arrived:
+            return None
+        self._pending = [p for p in self._pending if p.arrival > index]
+        return arrived[-1].proposal
+
+    def close(self) -> None:
+        self._pending.clear()
+
+
+class LiveSchedule:
+    """The backend in a worker thread; one frame in flight at most, latest wins."""
+
+    def __init__(self, backend: SemanticBackend) -> None:
+        self.backend = backend
+        self._lock = threading.Lock()
+        self._busy = False
+        self._ready: SemanticProposal | None = None
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.latencies_ms: list[float] = []
+        self.skipped = 0
+
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if self._busy:
+                self.skipped += 1
+                return
+            self._busy = True
+        frame_copy = np.array(frame, copy=True)
+        self._thread = threading.Thread(target=self._run, args=(frame_copy, index, context),
+                                        name="semantic-loop", daemon=True)
+        self._thread.start()
+
+    def _run(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+        try:
+            proposal = self.backend.propose(frame, index, context)
+        except Exception as e:  # a backend failure must not stop tracking
+            proposal = SemanticProposal.rejection(f"backend error: {e}", frame=index,
+                                                  latency_ms=0.0, backend=self.backend.name)
+        with self._lock:
+            self.latencies_ms.append(proposal.latency_ms)
+            self._ready = proposal
+            self._busy = False
+
+    def poll(self, index: int) -> SemanticProposal | None:
+        with self._lock:
+            out, self._ready = self._ready, None
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)

@@ -1,0 +1,328 @@
+"""The per-session tracker: the geometric loop on every frame, fed by the semantic
+loop's proposals exactly as SPEC.md says.
+
+For frame t:
+
+1. perception: relative depth from the frame; lumens, tracked over frames; the
+   anatomical landmark detector when one is configured.
+2. initial pose ``s_t^0``: the semantic pose (the centerline point at the
+   proposal's insertion depth along its branch, rotation of ``s_{t-1}``) when a
+   proposal arrived since the last frame and passes the consistency check
+   (δ_t = 1), else ``s_{t-1}``.
+3. landmarks for ``L_lmk``: model landmarks kept where visibility × consistency
+   with the proposal > 0.5; lumens mapped to the branches that lie ahead of
+   ``s_t^0`` (the children and grandchildren of its branch, projected at ``s_t^0``,
+   matched one-to-one).
+4. registration: the FAM cost minimized from ``s_t^0``.
+5. the motion history is updated with the branch of ``s_t`` (the tracker's own
+   estimate, never ground truth) and the frame is offered to the semantic loop.
+
+A frame whose depth estimate has no structure (wall contact, a white-out, a black
+frame) is not registered: the pose is held and the frame's status says so.
+The first frame starts from :func:`initial_pose` (the trachea entrance).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.airway.map import AirwayMap
+from breathvl.airway.tree import CenterlineTree
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.base import (
+    DepthEstimator,
+    LandmarkDetection,
+    LandmarkDetector,
+    check_frame,
+)
+from breathvl.perception.lumens import LumenDetector, assign_branches
+from breathvl.registration.fam import FamCost
+from breathvl.registration.optimizer import Optimizer, PowellOptimizer
+from breathvl.semantic.consistency import (
+    REASON_UNREACHABLE,
+    check_consistency,
+    keep_landmarks,
+    landmark_consistency_mask,
+    semantic_initial_pose,
+)
+from breathvl.semantic.context import MotionContext, MotionHistory
+from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.methods import Method
+from breathvl.tracking.schedule import SemanticSchedule
+
+
+def root_branch(tree: CenterlineTree) -> str:
+    """The branch without a parent (the trachea in a full map)."""
+    roots = [b.name for b in tree if b.parent is None]
+    return "Trachea" if "Trachea" in roots else roots[0]
+
+
+def initial_pose(tree: CenterlineTree, depth: float = 0.05) -> Pose:
+    """Where every method starts: on the root branch's centerline at insertion depth
+    ``depth``, looking along it, image-up towards the patient's anterior (RAS +y;
+    LPS −y), no roll. This is how a navigation system is initialized at the
+    trachea entrance."""
+    root = root_branch(tree)
+    pos = tree.point_at_depth(root, depth)
+    fwd = tree.tangent_at_depth(root, depth)
+    up = np.array([0.0, -1.0, 0.0]) if tree.orientation == "LPS" else np.array([0.0, 1.0, 0.0])
+    return Pose.look_at(pos, fwd, up)
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """Tunable parts of the tracker.
+
+    Attributes:
+        render_width: width of the registration depth grid, px.
+        min_confidence: a proposal below this confidence is not used.
+        max_hops: a proposal's branch must be this close (tree edges) to the motion
+            context's current branch.
+        landmark_threshold: keep a model landmark when visibility × c_i exceeds it.
+        landmark_match_px: c_i = 1 when the proposal reports the same landmark
+            within this many pixels (scaled with the frame's min(H, W) / 200).
+        lumen_generations: lumens are mapped onto branches at most this many
+            generations below the initial pose's branch.
+        min_structure: a depth estimate whose log-depth standard deviation is below
+            this has no structure; the frame is held, not registered.
+        use_motion_context: give the semantic backend the motion context (off for
+            the ablation).
+        relocalize_after: accept a proposal that fails only the reachability check
+            when this many consecutive confident proposals agree on where the scope
+            is (0 = never; see :meth:`Tracker._relocalize`).
+    """
+
+    render_width: int = 24
+    min_confidence: float = 0.5
+    max_hops: int = 2
+    landmark_threshold: float = 0.5
+    landmark_match_px: float = 30.0
+    lumen_generations: int = 2
+    min_structure: float = 0.08
+    use_motion_context: bool = True
+    relocalize_after: int = 2
+
+
+@dataclass(frozen=True)
+class FrameUpdate:
+    """What the tracker says about one frame.
+
+    Attributes:
+        frame, timestamp: index and capture time (s) of the frame.
+        pose: camera-to-CT pose, mm.
+        branch, insertion_depth: where ``pose`` is on the airway tree.
+        semantic_valid: δ_t: the frame started from a semantic pose.
+        cost: FAM cost at ``pose`` (None when not registered).
+        timing_ms: wall time per stage (``perception``, ``registration``,
+            ``semantic`` when the semantic backend ran during this call, ``frame``).
+        status: ``ok``, ``held:<why>`` or ``semantic-only``.
+        landmarks: the landmarks used by ``L_lmk`` (frame pixels).
+        proposal: the proposal that arrived for this frame, if any.
+    """
+
+    frame: int
+    timestamp: float
+    pose: Pose
+    branch: str | None
+    insertion_depth: float | None
+    semantic_valid: bool
+    cost: float | None
+    timing_ms: dict[str, float]
+    status: str
+    landmarks: tuple[LandmarkDetection, ...] = ()
+    proposal: SemanticProposal | None = None
+
+
+@dataclass
+class _State:
+    pose: Pose
+    last_proposal: SemanticProposal | None = None
+    history: MotionHistory = field(default_factory=MotionHistory)
+    unreachable: list[str] = field(default_factory=list)
+
+
+class Tracker:
+    """One tracking session on one patient's map.
+
+    Args:
+        amap: the patient's airway map.
+        intrinsics: the scope's camera; frames must have its size.
+        method: what to do per frame (see :mod:`breathvl.tracking.methods`).
+        depth_estimator: frame -> relative depth.
+        schedule: the semantic loop (required by methods with ``semantic``).
+        landmark_detector: optional anatomical landmark model.
+        optimizer: FAM optimizer (Powell by default).
+    """
+
+    def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, method: Method,
+                 depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
+                 landmark_detector: LandmarkDetector | None = None,
+                 optimizer: Optimizer | None = None,
+                 settings: TrackerSettings | None = None) -> None:
+        if method.semantic and schedule is None:
+            raise ValueError(f"method {method.name} needs a semantic schedule")
+        self.amap = amap
+        self.tree = amap.tree
+        self.intrinsics = intrinsics
+        self.method = method
+        self.settings = settings or TrackerSettings()
+        self.depth_estimator = depth_estimator
+        self.landmark_detector = landmark_detector
+        self.schedule = schedule
+        self.optimizer = optimizer or PowellOptimizer()
+        self.cost = FamCost(amap, intrinsics, method.weights,
+                            render_width=self.settings.render_width) if method.registers else None
+        self.lumens = LumenDetector()
+        self.state = _State(pose=initial_pose(self.tree))
+
+    # -- helpers -----------------------------------------------------------------
+    def _where(self, pose: Pose) -> tuple[str, float]:
+        names, depth = self.tree.locate(pose.position[None, :])
+        return names[0], float(depth[0])
+
+    def _lumen_candidates(self, pose: Pose) -> list:  # type: ignore[type-arg]
+        branch, _ = self._where(pose)
+        ahead = set()
+        frontier = [branch]
+        for _ in range(self.settings.lumen_generations):
+            frontier = [c for b in frontier for c in self.tree.children(b)]
+            ahead.update(frontier)
+        if not ahead:
+            return []
+        exclude = {b.name for b in self.tree} - ahead
+        return self.amap.visible_branches(pose, self.intrinsics, exclude=exclude)
+
+    def _relocalize(self, proposal: SemanticProposal, reason: str) -> bool:
+        """Accept an unreachable proposal once ``relocalize_after`` consecutive
+        confident proposals agree on it (within one tree edge of each other): the
+        motion context itself comes from the tracker's estimates, and a lost tracker
+        must not lock out the proposals that would bring it back."""
+        n = self.settings.relocalize_after
+        streak = self.state.unreachable
+        if n <= 0 or reason != REASON_UNREACHABLE or proposal.branch is None:
+            streak.clear()
+            return False
+        streak.append(proposal.branch)
+        del streak[:-n]
+        if len(streak) < n:
+            return False
+        agree = all(len(self.tree.path_between(a, proposal.branch)) <= 2 for a in streak)
+        if agree:
+            streak.clear()
+        return agree
+
+    def _context_for_backend(self) -> MotionContext | None:
+        return self.state.history.context() if self.settings.use_motion_context else None
+
+    def _has_structure(self, depth: NDArray[np.float32]) -> bool:
+        return float(np.log(np.maximum(depth, 1e-6)).std()) >= self.settings.min_structure
+
+    # -- the loop ----------------------------------------------------------------
+    def process(self, frame: NDArray[np.uint8], index: int, timestamp: float) -> FrameUpdate:
+        """Track one frame. Raises BadFrame (and changes nothing) for an unusable frame."""
+        t_frame = time.perf_counter()
+        k = self.intrinsics
+        frame = check_frame(frame, k.width, k.height)
+        s = self.settings
+        state = self.state
+        timing: dict[str, float] = {}
+
+        submitted = False
+        if self.schedule is not None and not self.method.registers:
+            # semantic-only: the frame's own proposal is the estimate (no lag when the
+            # schedule's delay is 0)
+            t_sem = time.perf_counter()
+            self.schedule.submit(frame, index, self._context_for_backend())
+            timing["semantic"] = (time.perf_counter() - t_sem) * 1000.0
+            submitted = True
+        proposal = self.schedule.poll(index) if self.schedule is not None else None
+        semantic_valid = False
+        start = state.pose
+        context = state.history.context()
+        if proposal is not None:
+            state.last_proposal = proposal
+            verdict = check_consistency(proposal, context, self.tree,
+                                        min_confidence=s.min_confidence, max_hops=s.max_hops)
+            if verdict.valid or self._relocalize(proposal, verdict.reason):
+                start = semantic_initial_pose(self.tree, proposal, state.pose)
+                semantic_valid = True
+
+        if not self.method.registers:
+            update = self._semantic_only(index, timestamp, start, semantic_valid, proposal,
+                                         timing, t_frame)
+        else:
+            update = self._register(frame, index, timestamp, start, semantic_valid, proposal,
+                                    timing, t_frame)
+        state.pose = update.pose
+        if update.branch is not None:
+            state.history.update(update.branch)
+        if self.schedule is not None and not submitted:
+            t_sem = time.perf_counter()
+            self.schedule.submit(frame, index, self._context_for_backend())
+            timing["semantic"] = (time.perf_counter() - t_sem) * 1000.0
+        return replace(update, timing_ms=timing)
+
+    def _semantic_only(self, index: int, timestamp: float, start: Pose, semantic_valid: bool,
+                       proposal: SemanticProposal | None, timing: dict[str, float],
+                       t_frame: float) -> FrameUpdate:
+        last = self.state.last_proposal
+        if last is not None and last.branch is not None and last.branch in self.tree:
+            branch, depth = last.branch, float(np.clip(last.insertion_depth, 0.0, 1.0))
+        else:
+            branch, depth = self._where(start)
+        timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
+        return FrameUpdate(index, timestamp, start, branch, depth, semantic_valid, None, timing,
+                           "semantic-only", (), proposal)
+
+    def _register(self, frame: NDArray[np.uint8], index: int, timestamp: float, start: Pose,
+                  semantic_valid: bool, proposal: SemanticProposal | None,
+                  timing: dict[str, float], t_frame: float) -> FrameUpdate:
+        assert self.cost is not None
+        s = self.settings
+        t0 = time.perf_counter()
+        depth = self.depth_estimator.estimate(frame)
+        lumens = self.lumens.detect(frame)
+        detections: list[LandmarkDetection] = []
+        if self.landmark_detector is not None:
+            found = self.landmark_detector.detect(frame)
+            scale = min(frame.shape[:2]) / 200.0
+            mask = landmark_consistency_mask(found, self.state.last_proposal,
+                                             max_distance_px=s.landmark_match_px * scale)
+            detections.extend(keep_landmarks(found, mask, threshold=s.landmark_threshold))
+        named = {d.name for d in detections}
+        candidates = [c for c in self._lumen_candidates(start) if c.name not in named]
+        if candidates and lumens:
+            detections.extend(assign_branches(lumens, candidates,
+                                              (frame.shape[1], frame.shape[0])))
+        timing["perception"] = (time.perf_counter() - t0) * 1000.0
+
+        if not self._has_structure(depth):
+            branch, p = self._where(start)
+            timing["registration"] = 0.0
+            timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
+            return FrameUpdate(index, timestamp, start, branch, p, semantic_valid, None, timing,
+                               "held:no-structure", tuple(detections), proposal)
+
+        t1 = time.perf_counter()
+        reach = self.optimizer_reach()
+        observation = self.cost.observe(depth, detections, near=start, reach=reach)
+        result = self.optimizer.optimize(self.cost, observation, start)
+        timing["registration"] = (time.perf_counter() - t1) * 1000.0
+        branch, p = self._where(result.pose)
+        timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
+        return FrameUpdate(index, timestamp, result.pose, branch, p, semantic_valid, result.cost,
+                           timing, "ok", observation.landmarks, proposal)
+
+    def optimizer_reach(self) -> float:
+        """How far (mm) the optimizer may move the camera from its initial pose."""
+        space = getattr(self.optimizer, "space", None)
+        bound = space.translation_bound if space is not None else 25.0
+        return float(np.sqrt(3.0) * bound)
+
+    def close(self) -> None:
+        if self.schedule is not None:
+            self.schedule.close()

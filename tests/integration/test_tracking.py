@@ -1,0 +1,86 @@
+"""The tracker end to end on a small generated case.
+
+One phantom case (seed 11, 45 frames, no degradations) is generated for the module.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from breathvl.io.case import read_case, read_result
+from breathvl.io.tum import read_tum
+from breathvl.sim.case import CaseSettings, generate_case
+from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.tracker import initial_pose
+
+pytestmark = pytest.mark.slow
+FRAMES = 45
+
+
+@pytest.fixture(scope="module")
+def case_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("track_case")
+    generate_case(out, CaseSettings(seed=11, frames=FRAMES, degradations="none"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def blind_case(case_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same case without its ground truth (poses_gt.tum, labels.jsonl)."""
+    out = tmp_path_factory.mktemp("blind_case")
+    for name in ("airway.ply", "centerline.json", "camera.json", "video.mp4", "case.json"):
+        shutil.copy(case_dir / name, out / name)
+    return out
+
+
+def test_no_method_reads_ground_truth(case_dir: Path, blind_case: Path, tmp_path: Path) -> None:
+    for method in ("fam", "breath-vl"):
+        with_gt = track_case(case_dir, tmp_path / f"{method}-gt", TrackOptions(method=method))
+        without = track_case(blind_case, tmp_path / f"{method}-blind", TrackOptions(method=method))
+        assert with_gt.metrics is not None and without.metrics is None
+        assert not (tmp_path / f"{method}-blind" / "metrics.json").exists()
+        _, a = read_tum(tmp_path / f"{method}-gt" / "poses.tum")
+        _, b = read_tum(tmp_path / f"{method}-blind" / "poses.tum")
+        assert len(a) == len(b) == FRAMES
+        for pa, pb in zip(a, b, strict=True):  # replay is deterministic: same poses
+            np.testing.assert_allclose(pa.matrix, pb.matrix, atol=1e-9)
+
+
+def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path) -> None:
+    summary = track_case(case_dir, tmp_path / "r", TrackOptions(method="breath-vl"))
+    result = read_result(tmp_path / "r")
+    assert len(result.poses) == len(result.frames) == FRAMES
+    rec = json.loads((tmp_path / "r" / "frames.jsonl").read_text().splitlines()[10])
+    for key in ("t", "frame", "branch", "insertion_depth", "landmarks", "semantic_valid",
+                "timing_ms", "status", "cost"):
+        assert key in rec, key
+    assert {"perception", "registration", "frame"} <= set(rec["timing_ms"])
+    # replay at 15 fps: a proposal every 4 frames, arriving 4 frames late
+    arrivals = [f.frame for f in result.frames if f.proposal is not None]
+    assert arrivals[:3] == [4, 8, 12]
+    assert summary.proposals == len(arrivals)
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["frames_evaluated"] == FRAMES
+    assert np.isfinite(metrics["ate_trans_mm"])
+
+
+def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path: Path) -> None:
+    amap = read_case(case_dir).load_map()
+    start = initial_pose(amap.tree)
+    assert amap.tree.locate(start.position[None])[0] == ["Trachea"]
+    for method in ("depth-reg", "semantic-only"):
+        track_case(case_dir, tmp_path / method, TrackOptions(method=method, frames=1))
+        _, poses = read_tum(tmp_path / method / "poses.tum")
+        # the first frame's registration starts at the entrance and moves at most
+        # the optimizer's bound
+        if method == "depth-reg":
+            assert np.linalg.norm(poses[0].position - start.position) < 25.0
+    # semantic-only answers every frame with that frame's own proposal
+    sem = read_result(tmp_path / "semantic-only")
+    assert sem.frames[0].proposal is not None and sem.frames[0].proposal["frame"] == 0
+    assert sem.frames[0].branch == sem.frames[0].proposal["branch"]

@@ -1,0 +1,202 @@
+"""Lumen detection, tracking and naming on frames drawn by hand.
+
+Frames are 240 x 200 (W x H), RGB uint8: a bright pink wall with dark disks. Disks
+are drawn exactly: a pixel is inside when its centre (j + 0.5, i + 0.5) is, so the
+expected centroids are the disks' centres in corner-origin pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from breathvl.airway.map import VisibleLandmark
+from breathvl.errors import BadFrame
+from breathvl.perception.lumens import (
+    Lumen,
+    LumenBranchTracker,
+    LumenDetector,
+    age_factor,
+    assign_branches,
+)
+
+W, H = 240, 200
+WALL = (235, 160, 150)
+
+
+def wall() -> np.ndarray:
+    return np.full((H, W, 3), WALL, dtype=np.uint8)
+
+
+def disk(img: np.ndarray, x: float, y: float, r: float, rgb: tuple[int, int, int]) -> None:
+    jj, ii = np.meshgrid(np.arange(img.shape[1]) + 0.5, np.arange(img.shape[0]) + 0.5)
+    img[(jj - x) ** 2 + (ii - y) ** 2 <= r * r] = rgb
+
+
+def bifurcation(dx: float = 0.0, dy: float = 0.0) -> np.ndarray:
+    """A dark disk (red 110, 0.47 of the wall) holding two darker disks (red 25)."""
+    img = wall()
+    disk(img, 120 + dx, 100 + dy, 55, (110, 60, 55))
+    disk(img, 97 + dx, 96 + dy, 13, (25, 15, 15))
+    disk(img, 142 + dx, 106 + dy, 11, (25, 15, 15))
+    return img
+
+
+def lumen(track_id: int, x: float, y: float, age: int = 1) -> Lumen:
+    return Lumen(track_id=track_id, x=x, y=y, area=300.0, level=1, parent_id=None,
+                 darkness=0.8, age=age)
+
+
+def test_one_dark_disk_is_one_lumen_at_its_centre() -> None:
+    img = wall()
+    disk(img, 150.3, 80.7, 20, (40, 25, 25))
+    (lu,) = LumenDetector().detect(img)
+    assert (lu.x, lu.y) == pytest.approx((150.3, 80.7), abs=0.5)
+    assert lu.level == 0 and lu.parent_id is None and lu.age == 1
+    assert lu.area == pytest.approx(math.pi * 20 ** 2, rel=0.15)
+    assert 0.7 < lu.darkness <= 1.0
+
+
+def test_dark_disk_with_two_darker_disks_is_a_bifurcation() -> None:
+    lumens = LumenDetector().detect(bifurcation())
+    top = [lu for lu in lumens if lu.level == 0]
+    kids = sorted((lu for lu in lumens if lu.level == 1), key=lambda lu: lu.x)
+    assert len(top) == 1 and len(kids) == 2 and len(lumens) == 3
+    assert all(k.parent_id == top[0].track_id for k in kids)
+    assert (kids[0].x, kids[0].y) == pytest.approx((97, 96), abs=1.5)
+    assert (kids[1].x, kids[1].y) == pytest.approx((142, 106), abs=1.5)
+    assert top[0].area > kids[0].area + kids[1].area
+
+
+def test_darker_core_inside_a_dark_region_is_the_same_lumen_at_the_core() -> None:
+    img = wall()
+    disk(img, 120, 100, 40, (110, 60, 55))
+    disk(img, 130, 92, 10, (25, 15, 15))  # the far end, off-centre
+    (lu,) = LumenDetector().detect(img)
+    assert (lu.x, lu.y) == pytest.approx((130, 92), abs=1.0)
+    assert lu.area == pytest.approx(math.pi * 40 ** 2, rel=0.15)  # the outer region
+
+
+def test_white_ring_of_a_bubble_is_not_a_lumen() -> None:
+    img = wall()
+    cv2.circle(img, (80, 90), 25, (255, 255, 255), 2, lineType=cv2.LINE_AA)
+    cv2.circle(img, (170, 120), 12, (255, 255, 255), 1, lineType=cv2.LINE_AA)
+    assert LumenDetector().detect(img) == []
+
+
+def test_bubble_ring_across_a_lumen_neither_splits_nor_moves_it() -> None:
+    img = wall()
+    disk(img, 120, 100, 30, (40, 25, 25))
+    cv2.circle(img, (110, 95), 18, (255, 255, 255), 2, lineType=cv2.LINE_AA)
+    disk(img, 128, 108, 3, (255, 255, 255))  # a specular highlight inside the lumen
+    (lu,) = LumenDetector().detect(img)
+    assert (lu.x, lu.y) == pytest.approx((120, 100), abs=1.5)
+
+
+def test_exposure_change_does_not_change_the_lumens() -> None:
+    img = bifurcation()
+    dim = (img.astype(np.float64) * 0.5).round().astype(np.uint8)
+    a = LumenDetector().detect_regions(img)
+    b = LumenDetector().detect_regions(dim)
+    assert len(a) == len(b) == 3
+    for la, lb in zip(a, b, strict=True):
+        assert (lb.x, lb.y, lb.level) == pytest.approx((la.x, la.y, la.level), abs=0.5)
+
+
+def test_large_frame_positions_come_back_in_frame_pixels() -> None:
+    big = cv2.resize(bifurcation(), (W * 3, H * 3), interpolation=cv2.INTER_NEAREST)
+    kids = sorted((lu for lu in LumenDetector().detect(big) if lu.level == 1),
+                  key=lambda lu: lu.x)
+    assert [(k.x, k.y) for k in kids] == [pytest.approx((291, 288), abs=4),
+                                         pytest.approx((426, 318), abs=4)]
+
+
+def test_tracking_keeps_ids_when_lumens_move_3_px() -> None:
+    det = LumenDetector()
+    ids: list[list[int]] = []
+    parents: list[list[int | None]] = []
+    for k in range(6):
+        lumens = det.detect(bifurcation(dx=3.0 * k, dy=-1.0 * k))
+        ordered = sorted(lumens, key=lambda lu: (lu.level, lu.x))
+        ids.append([lu.track_id for lu in ordered])
+        parents.append([lu.parent_id for lu in ordered])
+        assert [lu.age for lu in ordered] == [k + 1] * 3
+    assert all(row == ids[0] for row in ids) and len(set(ids[0])) == 3
+    assert all(p == [None, ids[0][0], ids[0][0]] for p in parents)
+
+
+def test_tracking_new_id_for_a_jump_and_reset_restarts_ids() -> None:
+    det = LumenDetector(max_missed=1)
+    img = wall()
+    disk(img, 60, 60, 15, (40, 25, 25))
+    (a,) = det.detect(img)
+    img2 = wall()
+    disk(img2, 180, 150, 15, (40, 25, 25))
+    (b,) = det.detect(img2)
+    assert b.track_id != a.track_id and b.age == 1
+    det.reset()
+    (c,) = det.detect(img)
+    assert c.track_id == 1
+
+
+def test_bad_frame_is_refused() -> None:
+    with pytest.raises(BadFrame):
+        LumenDetector().detect(np.zeros((10, 10), dtype=np.uint8))
+
+
+def test_black_frame_has_no_lumens() -> None:
+    assert LumenDetector().detect(np.zeros((H, W, 3), dtype=np.uint8)) == []
+
+
+def test_assign_branches_one_to_one_and_swapping_candidates_swaps_names() -> None:
+    lumens = [lumen(1, 60, 100, age=3), lumen(2, 170, 90, age=3)]
+    cands = [VisibleLandmark("RB1", 65, 95, 20.0), VisibleLandmark("RB2", 160, 95, 20.0)]
+    got = {d.name: (d.x, d.y) for d in assign_branches(lumens, cands, (W, H))}
+    assert got == {"RB1": (60, 100), "RB2": (170, 90)}
+    swapped = [VisibleLandmark("RB1", 160, 95, 20.0), VisibleLandmark("RB2", 65, 95, 20.0)]
+    got = {d.name: (d.x, d.y) for d in assign_branches(lumens, swapped, (W, H))}
+    assert got == {"RB2": (60, 100), "RB1": (170, 90)}
+    # both candidates nearest the first lumen: still one name per lumen
+    pair = [lumen(1, 60, 100), lumen(2, 120, 100)]
+    near = [VisibleLandmark("RB1", 70, 100, 20.0), VisibleLandmark("RB2", 85, 100, 20.0)]
+    got = {d.name: d.x for d in assign_branches(pair, near, (W, H))}
+    assert got == {"RB1": 60, "RB2": 120}
+
+
+def test_assign_branches_gates_far_candidates_and_scores_quality() -> None:
+    lumens = [lumen(1, 50, 50, age=1)]
+    # gate = 0.25 * min(240, 200) = 50 px, sigma = 25 px
+    assert assign_branches(lumens, [VisibleLandmark("RB1", 50, 101, 9.0)], (W, H)) == []
+    (d,) = assign_branches(lumens, [VisibleLandmark("RB1", 53, 54, 9.0)], (W, H))
+    assert d.source == "lumen" and d.name == "RB1"
+    assert d.visibility == pytest.approx(math.exp(-25 / (2 * 25 ** 2)) * 0.5)
+    assert age_factor(1) == 0.5 and age_factor(3) == 0.875
+
+
+def test_branch_tracker_keeps_a_name_through_a_brief_swap_then_follows_evidence() -> None:
+    lumens = [lumen(1, 60, 100, age=5), lumen(2, 140, 100, age=5)]
+    settled = [VisibleLandmark("RB1", 62, 100, 9.0), VisibleLandmark("RB2", 138, 100, 9.0)]
+    # projections wobble to the other side: distance alone would swap the names
+    flipped = [VisibleLandmark("RB1", 108, 100, 9.0), VisibleLandmark("RB2", 92, 100, 9.0)]
+    size = (200, 200)
+    assert {d.name: d.x for d in assign_branches(lumens, flipped, size)} == \
+        {"RB2": 60, "RB1": 140}
+
+    def names(dets: list) -> dict[str, float]:
+        return {d.name: d.x for d in dets}
+
+    tr = LumenBranchTracker()
+    for _ in range(5):
+        assert names(tr.update(lumens, settled, size)) == {"RB1": 60, "RB2": 140}
+    assert names(tr.update(lumens, flipped, size)) == {"RB1": 60, "RB2": 140}
+    assert names(tr.update(lumens, settled, size)) == {"RB1": 60, "RB2": 140}
+    flips = []
+    for _ in range(10):
+        flips.append(names(tr.update(lumens, flipped, size)) == {"RB2": 60, "RB1": 140})
+    assert not flips[0] and flips[-1]
+    assert flips.index(True) <= 5 and all(flips[flips.index(True):])
+    tr.reset()
+    assert tr.votes(1) == {}

@@ -1,0 +1,81 @@
+"""When proposals reach the fast loop: replay (deterministic) and live (threaded)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.schedule import LiveSchedule, ReplaySchedule, paper_frames
+
+FRAME = np.zeros((4, 4, 3), dtype=np.uint8)
+
+
+class FakeBackend:
+    name = "fake"
+
+    def __init__(self, wait: threading.Event | None = None) -> None:
+        self.calls: list[tuple[int, MotionContext | None]] = []
+        self.wait = wait
+
+    def propose(self, frame: np.ndarray, frame_index: int,
+                context: MotionContext | None) -> SemanticProposal:
+        if self.wait is not None:
+            self.wait.wait(5.0)
+        self.calls.append((frame_index, context))
+        return SemanticProposal(branch="RMB", insertion_depth=0.5, landmarks=(), description="",
+                                confidence=0.9, frame=frame_index, latency_ms=1.0,
+                                backend=self.name)
+
+
+def test_paper_frames_is_240_ms_in_frames() -> None:
+    assert paper_frames(15.0) == 4   # 3.6 frames
+    assert paper_frames(25.0) == 6   # exactly 6.0
+    assert paper_frames(1.0) == 1
+
+
+def test_replay_requests_every_k_frames_and_delivers_d_frames_later_once() -> None:
+    backend = FakeBackend()
+    sched = ReplaySchedule(backend, every=4, delay=3)
+    got = {}
+    for i in range(12):
+        p = sched.poll(i)
+        if p is not None:
+            got[i] = p.frame
+        sched.submit(FRAME, i, MotionContext(("Trachea",)))
+    assert [c[0] for c in backend.calls] == [0, 4, 8]
+    assert got == {3: 0, 7: 4, 11: 8}
+
+
+def test_replay_hands_out_only_the_newest_of_several_arrivals() -> None:
+    sched = ReplaySchedule(FakeBackend(), every=1, delay=2)
+    for i in range(3):
+        sched.submit(FRAME, i, None)
+    p = sched.poll(10)
+    assert p is not None and p.frame == 2
+    assert sched.poll(11) is None
+
+
+def test_live_keeps_one_frame_in_flight_and_drops_the_rest() -> None:
+    gate = threading.Event()
+    backend = FakeBackend(wait=gate)
+    sched = LiveSchedule(backend)
+    sched.submit(FRAME, 0, None)
+    for i in range(1, 6):   # backend busy: not queued
+        sched.submit(FRAME, i, None)
+    assert sched.skipped == 5
+    assert sched.poll(6) is None
+    gate.set()
+    deadline = time.monotonic() + 5.0
+    p = None
+    while p is None and time.monotonic() < deadline:
+        p = sched.poll(7)
+        time.sleep(0.005)
+    assert p is not None and p.frame == 0
+    assert sched.poll(8) is None     # handed out once
+    sched.submit(FRAME, 9, None)
+    sched.close()
+    assert [c[0] for c in backend.calls] == [0, 9]
