@@ -8,7 +8,7 @@ pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,10 +34,39 @@ def check_frame(frame: object, width: int | None = None, height: int | None = No
     return frame
 
 
+class DepthResponse(NamedTuple):
+    """What a depth estimator returns for a wall seen along a ray, up to scale:
+    ``d^distance · cos(incidence)^incidence · cos(ray angle)^ray`` with ``d`` the
+    distance along the ray (mm), the incidence angle between the ray and the wall's
+    normal, and the ray's angle to the optical axis. z-depth is ``(1, 0, 1)``.
+    Renderers that compare a mesh with an estimate (registration, the atlas) render
+    this instead of plain depth."""
+
+    distance: float
+    incidence: float
+    ray: float
+
+
+Z_DEPTH_RESPONSE = DepthResponse(1.0, 0.0, 1.0)
+"""z-depth (distance along the optical axis): what a depth network estimates."""
+
+MIN_INCIDENCE_COS = 0.03
+"""Floor of cos(incidence) in a response (walls seen at grazing angles)."""
+
+
 class DepthEstimator(Protocol):
-    """frame -> relative depth."""
+    """frame -> relative depth.
+
+    Attributes:
+        name: backend name.
+        response: what the estimate is, geometrically (:class:`DepthResponse`).
+        undistorts: True when the estimate is an undistorted pinhole view of the
+            frame; False when it keeps the frame's own (distorted) pixels.
+    """
 
     name: str
+    response: DepthResponse
+    undistorts: bool
 
     def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
         """(H, W, 3) uint8 RGB -> (H, W) float32 relative z-depth: positive, larger is

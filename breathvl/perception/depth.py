@@ -24,7 +24,17 @@ from numpy.typing import NDArray
 
 from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
-from breathvl.perception.base import DepthEstimator, check_frame
+from breathvl.perception.base import DepthEstimator, DepthResponse, check_frame
+
+SHADING_RESPONSE = DepthResponse(0.80, -0.32, 0.0)
+"""The :class:`DepthResponse` of :class:`ShadingDepthEstimator`: about
+d^0.80 · cos(incidence)^-0.32 (d = distance along the ray). The ideal
+1/sqrt(cos/d²) = d · cos^-0.5 is bent by the scope's tone curve and the
+estimator's smoothing; the exponents are a least-squares fit of log(estimate) on
+log d and log cos (per-frame zero mean) over the clean frames of phantom cases 102
+and 103 (residual 0.004 against a variance of 0.195, log units²). They hold for
+the project's renderer; refit them on a hospital's scope (a few frames of a
+phantom of known geometry) or use a learned depth model."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +62,8 @@ class ShadingDepthEstimator:
     """Relative depth from the inverse-square fall-off of the scope's own light."""
 
     name = "shading"
+    response = SHADING_RESPONSE
+    undistorts = True
 
     def __init__(self, intrinsics: Intrinsics, settings: ShadingSettings | None = None) -> None:
         self.intrinsics = intrinsics

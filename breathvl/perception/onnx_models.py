@@ -20,7 +20,7 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from breathvl.errors import BreathVLError
-from breathvl.perception.base import check_frame
+from breathvl.perception.base import Z_DEPTH_RESPONSE, check_frame
 from breathvl.perception.model_card import (
     DepthCard,
     InputSpec,
@@ -237,6 +237,8 @@ class OnnxDepthEstimator:
     """
 
     name = "onnx"
+    response = Z_DEPTH_RESPONSE  # the card contract: the model estimates z-depth
+    undistorts = False           # the output is in the frame's own pixels
 
     def __init__(self, model_path: str | Path, providers: Sequence[Provider] | None = None,
                  intra_op_threads: int | None = None) -> None:

@@ -15,12 +15,18 @@ from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.base import MIN_INCIDENCE_COS, Z_DEPTH_RESPONSE, DepthResponse
 
 FloatArray = NDArray[np.float64]
 
 
 class DepthRenderer:
-    """z-depth (distance along the optical axis, mm) of the airway wall.
+    """Depth of the airway wall, as a depth estimator would see it.
+
+    By default z-depth (distance along the optical axis, mm); with a
+    :class:`~breathvl.perception.base.DepthResponse` the quantity that estimator
+    returns (e.g. the shading estimator's d^0.8 · cos(incidence)^-0.32), so that a
+    rendered map and an estimate differ only by scale.
 
     Args:
         amap: the patient's map; its ``raycaster`` BVH is reused.
@@ -30,11 +36,12 @@ class DepthRenderer:
             open end of the mesh) and the cap on every depth, mm.
         threads: a batch of several poses is split over this many threads (Embree
             releases the GIL while it traces).
+        response: what to render (default z-depth).
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, width: int = 32,
                  height: int | None = None, max_depth: float = 120.0,
-                 threads: int = 1) -> None:
+                 threads: int = 1, response: DepthResponse = Z_DEPTH_RESPONSE) -> None:
         if width < 2:
             raise ValueError(f"render width must be at least 2 px, got {width}")
         h = height if height is not None else max(2, round(width * intrinsics.height
@@ -45,6 +52,8 @@ class DepthRenderer:
         self.rays = self.intrinsics.pixel_rays()   # (h*w, 3) unit, camera frame
         self._raycaster = amap.raycaster
         self.threads = max(1, int(threads))
+        self.response = DepthResponse(*(float(v) for v in response))
+        self._normals = np.asarray(amap.mesh.face_normals, dtype=np.float64)
         self._pool: ThreadPoolExecutor | None = None
 
     @property
@@ -59,7 +68,8 @@ class DepthRenderer:
             rotations: (N, 3, 3) camera-to-world rotations.
             positions: (N, 3) camera centres, mm, CT frame.
         Returns:
-            (N, h, w) float32 z-depth, mm, in (0, max_depth].
+            (N, h, w) float32: z-depth, mm, in (0, max_depth] (rays that leave the
+            mesh count as max_depth along the axis); or the response's quantity.
         """
         rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
         pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
@@ -75,11 +85,22 @@ class DepthRenderer:
         n, m = len(rot), len(self.rays)
         dirs = np.einsum("nij,mj->nmi", rot, self.rays).reshape(-1, 3)
         origins = np.repeat(pos, m, axis=0)
-        dist, _ = self._raycaster.cast(origins, dirs)
-        z = dist.reshape(n, m) * self.rays[None, :, 2]
-        z = np.minimum(z, self.max_depth)
+        dist, prim = self._raycaster.cast(origins, dirs)
+        dist = np.minimum(dist.reshape(n, m), self.max_depth / self.rays[None, :, 2])
+        a, b, c = self.response
+        if self.response == Z_DEPTH_RESPONSE:
+            q = dist * self.rays[None, :, 2]
+        else:
+            q = dist ** a if a != 1.0 else dist.copy()
+            if b != 0.0:
+                hit = prim >= 0
+                cos = np.ones(len(dirs))
+                cos[hit] = np.abs(np.einsum("ij,ij->i", self._normals[prim[hit]], dirs[hit]))
+                q *= np.maximum(cos, MIN_INCIDENCE_COS).reshape(n, m) ** b
+            if c != 0.0:
+                q *= self.rays[None, :, 2] ** c
         h, w = self.shape
-        return z.reshape(n, h, w).astype(np.float32)
+        return q.reshape(n, h, w).astype(np.float32)
 
     def render_poses(self, poses: Sequence[Pose]) -> NDArray[np.float32]:
         """Depth at each of ``poses``: (N, h, w) float32, mm."""

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.perception.base import LandmarkDetection
+from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
 from breathvl.registration.cost import (
     CostWeights,
     centerline_term,
@@ -63,15 +63,19 @@ class FamCost:
         intrinsics: the scope's full-resolution camera.
         weights: term weights; a zero weight skips the term's computation.
         render_width: width of the depth grid, px.
+        renderer: a ready renderer (then ``render_width`` and ``response`` are unused).
+        response: what the depth estimator returns, rendered for the depth term.
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics,
                  weights: CostWeights | None = None, render_width: int = 32,
-                 renderer: DepthRenderer | None = None) -> None:
+                 renderer: DepthRenderer | None = None,
+                 response: DepthResponse = Z_DEPTH_RESPONSE) -> None:
         self.amap = amap
         self.intrinsics = intrinsics
         self.weights = weights or CostWeights()
-        self.renderer = renderer or DepthRenderer(amap, intrinsics, width=render_width)
+        self.renderer = renderer or DepthRenderer(amap, intrinsics, width=render_width,
+                                                  response=response)
 
     def observe(self, depth_full: NDArray[np.floating],
                 landmarks: Sequence[LandmarkDetection] = (),

@@ -9,7 +9,7 @@ image's inscribed circle: a roll of the scope about its optical axis is then a c
 shift along the angle, so every roll (steps of 360°/``angles``) is scored without
 being rendered. All rays of a chunk of views go to Embree in one call, chunks on
 parallel threads. What a view stores is the *expected response of the depth
-estimator* there (:data:`SHADING_RESPONSE` for the shading estimator, z-depth for
+estimator* there (:data:`~breathvl.perception.depth.SHADING_RESPONSE` for the shading estimator, z-depth for
 any other), as a descriptor: log, clipped at ``log(max_depth_ratio)`` above its
 minimum (relative depth has no scale and black lumens saturate), zero-mean.
 
@@ -52,34 +52,24 @@ from breathvl.airway.landmarks import densify
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.perception.base import DepthEstimator, check_frame
+from breathvl.perception.base import (
+    MIN_INCIDENCE_COS,
+    Z_DEPTH_RESPONSE,
+    DepthEstimator,
+    DepthResponse,
+    check_frame,
+)
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 
 FloatArray = NDArray[np.float64]
 NAME = "atlas"
 
-Z_DEPTH_RESPONSE = (1.0, 0.0, 1.0)
-"""``depth_response`` of z-depth (distance along the optical axis): what a depth
-network estimates, up to scale."""
-
-SHADING_RESPONSE = (0.80, -0.32, 0.0)
-"""``depth_response`` of :class:`~breathvl.perception.depth.ShadingDepthEstimator`:
-it returns about d^0.80 · cos(incidence)^-0.32 (d = distance along the ray). A
-least-squares fit of log(estimate) on log d and log cos (per frame zero-mean) over
-the clean frames of phantom cases 102 and 103 (residual 0.004 against a variance of
-0.195, log units²); the ideal 1/sqrt(cos/d²) = d · cos^-0.5 is bent by the scope's
-tone curve and the estimator's smoothing. With it the atlas matches shading depth
-far better than with z-depth (branch accuracy without context 0.19 -> 0.72 on case
-102 in one measurement). Refit when the renderer or the estimator changes."""
-
 _MAX_DEPTH = 120.0
 """Distance given to rays that leave the mesh (open ends) and the cap on every
 distance, mm (as DepthRenderer)."""
 _FIRST = 256
 """Entries of lowest bound scored exactly first, to fix the pruning cut-off."""
-_MIN_INCIDENCE_COS = 0.03
-"""Floor of cos(incidence) in the shading response (grazing walls)."""
 
 
 @dataclass(frozen=True)
@@ -107,8 +97,11 @@ class AtlasSettings:
             context's current branch: index 0 = the current branch, 1 = its parent
             and children, 2 = two hops; farther branches get ``prior_far``. The
             scope rarely changes branch between proposals, so the current branch
-            dominates. Stronger weights (toward echoing the context) score higher
-            against ground-truth contexts but would lock in a tracker's errors.
+            is favoured. Stronger weights (1, 0.2, 0.02, far 0.002: toward echoing
+            the context) score higher against ground-truth contexts, but in the
+            tracker, whose context comes from its own estimates, they lock in its
+            errors: on the first 450 frames of bench cases 101/102/103, breath-vl's
+            ATE was 11.8/47.7/20.4 mm with those and 7.8/11.9/17.3 mm with these.
         prior_far: prior weight of every branch beyond ``prior_hops``; > 0 so that a
             proposal can still leave a wrong context.
         top_k: best entries of the winning branch averaged for the insertion depth.
@@ -136,8 +129,8 @@ class AtlasSettings:
     frame_blur_px: float = 1.5
     temperature: float = 0.005
     prune_cutoff: float = 8.0
-    prior_hops: tuple[float, ...] = (1.0, 0.2, 0.02)
-    prior_far: float = 0.002
+    prior_hops: tuple[float, ...] = (1.0, 0.5, 0.1)
+    prior_far: float = 0.02
     top_k: int = 8
     min_frame_std: float = 4.0
     min_contrast: float = 0.05
@@ -174,12 +167,10 @@ class AtlasBackend:
         settings: see :class:`AtlasSettings`.
         undistort_depth: whether the estimator's map is in the distorted frame's
             geometry (then the polar rays are looked up through the distortion);
-            ``None`` = yes when the camera has distortion, except for an estimator
-            named ``shading`` (it returns an undistorted pinhole view).
-        depth_response: exponents (a, b, c) of what the estimator returns,
-            d^a · cos(incidence)^b · cos(ray angle)^c; ``None`` =
-            :data:`SHADING_RESPONSE` for an estimator named ``shading``, else
-            :data:`Z_DEPTH_RESPONSE`.
+            ``None`` = yes when the camera has distortion and the estimator does not
+            undistort (its ``undistorts`` attribute).
+        depth_response: what the estimator returns (:class:`DepthResponse`);
+            ``None`` = the estimator's own ``response`` (z-depth when it has none).
 
     Attributes:
         build_seconds: wall time of the construction (rendering the atlas), s.
@@ -191,7 +182,7 @@ class AtlasBackend:
                  depth_estimator: DepthEstimator | None = None,
                  settings: AtlasSettings | None = None,
                  undistort_depth: bool | None = None,
-                 depth_response: tuple[float, float, float] | None = None) -> None:
+                 depth_response: DepthResponse | None = None) -> None:
         t0 = time.perf_counter()
         self.amap = amap
         self.tree: CenterlineTree = amap.tree
@@ -202,13 +193,12 @@ class AtlasBackend:
 
             depth_estimator = ShadingDepthEstimator(intrinsics)
         self.depth_estimator = depth_estimator
-        shading = getattr(depth_estimator, "name", "") == "shading"
         if undistort_depth is None:
-            undistort_depth = not shading
+            undistort_depth = not getattr(depth_estimator, "undistorts", False)
         self._undistort = bool(undistort_depth) and intrinsics.has_distortion
         if depth_response is None:
-            depth_response = SHADING_RESPONSE if shading else Z_DEPTH_RESPONSE
-        self.depth_response = tuple(float(v) for v in depth_response)
+            depth_response = getattr(depth_estimator, "response", Z_DEPTH_RESPONSE)
+        self.depth_response = DepthResponse(*(float(v) for v in depth_response))
         self._rays, self._sample_maps = _polar_grid(intrinsics, s.rings, s.angles,
                                                     distorted=self._undistort)
         self._hops = hop_matrix(self.tree)
@@ -308,7 +298,7 @@ class AtlasBackend:
                 hit = prim >= 0
                 cos = np.ones(len(dirs))
                 cos[hit] = np.abs(np.einsum("ij,ij->i", normals[prim[hit]], dirs[hit]))
-                q = q * np.maximum(cos, _MIN_INCIDENCE_COS) ** b_exp
+                q = q * np.maximum(cos, MIN_INCIDENCE_COS) ** b_exp
             desc, _ = self._describe(q.reshape(len(rot), -1) * ray_term[None, :])
             out[start:start + chunk] = desc
 

@@ -34,6 +34,7 @@ from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import (
+    Z_DEPTH_RESPONSE,
     DepthEstimator,
     LandmarkDetection,
     LandmarkDetector,
@@ -175,7 +176,9 @@ class Tracker:
         self.schedule = schedule
         self.optimizer = optimizer or PowellOptimizer()
         self.cost = FamCost(amap, intrinsics, method.weights,
-                            render_width=self.settings.render_width) if method.registers else None
+                            render_width=self.settings.render_width,
+                            response=getattr(depth_estimator, "response", Z_DEPTH_RESPONSE)
+                            ) if method.registers else None
         self.lumens = LumenDetector()
         self.state = _State(pose=initial_pose(self.tree))
 
