@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 
 help:
 	@echo "make setup  - Debian packages + .venv with pinned Python packages (idempotent)"
-	@echo "make demo   - generate the bundled phantom case and write its report into $(OUT)/demo"
+	@echo "make demo   - generate the bundled phantom case, track it (breath-vl), report into $(OUT)/demo"
 	@echo "make test   - lint (ruff, mypy) and the whole test suite"
 	@echo "make bench  - timed measurements, printed, not asserted: case generation speed; every"
 	@echo "              tracking method on five cached phantom cases -> $(OUT)/bench/tracking/bench.md"
@@ -19,7 +19,8 @@ setup:
 
 demo: setup
 	$(BIN)/breathvl sim case --seed 7 --frames 300 --out $(OUT)/demo/case
-	$(BIN)/breathvl report --case $(OUT)/demo/case --out $(OUT)/demo/report.html
+	$(BIN)/breathvl track --case $(OUT)/demo/case --method breath-vl --out $(OUT)/demo/result
+	$(BIN)/breathvl report --case $(OUT)/demo/case --result $(OUT)/demo/result --out $(OUT)/demo/report.html
 	@echo "demo: open $(OUT)/demo/report.html"
 
 lint: setup

@@ -3,8 +3,10 @@
 
     python bench/tracking.py --out out/bench [--seeds 101,102] [--frames 900]
 
-Writes OUT/cases/seed-<S>/ (reused when its case.json matches) and
-OUT/tracking/bench.json + bench.md (see breathvl.evaluation.bench).
+Writes OUT/cases/seed-<S>/ (reused when its case.json matches),
+OUT/tracking/bench.json + bench.md (see breathvl.evaluation.bench) with the Powell
+optimizer of the paper, and OUT/tracking-batched/ with the batched optimizer for
+the methods of --batched-methods (the comparison of the two optimizers).
 """
 
 from __future__ import annotations
@@ -43,14 +45,20 @@ def main() -> int:
     ap.add_argument("--seeds", default="101,102,103,104,105")
     ap.add_argument("--frames", type=int, default=900)
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--optimizer", default="powell", choices=["powell", "batched"])
+    ap.add_argument("--batched-methods", default="fam,breath-vl",
+                    help="methods also run with the batched optimizer ('' = none)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     cases = [cached_case(args.out / "cases", s, args.frames) for s in seeds]
     methods = [m for m in args.methods.split(",") if m]
-    run_bench(cases, methods, args.out / "tracking", TrackOptions(optimizer=args.optimizer),
+    run_bench(cases, methods, args.out / "tracking", TrackOptions(optimizer="powell"),
               progress=False)
     print((args.out / "tracking" / "bench.md").read_text())
+    batched = [m for m in args.batched_methods.split(",") if m]
+    if batched:
+        run_bench(cases, batched, args.out / "tracking-batched",
+                  TrackOptions(optimizer="batched", max_evaluations=90), progress=False)
+        print((args.out / "tracking-batched" / "bench.md").read_text())
     return 0
 
 

@@ -8,12 +8,16 @@ For frame t:
 2. initial pose ``s_t^0``: the semantic pose (the centerline point at the
    proposal's insertion depth along its branch, rotation of ``s_{t-1}``) when a
    proposal arrived since the last frame and passes the consistency check
-   (δ_t = 1), else ``s_{t-1}``.
+   (δ_t = 1), else ``s_{t-1}``. A proposal that fails only the reachability check
+   is still used when the previous one agreed with it (relocalization, see
+   :meth:`Tracker._relocalize`).
 3. landmarks for ``L_lmk``: model landmarks kept where visibility × consistency
    with the proposal > 0.5; lumens mapped to the branches that lie ahead of
    ``s_t^0`` (the children and grandchildren of its branch, projected at ``s_t^0``,
    matched one-to-one).
-4. registration: the FAM cost minimized from ``s_t^0``.
+4. registration: the FAM cost minimized from ``s_t^0``; on semantic frames and the
+   first frame, the start's roll is first re-chosen by the cost
+   (:meth:`Tracker._reorient`).
 5. the motion history is updated with the branch of ``s_t`` (the tracker's own
    estimate, never ground truth) and the frame is offered to the semantic loop.
 
@@ -29,6 +33,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
@@ -41,7 +46,7 @@ from breathvl.perception.base import (
     check_frame,
 )
 from breathvl.perception.lumens import LumenDetector, assign_branches
-from breathvl.registration.fam import FamCost
+from breathvl.registration.fam import FamCost, FrameObservation
 from breathvl.registration.optimizer import Optimizer, PowellOptimizer
 from breathvl.semantic.consistency import (
     REASON_UNREACHABLE,
@@ -92,6 +97,9 @@ class TrackerSettings:
             this has no structure; the frame is held, not registered.
         use_motion_context: give the semantic backend the motion context (off for
             the ablation).
+        reorient_rolls: on frames that start from a semantic pose (and the first
+            frame), choose the start's rotation among this many rolls of two view
+            directions by the cost (0 = off; see :meth:`Tracker._reorient`).
         relocalize_after: accept a proposal that fails only the reachability check
             when this many consecutive confident proposals agree on where the scope
             is (0 = never; see :meth:`Tracker._relocalize`).
@@ -106,6 +114,7 @@ class TrackerSettings:
     min_structure: float = 0.08
     use_motion_context: bool = True
     relocalize_after: int = 2
+    reorient_rolls: int = 12
 
 
 @dataclass(frozen=True)
@@ -218,6 +227,24 @@ class Tracker:
             streak.clear()
         return agree
 
+    def _reorient(self, start: Pose, observation: FrameObservation) -> Pose:
+        """The best-cost rotation at ``start``'s position among ``reorient_rolls`` rolls
+        about the optical axis of two view directions: ``start``'s own and the
+        centerline's distal tangent there. One render call; the local optimizer then
+        starts from it. A semantic pose (or the first frame) fixes the position well
+        but inherits its rotation from a previous estimate, whose roll in a round
+        lumen is barely observable."""
+        assert self.cost is not None
+        n = self.settings.reorient_rolls
+        tangent = self.tree.closest(start.position[None, :]).tangent[0]
+        views = [start.rotation, Pose.look_at(start.position, tangent, -start.rotation[:, 1]).rotation]
+        rolls = [Rotation.from_rotvec([0.0, 0.0, a]).as_matrix()
+                 for a in np.arange(n) * (2 * np.pi / n)]
+        rot = np.stack([v @ r for v in views for r in rolls])
+        pos = np.repeat(start.position[None, :], len(rot), axis=0)
+        best = int(np.argmin(self.cost.evaluate(rot, pos, observation).total))
+        return Pose(rot[best], start.position)
+
     def _context_for_backend(self) -> MotionContext | None:
         return self.state.history.context() if self.settings.use_motion_context else None
 
@@ -313,6 +340,8 @@ class Tracker:
         t1 = time.perf_counter()
         reach = self.optimizer_reach()
         observation = self.cost.observe(depth, detections, near=start, reach=reach)
+        if (semantic_valid or index == 0) and s.reorient_rolls > 0:
+            start = self._reorient(start, observation)
         result = self.optimizer.optimize(self.cost, observation, start)
         timing["registration"] = (time.perf_counter() - t1) * 1000.0
         branch, p = self._where(result.pose)

@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow
-def test_make_demo_writes_case_and_report(tmp_path: Path) -> None:
+def test_make_demo_tracks_the_case_and_writes_metrics_and_report(tmp_path: Path) -> None:
     env = dict(os.environ)
     res = subprocess.run(["make", "demo", f"OUT={tmp_path}"], cwd=REPO, env=env,
                          capture_output=True, text=True, timeout=900)
@@ -26,3 +26,9 @@ def test_make_demo_writes_case_and_report(tmp_path: Path) -> None:
     report = (tmp_path / "demo" / "report.html").read_text()
     assert report.count("<img") >= 3 and "data:image/png;base64," in report
     assert "demo: open" in res.stdout
+    # the case was tracked and its metrics printed
+    metrics = json.loads((tmp_path / "demo" / "result" / "metrics.json").read_text())
+    assert metrics["frames_total"] == 300 and metrics["ate_trans_mm"] is not None
+    assert "ATE translation" in res.stdout
+    poses = (tmp_path / "demo" / "result" / "poses.tum").read_text().splitlines()
+    assert len([ln for ln in poses if not ln.startswith("#")]) == 300

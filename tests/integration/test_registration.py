@@ -70,3 +70,25 @@ def test_optimizers_recover_a_perturbed_pose_from_rendered_depth(
     assert result.evaluations <= optimizer.max_evaluations + 1
     assert result.cost <= result.initial_cost
     assert after < 0.5 * before
+
+
+def test_rendered_response_matches_an_independent_ray_cast(small_map: AirwayMap) -> None:
+    """d^a · cos(incidence)^b · cos(ray)^c against trimesh's own (non-Embree) ray casting."""
+    from trimesh.ray.ray_triangle import RayMeshIntersector
+
+    from breathvl.perception.base import DepthResponse
+
+    response = DepthResponse(0.8, -0.32, 0.5)
+    pose = _pose(20.0, x=1.0)
+    r = DepthRenderer(small_map, K, width=8, response=response)
+    got = r.render_poses([pose])[0].ravel()
+    dirs = r.rays @ pose.rotation.T
+    origins = np.broadcast_to(pose.position, dirs.shape)
+    locs, ray_idx, tri = RayMeshIntersector(small_map.mesh).intersects_location(
+        origins, dirs, multiple_hits=False)
+    assert len(ray_idx) == len(dirs)
+    order = np.argsort(ray_idx)
+    d = np.linalg.norm(locs[order] - origins, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", small_map.mesh.face_normals[tri[order]], dirs))
+    want = d ** 0.8 * np.maximum(cos_inc, 0.03) ** -0.32 * r.rays[:, 2] ** 0.5
+    np.testing.assert_allclose(got, want, rtol=1e-4)

@@ -84,3 +84,37 @@ def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path:
     sem = read_result(tmp_path / "semantic-only")
     assert sem.frames[0].proposal is not None and sem.frames[0].proposal["frame"] == 0
     assert sem.frames[0].branch == sem.frames[0].proposal["branch"]
+
+
+def test_live_mode_tracks_every_frame_with_the_semantic_loop_in_a_thread(
+        case_dir: Path, tmp_path: Path) -> None:
+    summary = track_case(case_dir, tmp_path / "live",
+                         TrackOptions(method="breath-vl", live=True, frames=20))
+    result = read_result(tmp_path / "live")
+    assert summary.frames == len(result.poses) == 20
+    # the backend answers in ~10 ms and a frame takes ~30 ms: proposals do arrive,
+    # each one from a frame before the one it is handed to
+    arrived = [f for f in result.frames if f.proposal is not None]
+    assert arrived
+    assert all(f.proposal["frame"] < f.frame for f in arrived)  # type: ignore[index]
+
+
+def test_bench_command_writes_the_documented_json_and_markdown(case_dir: Path,
+                                                               tmp_path: Path) -> None:
+    from breathvl.cli import main
+
+    rc = main(["bench", "--cases", str(case_dir), "--methods", "fam,semantic-only",
+               "--frames", "12", "--out", str(tmp_path / "b")])
+    assert rc == 0
+    bench = json.loads((tmp_path / "b" / "bench.json").read_text())
+    assert list(bench["methods"]) == ["fam", "semantic-only", "semantic-only/no-context"]
+    fam = bench["methods"]["fam"]
+    assert set(fam) == {"per_case", "mean", "std", "timing_ms", "fps"}
+    assert set(fam["timing_ms"]) == {"perception", "registration", "semantic", "frame"}
+    assert fam["timing_ms"]["registration"]["p50"] > 0
+    assert fam["timing_ms"]["semantic"]["p50"] is None  # fam has no semantic loop
+    case = case_dir.name
+    assert fam["per_case"][case]["ate_trans_mm"] == pytest.approx(fam["mean"]["ate_trans_mm"])
+    assert fam["std"]["ate_trans_mm"] == 0.0
+    md = (tmp_path / "b" / "bench.md").read_text()
+    assert "| semantic-only/no-context |" in md and "ATE trans (mm)" in md
