@@ -39,7 +39,8 @@ class TrackOptions:
             case's fps (``semantic-only`` defaults to every frame, no delay, so
             that every frame gets its own proposal).
         backend: semantic backend name.
-        backend_options: passed to the backend's constructor.
+        backend_options: passed to the backend's constructor (for ``semantic-only``
+            with the atlas and no options: ``AtlasSettings.for_self_context()``).
         depth_backend, depth_model: depth estimator (``shading`` or ``onnx`` + file).
         landmark_model: optional ONNX landmark model file.
         providers: onnxruntime execution providers.
@@ -103,7 +104,13 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     if method.semantic:
         from breathvl.semantic.backend import make_backend
 
-        backend = make_backend(options.backend, amap, intrinsics, **options.backend_options)
+        backend_options = dict(options.backend_options)
+        if options.backend == "atlas" and not method.registers and not backend_options:
+            from breathvl.semantic.atlas import AtlasSettings
+
+            # semantic-only feeds the context with the backend's own answers
+            backend_options["settings"] = AtlasSettings.for_self_context()
+        backend = make_backend(options.backend, amap, intrinsics, **backend_options)
         if options.live:
             schedule = LiveSchedule(backend)
         else:
