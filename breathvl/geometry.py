@@ -220,6 +220,13 @@ class Intrinsics:
         return Intrinsics(fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy,
                           width=width, height=height)
 
+    def vignetting(self, strength: float) -> NDArray[np.float32]:
+        """(H, W) relative illumination of the optics at each pixel centre:
+        ``(1 - strength) + strength · cos⁴θ`` (θ the ray's angle to the optical axis;
+        0 = none, 1 = the full cos⁴ fall-off), ignoring distortion."""
+        cos = self.pixel_rays()[:, 2].reshape(self.height, self.width)
+        return ((1.0 - strength) + strength * cos ** 4).astype(np.float32)
+
     def to_dict(self) -> dict[str, object]:
         return {"K": self.K.tolist(), "distortion": list(self.distortion),
                 "width": self.width, "height": self.height}

@@ -68,10 +68,7 @@ class ShadingDepthEstimator:
     def __init__(self, intrinsics: Intrinsics, settings: ShadingSettings | None = None) -> None:
         self.intrinsics = intrinsics
         self.settings = settings or ShadingSettings()
-        rays = intrinsics.pixel_rays().reshape(intrinsics.height, intrinsics.width, 3)
-        cos4 = rays[..., 2] ** 4
-        v = self.settings.vignetting
-        self._vignette = ((1.0 - v) + v * cos4).astype(np.float32)
+        self._vignette = intrinsics.vignetting(self.settings.vignetting)
         self._undistort: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
         if intrinsics.has_distortion:
             k = intrinsics.K

@@ -182,11 +182,7 @@ class BronchoscopeRenderer:
         self._renderer = _offscreen(pyrender, k.width, k.height)
         self._rays = intrinsics.pixel_rays().reshape(k.height, k.width, 3)
         self._raycaster = RayCaster(mesh)
-        yy, xx = np.mgrid[0:k.height, 0:k.width]
-        r2 = (((xx + 0.5 - k.cx) / k.fx) ** 2 + ((yy + 0.5 - k.cy) / k.fy) ** 2)
-        cos4 = 1.0 / (1.0 + r2) ** 2
-        v = self.appearance.vignetting
-        self._vignette = ((1 - v) + v * cos4).astype(np.float32)[..., None]
+        self._vignette = k.vignetting(self.appearance.vignetting)[..., None]
         self._distortion_map = self._build_distortion_map() if k.has_distortion else None
         self._rng = np.random.default_rng(self.appearance.texture_seed + 1)
 
