@@ -36,11 +36,14 @@ class FrameObservation:
         depth: (h, w) relative depth on the renderer's grid (see :meth:`FamCost.observe`).
         landmarks: landmarks in the frame's pixels (already filtered by visibility ×
             consistency).
+        landmark_points: (M, 3) the map's 3D landmark point of each of the M
+            landmarks, mm.
         segments: the centerline segments near the search region (None = all).
     """
 
     depth: NDArray[np.float32]
     landmarks: tuple[LandmarkDetection, ...] = field(default_factory=tuple)
+    landmark_points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     segments: NDArray[np.bool_] | None = None
 
 
@@ -95,7 +98,9 @@ class FamCost:
         if near is not None:
             gap = float(tree.closest(near.position[None, :]).distance[0])
             segments = tree.segments_near(near.position, 2.0 * reach + gap)
-        return FrameObservation(depth=small, landmarks=kept, segments=segments)
+        points = np.array([tree[d.name].landmark for d in kept], dtype=np.float64).reshape(-1, 3)
+        return FrameObservation(depth=small, landmarks=kept, landmark_points=points,
+                                segments=segments)
 
     def evaluate(self, rotations: FloatArray, positions: FloatArray,
                  observation: FrameObservation) -> CostBreakdown:
@@ -110,9 +115,8 @@ class FamCost:
             l_depth = depth_term(observation.depth, self.renderer.render(rot, pos))
         l_lmk = zeros
         if w.landmarks != 0 and observation.landmarks:
-            tree = self.amap.tree
-            pts = np.stack([tree[d.name].landmark for d in observation.landmarks])  # type: ignore[misc]
-            l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks, pts)
+            l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks,
+                                  observation.landmark_points)
         l_ctr = zeros
         if w.centerline != 0:
             l_ctr = centerline_term(rot, pos, self.amap.tree, segments=observation.segments)

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from breathvl.airway.map import AirwayMap
+from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.airway.tree import CenterlineTree
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import (
@@ -196,7 +196,7 @@ class Tracker:
         names, depth = self.tree.locate(pose.position[None, :])
         return names[0], float(depth[0])
 
-    def _lumen_candidates(self, pose: Pose) -> list:  # type: ignore[type-arg]
+    def _lumen_candidates(self, pose: Pose) -> list[VisibleLandmark]:
         branch, _ = self._where(pose)
         ahead = set()
         frontier = [branch]
