@@ -53,7 +53,7 @@ def _stage_values(result_dir: Path) -> dict[str, list[float]]:
         for line in f:
             rec = json.loads(line)
             for k, v in (rec.get("timing_ms") or {}).items():
-                if k in out and not (k == "semantic" and v < 0.05):
+                if k in out:
                     out[k].append(float(v))
     return out
 

@@ -178,8 +178,6 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
     stages: dict[str, list[float]] = {}
     for u in updates:
         for k, v in u.timing_ms.items():
-            if k == "semantic" and v < 0.05:
-                continue  # frames on which the semantic loop did not run
             stages.setdefault(k, []).append(v)
     latencies = list(getattr(tracker.schedule, "latencies_ms", []))
     if latencies:

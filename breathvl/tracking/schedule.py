@@ -38,8 +38,10 @@ def paper_frames(fps: float) -> int:
 
 
 class SemanticSchedule(Protocol):
-    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
-        """Offer frame ``index`` to the semantic loop (it may ignore it)."""
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> bool:
+        """Offer frame ``index`` to the semantic loop; True when it took the frame
+        (replay: the backend ran on it during this call; live: the worker started
+        on it), False when it ignored it."""
         ...
 
     def poll(self, index: int) -> SemanticProposal | None:
@@ -68,12 +70,13 @@ class ReplaySchedule:
         self._pending: list[_Pending] = []
         self.latencies_ms: list[float] = []
 
-    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> bool:
         if index % self.every != 0:
-            return
+            return False
         proposal = self.backend.propose(frame, index, context)
         self.latencies_ms.append(proposal.latency_ms)
         self._pending.append(_Pending(index + self.delay, proposal))
+        return True
 
     def poll(self, index: int) -> SemanticProposal | None:
         arrived = [p for p in self._pending if p.arrival <= index]
@@ -99,18 +102,19 @@ class LiveSchedule:
         self.latencies_ms: list[float] = []
         self.skipped = 0
 
-    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
+    def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> bool:
         with self._lock:
             if self._closed:
-                return
+                return False
             if self._busy:
                 self.skipped += 1
-                return
+                return False
             self._busy = True
         frame_copy = np.array(frame, copy=True)
         self._thread = threading.Thread(target=self._run, args=(frame_copy, index, context),
                                         name="semantic-loop", daemon=True)
         self._thread.start()
+        return True
 
     def _run(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> None:
         try:

@@ -128,7 +128,7 @@ class FrameUpdate:
         semantic_valid: δ_t: the frame started from a semantic pose.
         cost: FAM cost at ``pose`` (None when not registered).
         timing_ms: wall time per stage (``perception``, ``registration``,
-            ``semantic`` when the semantic backend ran during this call, ``frame``).
+            ``semantic`` on frames the semantic loop took, ``frame``).
         status: ``ok``, ``held:<why>`` or ``semantic-only``.
         landmarks: the landmarks used by ``L_lmk`` (frame pixels).
         proposal: the proposal that arrived for this frame, if any.
@@ -261,14 +261,11 @@ class Tracker:
         state = self.state
         timing: dict[str, float] = {}
 
-        submitted = False
-        if self.schedule is not None and not self.method.registers:
-            # semantic-only: the frame's own proposal is the estimate (no lag when the
-            # schedule's delay is 0)
-            t_sem = time.perf_counter()
-            self.schedule.submit(frame, index, self._context_for_backend())
-            timing["semantic"] = (time.perf_counter() - t_sem) * 1000.0
-            submitted = True
+        # semantic-only: the frame's own proposal is the estimate (no lag when the
+        # schedule's delay is 0), so the frame is offered first
+        offer_first = not self.method.registers
+        if offer_first:
+            self._offer(frame, index, timing)
         proposal = self.schedule.poll(index) if self.schedule is not None else None
         semantic_valid = False
         start = state.pose
@@ -290,11 +287,18 @@ class Tracker:
         state.pose = update.pose
         if update.branch is not None:
             state.history.update(update.branch)
-        if self.schedule is not None and not submitted:
-            t_sem = time.perf_counter()
-            self.schedule.submit(frame, index, self._context_for_backend())
-            timing["semantic"] = (time.perf_counter() - t_sem) * 1000.0
+        if not offer_first:
+            self._offer(frame, index, timing)
         return replace(update, timing_ms=timing)
+
+    def _offer(self, frame: NDArray[np.uint8], index: int, timing: dict[str, float]) -> None:
+        """Offer the frame to the semantic loop; ``timing["semantic"]`` is set only
+        on frames the loop took (in replay: the backend's time on this frame)."""
+        if self.schedule is None:
+            return
+        t_sem = time.perf_counter()
+        if self.schedule.submit(frame, index, self._context_for_backend()):
+            timing["semantic"] = (time.perf_counter() - t_sem) * 1000.0
 
     def _semantic_only(self, index: int, timestamp: float, start: Pose, semantic_valid: bool,
                        proposal: SemanticProposal | None, timing: dict[str, float],

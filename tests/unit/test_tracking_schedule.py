@@ -45,7 +45,7 @@ def test_replay_requests_every_k_frames_and_delivers_d_frames_later_once() -> No
         p = sched.poll(i)
         if p is not None:
             got[i] = p.frame
-        sched.submit(FRAME, i, MotionContext(("Trachea",)))
+        assert sched.submit(FRAME, i, MotionContext(("Trachea",))) == (i % 4 == 0)
     assert [c[0] for c in backend.calls] == [0, 4, 8]
     assert got == {3: 0, 7: 4, 11: 8}
 
@@ -63,9 +63,9 @@ def test_live_keeps_one_frame_in_flight_and_drops_the_rest() -> None:
     gate = threading.Event()
     backend = FakeBackend(wait=gate)
     sched = LiveSchedule(backend)
-    sched.submit(FRAME, 0, None)
+    assert sched.submit(FRAME, 0, None)
     for i in range(1, 6):   # backend busy: not queued
-        sched.submit(FRAME, i, None)
+        assert not sched.submit(FRAME, i, None)
     assert sched.skipped == 5
     assert sched.poll(6) is None
     gate.set()
