@@ -54,6 +54,33 @@ MIN_INCIDENCE_COS = 0.03
 """Floor of cos(incidence) in a response (walls seen at grazing angles)."""
 
 
+def response_along_rays(response: DepthResponse, distance: NDArray[np.floating],
+                        directions: NDArray[np.floating], faces: NDArray[np.integer],
+                        face_normals: NDArray[np.floating], ray_cos: NDArray[np.floating]
+                        ) -> NDArray[np.float64]:
+    """The value of ``response`` for N rays that hit (or missed) a mesh.
+
+    Args:
+        distance: (N,) distance along each ray to the wall, mm (already capped).
+        directions: (N, 3) unit ray directions, same frame as ``face_normals``.
+        faces: (N,) index of the face hit, -1 where none (incidence term 1 there).
+        face_normals: (F, 3) unit normals of the mesh's faces.
+        ray_cos: (N,) cosine of each ray's angle to the optical axis.
+    Returns:
+        (N,) ``d^a · max(cos incidence, MIN_INCIDENCE_COS)^b · ray_cos^c``.
+    """
+    a, b, c = response
+    q = np.asarray(distance, dtype=np.float64) ** a
+    if b != 0.0:
+        hit = faces >= 0
+        cos = np.ones(len(q))
+        cos[hit] = np.abs(np.einsum("ij,ij->i", face_normals[faces[hit]], directions[hit]))
+        q = q * np.maximum(cos, MIN_INCIDENCE_COS) ** b
+    if c != 0.0:
+        q = q * np.asarray(ray_cos, dtype=np.float64) ** c
+    return q
+
+
 class DepthEstimator(Protocol):
     """frame -> relative depth.
 

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.perception.base import MIN_INCIDENCE_COS, Z_DEPTH_RESPONSE, DepthResponse
+from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, response_along_rays
 
 FloatArray = NDArray[np.float64]
 
@@ -86,19 +86,9 @@ class DepthRenderer:
         dirs = np.einsum("nij,mj->nmi", rot, self.rays).reshape(-1, 3)
         origins = np.repeat(pos, m, axis=0)
         dist, prim = self._raycaster.cast(origins, dirs)
-        dist = np.minimum(dist.reshape(n, m), self.max_depth / self.rays[None, :, 2])
-        a, b, c = self.response
-        if self.response == Z_DEPTH_RESPONSE:
-            q = dist * self.rays[None, :, 2]
-        else:
-            q = dist ** a if a != 1.0 else dist.copy()
-            if b != 0.0:
-                hit = prim >= 0
-                cos = np.ones(len(dirs))
-                cos[hit] = np.abs(np.einsum("ij,ij->i", self._normals[prim[hit]], dirs[hit]))
-                q *= np.maximum(cos, MIN_INCIDENCE_COS).reshape(n, m) ** b
-            if c != 0.0:
-                q *= self.rays[None, :, 2] ** c
+        dist = np.minimum(dist, np.tile(self.max_depth / self.rays[:, 2], n))
+        q = response_along_rays(self.response, dist, dirs, prim, self._normals,
+                                np.tile(self.rays[:, 2], n))
         h, w = self.shape
         return q.reshape(n, h, w).astype(np.float32)
 

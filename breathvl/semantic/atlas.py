@@ -53,11 +53,11 @@ from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import (
-    MIN_INCIDENCE_COS,
     Z_DEPTH_RESPONSE,
     DepthEstimator,
     DepthResponse,
     check_frame,
+    response_along_rays,
 )
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
@@ -291,11 +291,9 @@ class AtlasBackend:
         depth_response``, d the distance along the ray (mm, misses ``_MAX_DEPTH``),
         through :meth:`_describe`. Chunks run on parallel threads (Embree and numpy
         release the GIL)."""
-        a_exp, b_exp, c_exp = self.depth_response
         rays = self._rays
         caster = self.amap.raycaster
         normals = np.asarray(self.amap.mesh.face_normals, dtype=np.float64)
-        ray_term = rays[:, 2] ** c_exp
         out = np.empty((len(rotations), len(rays)), dtype=np.float32)
 
         def one(start: int) -> None:
@@ -303,13 +301,9 @@ class AtlasBackend:
             dirs = np.einsum("nij,mj->nmi", rot, rays).reshape(-1, 3)
             origins = np.repeat(positions[start:start + chunk], len(rays), axis=0)
             dist, prim = caster.cast(origins, dirs)
-            q = np.minimum(dist, _MAX_DEPTH) ** a_exp
-            if b_exp != 0.0:
-                hit = prim >= 0
-                cos = np.ones(len(dirs))
-                cos[hit] = np.abs(np.einsum("ij,ij->i", normals[prim[hit]], dirs[hit]))
-                q = q * np.maximum(cos, MIN_INCIDENCE_COS) ** b_exp
-            desc, _ = self._describe(q.reshape(len(rot), -1) * ray_term[None, :])
+            q = response_along_rays(self.depth_response, np.minimum(dist, _MAX_DEPTH), dirs,
+                                    prim, normals, np.tile(rays[:, 2], len(rot)))
+            desc, _ = self._describe(q.reshape(len(rot), -1))
             out[start:start + chunk] = desc
 
         caster.cast(positions[:1], rotations[:1, :, 2])  # commits the BVH once
