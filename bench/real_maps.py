@@ -13,34 +13,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from breathvl.airway.real_sources import map_build_arguments, real_data_dir
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-REAL = Path(os.environ.get("BREATHVL_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
+REAL = real_data_dir()
 
 
 def sources() -> dict[str, list[str]]:
     """name -> the ``breathvl map build`` input arguments."""
-    aic = REAL / "ai-copilot-siliconmodel3"
-    out: dict[str, list[str]] = {
-        "ai-copilot": ["--mesh", str(aic / "AirwayModel_Peach_siliconmodel3.vtk"),
-                       "--centerlines", *sorted(str(p) for p in (aic / "centerlines").glob("*.obj"))],
-    }
-    for i in range(1, 6):
-        out[f"lidc-patient{i}"] = ["--segmentation",
-                                   str(REAL / "med-mpd-lidc" / f"Patient{i}" / "bronchialTree.nii.gz")]
-    out["liquidfun"] = ["--segmentation", str(REAL / "liquidfun-airway" / "model.npz"),
-                        "--spacing", "0.5", "--orientation", "auto"]
-    out["chaste"] = ["--centerlines",
-                     str(REAL / "chaste-testsubject002" / "TestSubject002MajorAirways.vtu")]
-    out["fraxinus"] = ["--mesh", str(REAL / "fraxinus-bronchoscopyar" / "bronch_converted_by_assimp.obj")]
-    return out
+    return map_build_arguments(REAL)
 
 
 def run(cmd: list[str]) -> tuple[int, str, float]:

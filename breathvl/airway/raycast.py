@@ -17,6 +17,19 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 
+def z_depth_image(raycaster: RayCaster, position: FloatArray, rotation: FloatArray,
+                  rays: FloatArray, width: int, height: int) -> NDArray[np.float32]:
+    """(height, width) float32 z-depth (mm along the optical axis, 0 where no surface
+    is hit) seen from a camera at ``position`` with camera-to-world ``rotation``.
+
+    ``rays``: (height*width, 3) unit rays through the pixel centres in the camera frame
+    (``Intrinsics.pixel_rays()``), row-major. What the renderer writes to depth.npz.
+    """
+    dist, _ = raycaster.cast(np.broadcast_to(position, rays.shape), rays @ rotation.T)
+    z = np.where(np.isfinite(dist), dist * rays[:, 2], 0.0)
+    return z.reshape(height, width).astype(np.float32)
+
+
 class RayCaster:
     """First-hit queries on one triangle mesh (mm)."""
 

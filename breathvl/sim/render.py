@@ -31,7 +31,7 @@ import trimesh
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from breathvl.airway.raycast import RayCaster
+from breathvl.airway.raycast import RayCaster, z_depth_image
 from breathvl.errors import RenderingUnavailable
 from breathvl.geometry import Intrinsics, Pose
 
@@ -219,11 +219,8 @@ class BronchoscopeRenderer:
         """(H, W) z-depth at ``pose`` through each pixel centre, mm (0 where nothing is
         hit); undistorted pinhole."""
         k = self.intrinsics
-        rays = self._rays.reshape(-1, 3)
-        dist, _ = self._raycaster.cast(np.broadcast_to(pose.position, rays.shape),
-                                       rays @ pose.rotation.T)
-        z = np.where(np.isfinite(dist), dist * rays[:, 2], 0.0)
-        return z.reshape(k.height, k.width).astype(np.float32)
+        return z_depth_image(self._raycaster, pose.position, pose.rotation,
+                             self._rays.reshape(-1, 3), k.width, k.height)
 
     def radiance(self, pose: Pose) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Linear radiance (H, W, 3) and z-depth (H, W) at ``pose`` (pinhole, undistorted)."""
