@@ -6,7 +6,7 @@ OUT ?= out
 PYTEST_ARGS ?=
 PROTOS := $(wildcard protos/breathvl/v1/*.proto)
 
-.PHONY: setup demo up down status protos test lint unit bench clean help
+.PHONY: setup demo up down status protos test lint unit bench models clean help
 
 help:
 	@echo "make setup   - Debian packages + .venv with pinned Python packages (idempotent)"
@@ -17,9 +17,14 @@ help:
 	@echo "make down    - stop exactly what make up started; make status - what runs"
 	@echo "make protos  - regenerate breathvl/v1 (the wire code) from protos/ (grpcio-tools)"
 	@echo "make test    - lint (ruff, mypy) and the whole test suite"
+	@echo "make models  - retrain the shipped perception models from scratch (cases, torch"
+	@echo "               training, ONNX export + cards, held-out evaluation) -> $(OUT)/models,"
+	@echo "               copied into breathvl/perception/models"
 	@echo "make bench   - timed measurements, printed, not asserted: case generation speed;"
 	@echo "               every tracking method on five cached phantom cases; the Track"
-	@echo "               stream's frame rate against the library's -> $(OUT)/bench/"
+	@echo "               stream's frame rate against the library's; perception with and"
+	@echo "               without the learned models (held-out metrics, tracking), and the"
+	@echo "               models on real bronchoscope video (a picture) -> $(OUT)/bench/"
 
 setup:
 	@bash scripts/setup.sh
@@ -53,6 +58,11 @@ bench: setup
 	$(BIN)/python bench/case_generation.py --frames 1000 --out $(OUT)/bench
 	$(BIN)/python bench/tracking.py --out $(OUT)/bench
 	$(BIN)/python bench/stack_throughput.py --out $(OUT)/bench
+	$(BIN)/python bench/perception.py --out $(OUT)/bench
+	$(BIN)/python bench/real_video_perception.py --out $(OUT)/bench/real-video
+
+models: setup
+	$(BIN)/breathvl models train --out $(OUT)/models --ship breathvl/perception/models
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -67,7 +67,7 @@ services:
     environment:
       <<: *env
       BREATHVL_PERCEPTION_PORT: "50052"
-      BREATHVL_DEPTH_BACKEND: ${BREATHVL_DEPTH_BACKEND:-shading}
+      BREATHVL_DEPTH_BACKEND: ${BREATHVL_DEPTH_BACKEND:-auto}
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "python", "-m", "services.common.healthcheck", "50052"]

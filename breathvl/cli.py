@@ -261,11 +261,15 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="atlas", help="semantic backend (default atlas)")
     p.add_argument("--no-motion-context", action="store_true",
                    help="do not give the semantic backend the motion context (ablation)")
-    p.add_argument("--depth-backend", choices=["shading", "onnx"], default="shading",
-                   help="relative depth estimator (default shading)")
-    p.add_argument("--depth-model", default=None, help="ONNX depth model (with its .json card)")
+    p.add_argument("--depth-backend", choices=["auto", "shading", "onnx"], default="auto",
+                   help="relative depth estimator (default auto: onnx when --depth-model "
+                        "is given, else shading; onnx alone takes the shipped model)")
+    p.add_argument("--depth-model", default=None,
+                   help="ONNX depth model (with its .json card), or 'shipped' for the "
+                        "shipped one; default none")
     p.add_argument("--landmark-model", default=None,
-                   help="ONNX landmark model (with its .json card); default: lumens only")
+                   help="ONNX landmark model (with its .json card), or 'shipped' for the "
+                        "shipped one; default none: lumens only")
     p.add_argument("--providers", default=None,
                    help="onnxruntime execution providers, comma-separated "
                         "(default CPUExecutionProvider)")
@@ -441,6 +445,100 @@ def _cmd_vqa_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- perception --------------------------------------------------------------------
+def _add_perception(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    pe = sub.add_parser("perception", help="the perception backends alone (depth, landmarks)")
+    psub = pe.add_subparsers(dest="perception_command", required=True, metavar="COMMAND")
+
+    ev = psub.add_parser(
+        "eval", help="depth and landmark metrics and latency of every available backend",
+        description="Run every available perception backend over the frames with ground "
+                    "truth of each case and write OUT/perception.json and OUT/perception.md "
+                    "(the table, also printed). Depth backends: shading, and onnx when a "
+                    "depth model is given or shipped; AbsRel and delta<1.25 after median "
+                    "scaling, against depth.npz or, without it, the ray cast of the map at "
+                    "the ground-truth pose. Landmark backends: lumens (named after the "
+                    "branches visible from the ground-truth pose: an upper bound of the "
+                    "tracker's), and onnx when a landmark model is given or shipped; F1@0.1 "
+                    "and F1@1. Latency p50/p95 per call, ms, under the keys depth/shading, "
+                    "depth/onnx, landmarks/lumens, landmarks/onnx.")
+    ev.add_argument("--cases", type=Path, nargs="+", required=True, help="case folders")
+    ev.add_argument("--out", type=Path, required=True, help="output folder")
+    ev.add_argument("--depth-model", type=Path, default=None,
+                    help="ONNX depth model (card beside it); default the shipped one")
+    ev.add_argument("--landmark-model", type=Path, default=None,
+                    help="ONNX landmark model (card beside it); default the shipped one")
+    ev.add_argument("--no-shipped", action="store_true",
+                    help="do not fall back to the shipped models (onnx backends only with "
+                         "--depth-model / --landmark-model)")
+    ev.add_argument("--frames", type=int, default=None,
+                    help="use at most the first N frames of each case (default all)")
+    ev.add_argument("--providers", default=None, metavar="P1,P2",
+                    help="onnxruntime execution providers, comma-separated, in priority "
+                         "order (default CPUExecutionProvider); an unavailable one is an error")
+    ev.set_defaults(func=_cmd_perception_eval)
+
+
+def _cmd_perception_eval(args: argparse.Namespace) -> int:
+    from breathvl.perception.evaluation import evaluate_perception, parse_providers
+
+    evaluate_perception(args.cases, args.out, depth_model=args.depth_model,
+                        landmark_model=args.landmark_model, shipped=not args.no_shipped,
+                        frames=args.frames, providers=parse_providers(args.providers),
+                        progress=True)
+    print((args.out / "perception.md").read_text())
+    print(f"perception metrics -> {args.out / 'perception.json'}")
+    return 0
+
+
+# ---- models ------------------------------------------------------------------------
+def _add_models(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    mo = sub.add_parser("models", help="train the shipped perception models (needs the "
+                                       "train extra: torch)")
+    msub = mo.add_subparsers(dest="models_command", required=True, metavar="COMMAND")
+    tr = msub.add_parser(
+        "train", help="generate cases, train, export, evaluate (and ship) both models",
+        description="Generate the training and held-out cases (phantoms and maps built from "
+                    "the real airway data), train the depth and landmark networks, export "
+                    "them to ONNX (checked against torch) with their model cards, evaluate "
+                    "them with `breathvl perception eval` on the held-out cases and, with "
+                    "--ship, copy them into the library. Every stage is cached in --out: "
+                    "a rerun resumes. Needs `pip install -e .[train]` (torch, CPU).")
+    tr.add_argument("--out", type=Path, required=True, help="work folder (cases, checkpoints)")
+    tr.add_argument("--ship", type=Path, default=None,
+                    help="copy the models and cards here (make models: "
+                         "breathvl/perception/models)")
+    tr.add_argument("--no-real", action="store_true",
+                    help="phantoms only (no ../shared/data/real)")
+    tr.add_argument("--depth-epochs", type=int, default=None, help="override the depth epochs")
+    tr.add_argument("--landmark-epochs", type=int, default=None,
+                    help="override the landmark epochs")
+    tr.set_defaults(func=_cmd_models_train)
+
+
+def _cmd_models_train(args: argparse.Namespace) -> int:
+    try:
+        from breathvl.training.pipeline import ModelsSettings, build_models
+    except ImportError as err:
+        raise BreathVLError(f"breathvl models needs the train extra ({err}); install it with "
+                            "pip install -e '.[train]'") from None
+    from dataclasses import replace
+
+    from breathvl.training.cases import default_plan
+
+    cfg = ModelsSettings(plan=default_plan(real=not args.no_real))
+    if args.depth_epochs is not None:
+        cfg = replace(cfg, depth=replace(cfg.depth, epochs=args.depth_epochs))
+    if args.landmark_epochs is not None:
+        cfg = replace(cfg, landmarks=replace(cfg.landmarks, epochs=args.landmark_epochs))
+    summary = build_models(args.out, args.ship, cfg)
+    print(f"models in {summary['total_s']:.0f} s: " + ", ".join(
+        f"{k} {v:.0f} s" for k, v in summary["timing_s"].items()))
+    for p in summary["shipped"]:
+        print(f"shipped -> {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="breathvl",
@@ -454,6 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval(sub)
     _add_track(sub)
     _add_vqa(sub)
+    _add_perception(sub)
+    _add_models(sub)
     return parser
 
 

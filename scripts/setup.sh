@@ -34,7 +34,8 @@ want=$(cat pyproject.toml clients/python/pyproject.toml scripts/setup.sh | sha25
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing Python packages into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[dev]"
+  # the train extra (torch, CPU) too: the tests train and export a tiny model
+  .venv/bin/python -m pip install -q -e ".[dev,train]"
   # pyrender pins PyOpenGL 3.1.0, which breaks OSMesa; its other dependencies are in
   # pyproject.toml, so install it alone.
   .venv/bin/python -m pip install -q --no-deps "pyrender==0.1.45"

@@ -10,7 +10,9 @@ Backends:
   configurable); suppress specular highlights (pixels far above their smoothed
   neighbourhood are replaced by it); smooth; then depth = 1/sqrt(I) with I floored
   at a fraction of its robust maximum, which caps the depth of black lumens.
-- ``onnx``: a model file that follows docs/model-card.md (breathvl.perception.onnx_models).
+- ``onnx``: a model file that follows docs/model-card.md (breathvl.perception.onnx_models);
+  the library ships one trained by ``make models`` (breathvl.perception.shipped).
+- ``auto`` (the default): ``onnx`` with the configured or shipped model, else ``shading``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import DepthEstimator, DepthResponse, check_frame
 
@@ -99,15 +100,14 @@ class ShadingDepthEstimator:
 
 def make_depth_estimator(backend: str, intrinsics: Intrinsics, model: str | Path | None = None,
                          providers: list[str] | None = None) -> DepthEstimator:
-    """The depth estimator named ``backend`` (``shading`` or ``onnx``)."""
-    if backend == "shading":
-        if model is not None:
-            raise BreathVLError("the shading depth backend takes no model file")
-        return ShadingDepthEstimator(intrinsics)
-    if backend == "onnx":
-        if model is None:
-            raise BreathVLError("the onnx depth backend needs a model file (--depth-model)")
-        from breathvl.perception.onnx_models import OnnxDepthEstimator
+    """The depth estimator named ``backend`` (``auto``, ``shading`` or ``onnx``; see
+    :func:`breathvl.perception.shipped.resolve_depth` for which model ``auto`` and a
+    model-less ``onnx`` take)."""
+    from breathvl.perception.shipped import resolve_depth
 
-        return OnnxDepthEstimator(model, providers=providers)  # type: ignore[no-any-return]
-    raise BreathVLError(f"unknown depth backend {backend!r}; known: shading, onnx")
+    name, path = resolve_depth(backend, model)
+    if name == "shading":
+        return ShadingDepthEstimator(intrinsics)
+    from breathvl.perception.onnx_models import OnnxDepthEstimator
+
+    return OnnxDepthEstimator(path, providers=providers)  # type: ignore[no-any-return, arg-type]

@@ -92,6 +92,17 @@ def create_session(model_path: str | Path, providers: Sequence[Provider] | None 
     return session
 
 
+def resize_to_input(frame: NDArray[np.uint8], spec: InputSpec) -> NDArray[np.uint8]:
+    """The (H, W, 3) uint8 frame resized to the model input's ``spec.width`` x
+    ``spec.height`` (cv2.INTER_AREA), the first step of :func:`preprocess`; training
+    data is resized by this same function."""
+    h, w = frame.shape[:2]
+    if (w, h) == (spec.width, spec.height):
+        return frame
+    return np.asarray(cv2.resize(frame, (spec.width, spec.height),
+                                 interpolation=cv2.INTER_AREA), np.uint8)
+
+
 def preprocess(frame: NDArray[np.uint8], spec: InputSpec,
                dtype: type[np.floating[Any]] = np.float32) -> NDArray[np.floating[Any]]:
     """The model input tensor of an RGB frame, as ``spec`` says.
@@ -104,11 +115,7 @@ def preprocess(frame: NDArray[np.uint8], spec: InputSpec,
         (1, 3, spec.height, spec.width) for NCHW or (1, spec.height, spec.width, 3)
         for NHWC: ``(pixel * scale - mean[c]) / std[c]`` in ``spec.color`` order.
     """
-    h, w = frame.shape[:2]
-    img: NDArray[np.uint8] = frame
-    if (w, h) != (spec.width, spec.height):
-        img = np.asarray(cv2.resize(frame, (spec.width, spec.height),
-                                    interpolation=cv2.INTER_AREA), np.uint8)
+    img = resize_to_input(frame, spec)
     if spec.color == "BGR":
         img = img[..., ::-1]
     x = img.astype(np.float32) * np.float32(spec.scale)

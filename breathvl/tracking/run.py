@@ -23,6 +23,7 @@ from breathvl.io.case import FrameEstimate, LandmarkModel, read_camera, write_re
 from breathvl.io.video import count_frames, read_frames
 from breathvl.perception.base import DepthEstimator, LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
+from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.registration.optimizer import make_optimizer
 from breathvl.semantic.backend import SemanticBackend
 from breathvl.tracking.methods import Method, get_method
@@ -43,8 +44,9 @@ class TrackOptions:
         backend: semantic backend name.
         backend_options: passed to the backend's constructor (for ``semantic-only``
             with the atlas and no options: ``AtlasSettings.for_self_context()``).
-        depth_backend, depth_model: depth estimator (``shading`` or ``onnx`` + file).
-        landmark_model: optional ONNX landmark model file.
+        depth_backend, depth_model: depth estimator (``auto``, ``shading`` or ``onnx``
+            + file; :func:`breathvl.perception.shipped.resolve_depth`).
+        landmark_model: optional ONNX landmark model file, or ``shipped``.
         providers: onnxruntime execution providers.
         optimizer: ``powell`` or ``batched``; ``max_evaluations`` its budget.
         settings: tracker settings.
@@ -57,7 +59,7 @@ class TrackOptions:
     delay: int | None = None
     backend: str = "atlas"
     backend_options: dict[str, Any] = field(default_factory=dict)
-    depth_backend: str = "shading"
+    depth_backend: str = "auto"
     depth_model: str | None = None
     landmark_model: str | None = None
     providers: list[str] | None = None
@@ -112,10 +114,11 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     depth: DepthEstimator = make_depth_estimator(options.depth_backend, intrinsics,
                                                  options.depth_model, options.providers)
     landmarks: LandmarkDetector | None = None
-    if options.landmark_model is not None:
+    landmark_model = resolve_landmark_model(options.landmark_model)
+    if landmark_model is not None:
         from breathvl.perception.landmarks import OnnxLandmarkDetector
 
-        landmarks = OnnxLandmarkDetector(options.landmark_model, providers=options.providers)
+        landmarks = OnnxLandmarkDetector(landmark_model, providers=options.providers)
     schedule: SemanticSchedule | None = None
     if method.semantic:
         from breathvl.semantic.backend import make_backend

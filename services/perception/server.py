@@ -14,6 +14,7 @@ import grpc
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
+from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.perception.stage import LocalPerception
 from breathvl.v1 import perception_pb2, perception_pb2_grpc
 from services.common import wire
@@ -32,10 +33,11 @@ class PerceptionServicer(perception_pb2_grpc.PerceptionServicer):
         self.settings = settings
         self._by_camera: BuildCache[LocalPerception] = BuildCache(16)
         self._landmarks: LandmarkDetector | None = None
-        if settings.landmark_model:
+        landmark_model = resolve_landmark_model(settings.landmark_model)
+        if landmark_model is not None:
             from breathvl.perception.landmarks import OnnxLandmarkDetector
 
-            self._landmarks = OnnxLandmarkDetector(settings.landmark_model,
+            self._landmarks = OnnxLandmarkDetector(landmark_model,
                                                    providers=settings.providers())
         # fail at start, not on the first frame, for a bad backend or model file
         self.perception_for(Intrinsics.default_bronchoscope())

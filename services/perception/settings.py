@@ -10,16 +10,20 @@ from services.common.settings import CommonSettings
 class PerceptionSettings(CommonSettings):
     """Attributes:
         perception_port: gRPC port.
-        depth_backend: ``shading`` (no weights) or ``onnx`` (needs ``depth_model``).
-        depth_model: ONNX depth model file (its model card beside it).
-        landmark_model: optional ONNX landmark model file.
+        depth_backend: ``auto`` (the default: ``onnx`` when ``depth_model`` is set,
+            else ``shading``), ``shading`` (no weights) or ``onnx`` (``depth_model``,
+            or the shipped model when unset).
+        depth_model: ONNX depth model file (its model card beside it), or
+            ``shipped``; unset = none.
+        landmark_model: optional ONNX landmark model file, or ``shipped``; unset =
+            none (lumens only).
         onnx_providers: comma-separated onnxruntime execution providers
             (e.g. ``CUDAExecutionProvider,CPUExecutionProvider``); empty = CPU.
         workers: concurrent requests.
     """
 
     perception_port: int = Field(default=50052, ge=0, le=65535)
-    depth_backend: str = "shading"
+    depth_backend: str = "auto"
     depth_model: str | None = None
     landmark_model: str | None = None
     onnx_providers: str = ""

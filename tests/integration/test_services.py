@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import grpc
@@ -16,6 +17,8 @@ import redis
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import InvalidAirwayMap
 from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.model_card import load_card
+from breathvl.perception.shipped import shipped_model_path
 from breathvl.semantic.backend import register_backend
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
@@ -79,14 +82,44 @@ def _serve(add: object, name: str) -> tuple[object, grpc.Channel]:
     return server, channel(f"127.0.0.1:{server.port}")
 
 
-def test_perception_answers_depth_and_refuses_a_wrong_size() -> None:
-    servicer = PerceptionServicer(PerceptionSettings())
+@contextmanager
+def _perception(settings: PerceptionSettings) -> Iterator[perception_pb2_grpc.PerceptionStub]:
+    """A perception server on a free loopback port, and a stub to it."""
+    servicer = PerceptionServicer(settings)
     server, ch = _serve(lambda s: perception_pb2_grpc.add_PerceptionServicer_to_server(servicer, s),
                         "breathvl.v1.Perception")
     try:
-        stub = perception_pb2_grpc.PerceptionStub(ch)
-        frame = np.full((64, 64, 3), 120, np.uint8)
-        frame[24:40, 24:40] = 20  # a dark lumen
+        yield perception_pb2_grpc.PerceptionStub(ch)
+    finally:
+        server.stop()  # type: ignore[attr-defined]
+        ch.close()
+
+
+def _lumen_frame() -> np.ndarray:
+    frame = np.full((64, 64, 3), 120, np.uint8)
+    frame[24:40, 24:40] = 20  # a dark lumen
+    return frame
+
+
+def test_perception_serves_the_shipped_models_when_configured() -> None:
+    """``shipped`` names the shipped models; by default neither is used (shading, lumens)."""
+    with _perception(PerceptionSettings(depth_model="shipped", landmark_model="shipped")) as stub:
+        res = stub.Perceive(perception_pb2.PerceiveRequest(
+            image=wire.encode_image(_lumen_frame()), camera=wire.intrinsics_to_proto(K)),
+            timeout=10)
+        depth = wire.depth_from_proto(res.depth)
+        assert res.depth_backend == "onnx"
+        assert depth.shape == (64, 64) and (depth > 0).all()
+        card = load_card(shipped_model_path("landmarks"), "landmarks")
+        assert [m.name for m in res.landmarks] == list(card.output.names)
+    default = PerceptionServicer(PerceptionSettings())
+    assert default._landmarks is None
+    assert default.perception_for(K).name == "shading"
+
+
+def test_perception_answers_depth_and_refuses_a_wrong_size() -> None:
+    frame = _lumen_frame()
+    with _perception(PerceptionSettings()) as stub:
         res = stub.Perceive(perception_pb2.PerceiveRequest(
             image=wire.encode_image(frame), camera=wire.intrinsics_to_proto(K)), timeout=10)
         depth = wire.depth_from_proto(res.depth)
@@ -98,9 +131,6 @@ def test_perception_answers_depth_and_refuses_a_wrong_size() -> None:
                 timeout=10)
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         assert "64x50" in (err.value.details() or "")
-    finally:
-        server.stop()  # type: ignore[attr-defined]
-        ch.close()
 
 
 def test_registration_unknown_patient_is_not_found(store: MapStore, small_map: AirwayMap) -> None:
