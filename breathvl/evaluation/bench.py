@@ -40,10 +40,11 @@ def _machine() -> dict[str, Any]:
             "cpus": os.cpu_count(), "python": platform.python_version()}
 
 
-def _pooled(values: list[float]) -> dict[str, float | None]:
-    if not values:
+def p50_p95(values: Sequence[float]) -> dict[str, float | None]:
+    """{``p50``, ``p95``} of ``values`` (numpy's linear percentiles; None when empty)."""
+    if len(values) == 0:
         return {"p50": None, "p95": None}
-    a = np.asarray(values)
+    a = np.asarray(values, dtype=np.float64)
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))}
 
 
@@ -99,7 +100,7 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             "per_case": per_case,
             "mean": {k: agg[k]["mean"] if k in agg else None for k in METRIC_KEYS},
             "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
-            "timing_ms": {s: _pooled(v) for s, v in stages.items()},
+            "timing_ms": {s: p50_p95(v) for s, v in stages.items()},
             "fps": frames / wall if wall > 0 else None,
         }
     out.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,8 @@ Backends:
   at a fraction of its robust maximum, which caps the depth of black lumens.
 - ``onnx``: a model file that follows docs/model-card.md (breathvl.perception.onnx_models);
   the library ships one trained by ``make models`` (breathvl.perception.shipped).
-- ``auto`` (the default): ``onnx`` with the configured or shipped model, else ``shading``.
+- ``auto`` (the default): ``onnx`` when a model file (or ``shipped``) is configured, else
+  ``shading``.
 """
 
 from __future__ import annotations
@@ -110,4 +111,5 @@ def make_depth_estimator(backend: str, intrinsics: Intrinsics, model: str | Path
         return ShadingDepthEstimator(intrinsics)
     from breathvl.perception.onnx_models import OnnxDepthEstimator
 
-    return OnnxDepthEstimator(path, providers=providers)  # type: ignore[no-any-return, arg-type]
+    assert path is not None  # resolve_depth gives onnx only with a model file
+    return OnnxDepthEstimator(path, providers=providers)  # type: ignore[no-any-return]

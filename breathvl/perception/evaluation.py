@@ -81,6 +81,7 @@ from numpy.typing import NDArray
 from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.airway.raycast import z_depth_image
 from breathvl.errors import BreathVLError, InvalidCase
+from breathvl.evaluation.bench import p50_p95
 from breathvl.evaluation.evaluate import aggregate_metrics, write_metrics
 from breathvl.evaluation.landmark_metrics import (
     BETAS,
@@ -233,11 +234,7 @@ def lumen_candidates(amap: AirwayMap, pose: Pose, intrinsics: Intrinsics, branch
 
 def latency_summary(values_ms: Sequence[float]) -> dict[str, Any]:
     """{``p50``, ``p95``: ms (numpy's linear percentiles; None when empty), ``n``: calls}."""
-    if not len(values_ms):
-        return {"p50": None, "p95": None, "n": 0}
-    a = np.asarray(values_ms, dtype=np.float64)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
-            "n": int(len(a))}
+    return {**p50_p95(values_ms), "n": len(values_ms)}
 
 
 def summarize_cases(per_case: Mapping[str, Mapping[str, Any]], keys: Sequence[str]

@@ -13,14 +13,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnxruntime as ort
 import torch
 from numpy.typing import NDArray
 from torch import nn
 
 from breathvl.errors import BreathVLError
 from breathvl.perception.model_card import CARD_FORMAT_VERSION, card_path, parse_card, sha256_of
-from breathvl.perception.onnx_models import preprocess
+from breathvl.perception.onnx_models import create_session, preprocess
 from breathvl.training.dataset import INPUT_SPEC
 from breathvl.training.train import to_input
 
@@ -49,7 +48,7 @@ def verify_export(net: nn.Module, path: Path, images: NDArray[np.uint8],
     """Run the ONNX model (onnxruntime, CPU, through the card's own preprocessing) and
     the torch model on ``images`` ((N, S, S, 3) uint8); returns the largest absolute
     difference. Raises ExportMismatch beyond ``atol + rtol * |torch|``."""
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sess = create_session(path)  # CPU, as the library loads models
     name = sess.get_inputs()[0].name
     worst = 0.0
     net.eval()

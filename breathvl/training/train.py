@@ -129,8 +129,7 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 Loss = Callable[[torch.Tensor, Samples, NDArray[np.int64]], torch.Tensor]
 
 
-def depth_loss(out: torch.Tensor, data: Samples, idx: NDArray[np.int64],
-               settings: TrainSettings | None = None) -> torch.Tensor:
+def depth_loss(out: torch.Tensor, data: Samples, idx: NDArray[np.int64]) -> torch.Tensor:
     return scale_invariant_loss(out, torch.from_numpy(data.depth[idx]))
 
 
