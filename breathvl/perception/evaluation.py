@@ -100,7 +100,7 @@ from breathvl.perception.base import (
 )
 from breathvl.perception.depth import ShadingDepthEstimator
 from breathvl.perception.lumens import LumenDetector, assign_branches
-from breathvl.perception.shipped import shipped_model
+from breathvl.perception.shipped import configured_model, shipped_model
 from breathvl.semantic.consistency import keep_landmarks
 from breathvl.tracking.tracker import TrackerSettings
 
@@ -427,10 +427,10 @@ def parse_providers(text: str | None) -> list[str] | None:
 
 
 def resolve_model(task: str, given: str | Path | None, shipped: bool) -> Path | None:
-    """The model file of ``task``: ``given``, else the shipped one when ``shipped``
-    (None when nothing is shipped)."""
+    """The model file of ``task``: ``given`` (a path, or ``shipped``), else the shipped
+    one when ``shipped`` (None when nothing is shipped)."""
     if given is not None:
-        return Path(given)
+        return configured_model(given, task)
     return shipped_model(task) if shipped else None
 
 

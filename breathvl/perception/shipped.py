@@ -32,7 +32,7 @@ SHIPPED = "shipped"
 ``BREATHVL_DEPTH_MODEL``, ``BREATHVL_LANDMARK_MODEL``) that means the shipped model."""
 
 
-def _configured(model: str | Path | None, task: str) -> Path | None:
+def configured_model(model: str | Path | None, task: str) -> Path | None:
     """The model file a setting names: None for none, the shipped one for ``shipped``."""
     from breathvl.errors import BreathVLError
 
@@ -63,7 +63,7 @@ def resolve_depth(backend: str, model: str | Path | None) -> tuple[str, Path | N
 
     if backend not in ("auto", "shading", "onnx"):
         raise BreathVLError(f"unknown depth backend {backend!r}; known: auto, shading, onnx")
-    given = _configured(model, "depth")
+    given = configured_model(model, "depth")
     if backend == "shading":
         if given is not None:
             raise BreathVLError("the shading depth backend takes no model file "
@@ -84,4 +84,4 @@ def resolve_landmark_model(model: str | Path | None) -> Path | None:
     """The landmark model file to use: None or empty = none (lumens only, the default:
     on the held-out cases the lumen detector is the better landmark source),
     ``shipped`` = the shipped model (BreathVLError when there is none), else the path."""
-    return _configured(model, "landmarks")
+    return configured_model(model, "landmarks")

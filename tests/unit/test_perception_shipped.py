@@ -63,3 +63,13 @@ def test_landmark_model_is_off_unless_asked_for(models_dir: Path) -> None:
     path = _ship(models_dir, "landmarks")
     assert resolve_landmark_model("shipped") == path
     assert resolve_landmark_model("/h/lmk.onnx") == Path("/h/lmk.onnx")
+
+
+def test_perception_eval_reads_shipped_as_the_shipped_model_too(models_dir: Path) -> None:
+    from breathvl.perception.evaluation import resolve_model
+
+    path = _ship(models_dir, "depth")
+    assert resolve_model("depth", "shipped", shipped=False) == path
+    assert resolve_model("depth", None, shipped=True) == path
+    assert resolve_model("depth", None, shipped=False) is None
+    assert resolve_model("depth", "/h/d.onnx", shipped=True) == Path("/h/d.onnx")
