@@ -465,9 +465,11 @@ def _add_perception(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     ev.add_argument("--cases", type=Path, nargs="+", required=True, help="case folders")
     ev.add_argument("--out", type=Path, required=True, help="output folder")
     ev.add_argument("--depth-model", type=Path, default=None,
-                    help="ONNX depth model (card beside it); default the shipped one")
+                    help="ONNX depth model (card beside it), or 'shipped'; default the "
+                         "shipped one")
     ev.add_argument("--landmark-model", type=Path, default=None,
-                    help="ONNX landmark model (card beside it); default the shipped one")
+                    help="ONNX landmark model (card beside it), or 'shipped'; default the "
+                         "shipped one")
     ev.add_argument("--no-shipped", action="store_true",
                     help="do not fall back to the shipped models (onnx backends only with "
                          "--depth-model / --landmark-model)")
