@@ -1,49 +1,12 @@
-"""Evaluation: the metrics of SPEC.md ("Metrics"), per-case evaluation, HTML reports.
+"""Harnesses above the tracker: the benchmark (:mod:`~breathvl.evaluation.bench`),
+the perception evaluation (:mod:`~breathvl.evaluation.perception`) and the HTML
+reports (:mod:`~breathvl.evaluation.report`).
 
-Library functions here take in-memory values (numpy arrays, :class:`~breathvl.geometry.Pose`,
-:class:`~breathvl.io.case.Case` / :class:`~breathvl.io.case.Result`); only
-:func:`evaluate_folders` and the report writers touch the file system.
+The metrics themselves (SPEC.md, "Metrics") and the per-case evaluation live in
+:mod:`breathvl.metrics`, below perception, so that tracking and every harness can
+use them.
 """
 
-from breathvl.evaluation.branch_metrics import BranchMetrics, branch_metrics, depth_errors
-from breathvl.evaluation.evaluate import (
-    aggregate_metrics,
-    evaluate,
-    evaluate_folders,
-    format_metrics_table,
-)
-from breathvl.evaluation.landmark_metrics import (
-    LandmarkCounts,
-    landmark_f1,
-    landmark_threshold_px,
-    match_landmarks,
-)
 from breathvl.evaluation.report import write_case_report, write_report
-from breathvl.evaluation.trajectory_metrics import (
-    TrajectoryMetrics,
-    rotation_errors_deg,
-    success_rate,
-    trajectory_metrics,
-    translation_errors_mm,
-)
 
-__all__ = [
-    "BranchMetrics",
-    "LandmarkCounts",
-    "TrajectoryMetrics",
-    "aggregate_metrics",
-    "branch_metrics",
-    "depth_errors",
-    "evaluate",
-    "evaluate_folders",
-    "format_metrics_table",
-    "landmark_f1",
-    "landmark_threshold_px",
-    "match_landmarks",
-    "rotation_errors_deg",
-    "success_rate",
-    "trajectory_metrics",
-    "translation_errors_mm",
-    "write_case_report",
-    "write_report",
-]
+__all__ = ["write_case_report", "write_report"]

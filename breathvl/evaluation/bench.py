@@ -26,9 +26,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from breathvl.evaluation.evaluate import METRIC_KEYS, aggregate_metrics
+from breathvl.metrics.evaluate import METRIC_KEYS, aggregate_metrics
+from breathvl.metrics.summary import summarize_values
 from breathvl.tracking.run import TrackOptions, track_case
 
 NO_CONTEXT = "/no-context"
@@ -38,14 +37,6 @@ STAGES = ("perception", "registration", "semantic", "frame")
 def _machine() -> dict[str, Any]:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "python": platform.python_version()}
-
-
-def p50_p95(values: Sequence[float]) -> dict[str, float | None]:
-    """{``p50``, ``p95``} of ``values`` (numpy's linear percentiles; None when empty)."""
-    if len(values) == 0:
-        return {"p50": None, "p95": None}
-    a = np.asarray(values, dtype=np.float64)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))}
 
 
 def _stage_values(result_dir: Path) -> dict[str, list[float]]:
@@ -100,7 +91,7 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             "per_case": per_case,
             "mean": {k: agg[k]["mean"] if k in agg else None for k in METRIC_KEYS},
             "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
-            "timing_ms": {s: p50_p95(v) for s, v in stages.items()},
+            "timing_ms": {s: summarize_values(v) for s, v in stages.items()},
             "fps": frames / wall if wall > 0 else None,
         }
     out.mkdir(parents=True, exist_ok=True)

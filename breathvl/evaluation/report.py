@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from breathvl.airway.io import load_case_map
 from breathvl.errors import BreathVLError
-from breathvl.evaluation.evaluate import match_frames, metric_rows, trajectory_errors
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import Case, FrameEstimate, Result
+from breathvl.metrics.evaluate import match_frames, metric_rows, trajectory_errors
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +54,7 @@ img { max-width: 100%; height: auto; }
 # ---- loading, degrading gracefully -------------------------------------------------
 def _load_map(case: Case) -> tuple[Any | None, str | None]:
     try:
-        return case.load_map(), None
+        return load_case_map(case), None
     except (BreathVLError, OSError) as e:
         return None, f"airway map not shown: {e}"
 
@@ -371,7 +372,7 @@ def write_report(case: Case, result: Result, metrics: dict[str, Any],
     rendered at the estimated pose.
 
     Args:
-        metrics: the dict of :func:`breathvl.evaluation.evaluate`.
+        metrics: the dict of :func:`breathvl.metrics.evaluate.evaluate`.
         out_path: the ``.html`` file to write (parent folders are created).
     Raises:
         InvalidCase: the result does not match the case (see ``match_frames``).
@@ -451,3 +452,19 @@ def write_case_report(case: Case, out_path: str | Path) -> Path:
     page = _page(f"BREATH-VL case: {case.path.name}",
                  f"case {case.path} · ground truth only (no result yet)", sections)
     return _write(out_path, page)
+
+
+def write_folder_report(case_dir: str | Path, result_dir: str | Path | None,
+                        out_path: str | Path, metrics: dict[str, Any] | None = None) -> Path:
+    """The report of the case folder ``case_dir``: of the result folder
+    ``result_dir`` against it (``metrics`` evaluated when None), or of the ground
+    truth alone when ``result_dir`` is None. Returns the page's path."""
+    from breathvl.io.case import read_case, read_result
+    from breathvl.metrics.evaluate import evaluate
+
+    case = read_case(case_dir)
+    if result_dir is None:
+        return write_case_report(case, out_path)
+    result = read_result(result_dir)
+    return write_report(case, result, evaluate(case, result) if metrics is None else metrics,
+                        out_path)

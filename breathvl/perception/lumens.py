@@ -3,10 +3,9 @@
 The scope carries its own light, so brightness falls off with distance: the wall
 nearby is bright and the openings of the branches ahead are dark, darker the deeper
 they go. :class:`LumenDetector` finds them as a hierarchy of dark regions and tracks
-them over frames; :func:`assign_branches` and :class:`LumenBranchTracker` name them
-after the airway tree's branches projected at the current pose estimate (the
-BronchoTrack idea), which makes them landmarks for the registration
-(``source = "lumen"``).
+them over frames; :func:`breathvl.perception.lumen_naming.assign_branches` names
+them after the airway tree's branches, which makes them landmarks for the
+registration.
 
 Pixels: frame pixels, origin at the top-left pixel's corner (pixel (i, j) has its
 centre at x = j + 0.5, y = i + 0.5).
@@ -14,16 +13,15 @@ centre at x = j + 0.5, y = i + 0.5).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from breathvl.perception.base import LandmarkDetection, NamedPoint, check_frame
+from breathvl.perception.base import check_frame
 
 DEFAULT_LEVELS: tuple[float, ...] = (0.60, 0.45, 0.30, 0.20, 0.10)
 
@@ -355,171 +353,3 @@ def _solidity(contour: NDArray[np.int32], area: float) -> float:
     hull = cv2.convexHull(contour)
     hull_area = float(cv2.contourArea(hull)) + 0.5 * float(cv2.arcLength(hull, True)) + 1.0
     return min(1.0, float(area) / hull_area)
-
-
-# -- naming lumens after branches -------------------------------------------------------
-
-
-Candidate = NamedPoint
-"""A branch's landmark projected into the frame (e.g. ``VisibleLandmark``)."""
-
-
-def age_factor(age: int) -> float:
-    """Trust in a lumen track seen in ``age`` frames: 1 - 0.5**age (0.5 for a new one,
-    0.875 after three frames, -> 1)."""
-    return 1.0 - 0.5 ** max(int(age), 0)
-
-
-def _distances(lumens: Sequence[Lumen], candidates: Sequence[Candidate]) -> NDArray[np.float64]:
-    a = np.array([[lu.x, lu.y] for lu in lumens], dtype=np.float64).reshape(-1, 2)
-    b = np.array([[c.x, c.y] for c in candidates], dtype=np.float64).reshape(-1, 2)
-    out: NDArray[np.float64] = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
-    return out
-
-
-def _gate_sigma(image_size: tuple[int, int], max_distance_fraction: float,
-                sigma_fraction: float | None) -> tuple[float, float]:
-    w, h = image_size
-    gate = max_distance_fraction * min(w, h)
-    sigma = (sigma_fraction * min(w, h)) if sigma_fraction is not None else gate / 2.0
-    return gate, max(sigma, 1e-9)
-
-
-def _match(cost: NDArray[np.float64], allowed: NDArray[np.bool_]) -> list[tuple[int, int]]:
-    if cost.size == 0 or not allowed.any():
-        return []
-    big = float(np.abs(cost[allowed]).max()) * 10.0 + 1e6
-    c = np.where(allowed, cost, big)
-    rows, cols = linear_sum_assignment(c)
-    return [(int(r), int(k)) for r, k in zip(rows, cols, strict=True) if allowed[r, k]]
-
-
-def assign_branches(lumens: Sequence[Lumen], candidates: Sequence[Candidate],
-                    image_size: tuple[int, int], max_distance_fraction: float = 0.25,
-                    sigma_fraction: float | None = None) -> list[LandmarkDetection]:
-    """Name lumens after the candidate branches projected nearest to them, one-to-one.
-
-    Args:
-        lumens: this frame's lumens (frame pixels).
-        candidates: objects with ``.name, .x, .y`` (frame pixels, corner origin),
-            e.g. ``AirwayMap.visible_branches(pose, intrinsics)`` at the current pose
-            estimate, usually restricted to the children of the current branch.
-        image_size: (width, height) of the frame, px.
-        max_distance_fraction: gate, as a fraction of min(width, height): a lumen
-            farther than this from a candidate is never matched to it.
-        sigma_fraction: σ of the match quality, fraction of min(width, height);
-            None = half the gate.
-    Returns:
-        One detection per matched pair (Hungarian assignment on the pixel distance),
-        at the lumen's position, ``source = "lumen"``, visibility
-        ``exp(-d² / 2σ²) * age_factor(lumen.age)``.
-    """
-    if not lumens or not candidates:
-        return []
-    gate, sigma = _gate_sigma(image_size, max_distance_fraction, sigma_fraction)
-    d = _distances(lumens, candidates)
-    out = []
-    for i, j in _match(d, d <= gate):
-        lu, ca = lumens[i], candidates[j]
-        q = math.exp(-d[i, j] ** 2 / (2.0 * sigma * sigma))
-        out.append(LandmarkDetection(name=ca.name, x=lu.x, y=lu.y,
-                                     visibility=q * age_factor(lu.age), source="lumen"))
-    return out
-
-
-@dataclass
-class _Votes:
-    scores: dict[str, float] = field(default_factory=dict)
-    missed: int = 0
-
-
-class LumenBranchTracker:
-    """Names tracked lumens after branches, keeping a lumen's name over frames.
-
-    Evidence: every frame, the stateless one-to-one match of :func:`assign_branches`
-    (distance only). Each lumen track keeps a vote per branch name: every frame its
-    votes decay by ``decay`` and the name of its stateless match gains the match
-    quality ``q = exp(-d² / 2σ²)``.
-
-    Decision: the Hungarian assignment on the cost
-    ``d² / 2σ² - prior_weight * log p`` with the track's prior for the name
-    ``p = (vote[name] + pseudo_count) / (total votes + pseudo_count)`` (1 for every
-    name of a track without votes, so a new track is named by distance alone), gated
-    at ``max_distance_fraction`` of min(W, H) like the evidence.
-
-    So a lumen keeps its name when the projected candidates jitter or swap for a
-    frame or two (the pose estimate wobbles), and takes the new name once the
-    evidence has pointed there for a few frames in a row (the old votes decay). The
-    votes of a track unseen for more than ``forget_after`` frames are dropped.
-    Detections: at the lumen's position, ``source = "lumen"``, visibility
-    ``q * age_factor(age)`` with ``q`` the quality of the decided match.
-    """
-
-    def __init__(self, max_distance_fraction: float = 0.25, sigma_fraction: float | None = None,
-                 decay: float = 0.8, pseudo_count: float = 0.1, prior_weight: float = 1.0,
-                 forget_after: int = 5) -> None:
-        if not 0.0 <= decay < 1.0:
-            raise ValueError(f"decay must be in [0, 1), got {decay}")
-        if pseudo_count <= 0.0:
-            raise ValueError(f"pseudo_count must be > 0, got {pseudo_count}")
-        self.max_distance_fraction = float(max_distance_fraction)
-        self.sigma_fraction = sigma_fraction
-        self.decay = float(decay)
-        self.pseudo_count = float(pseudo_count)
-        self.prior_weight = float(prior_weight)
-        self.forget_after = int(forget_after)
-        self._votes: dict[int, _Votes] = {}
-
-    def reset(self) -> None:
-        """Forget every vote."""
-        self._votes = {}
-
-    def votes(self, track_id: int) -> dict[str, float]:
-        """The current votes of a track (a copy; empty for an unknown track)."""
-        v = self._votes.get(track_id)
-        return dict(v.scores) if v is not None else {}
-
-    def update(self, lumens: Sequence[Lumen], candidates: Sequence[Candidate],
-               image_size: tuple[int, int]) -> list[LandmarkDetection]:
-        """Name this frame's lumens (from ``LumenDetector.detect``) after ``candidates``.
-
-        Args and result as :func:`assign_branches`; the votes are updated.
-        """
-        present = {lu.track_id for lu in lumens}
-        for tid in list(self._votes):
-            v = self._votes[tid]
-            for name in v.scores:
-                v.scores[name] *= self.decay
-            if tid in present:
-                v.missed = 0
-            else:
-                v.missed += 1
-                if v.missed > self.forget_after:
-                    del self._votes[tid]
-        if not lumens or not candidates:
-            return []
-        gate, sigma = _gate_sigma(image_size, self.max_distance_fraction, self.sigma_fraction)
-        d = _distances(lumens, candidates)
-        allowed = d <= gate
-        nll = d ** 2 / (2.0 * sigma * sigma)
-        prior = np.zeros_like(d)
-        for i, lu in enumerate(lumens):
-            tv = self._votes.get(lu.track_id)
-            if tv is None or not tv.scores:
-                continue
-            total = sum(tv.scores.values()) + self.pseudo_count
-            for j, ca in enumerate(candidates):
-                p = (tv.scores.get(ca.name, 0.0) + self.pseudo_count) / total
-                prior[i, j] = -self.prior_weight * math.log(p)
-        decided = _match(nll + prior, allowed)
-        for i, j in _match(d, allowed):  # the evidence of this frame alone
-            tv = self._votes.setdefault(lumens[i].track_id, _Votes())
-            name = candidates[j].name
-            tv.scores[name] = tv.scores.get(name, 0.0) + math.exp(-float(nll[i, j]))
-        out = []
-        for i, j in decided:
-            lu, ca = lumens[i], candidates[j]
-            q = math.exp(-float(nll[i, j]))
-            out.append(LandmarkDetection(name=ca.name, x=lu.x, y=lu.y,
-                                         visibility=q * age_factor(lu.age), source="lumen"))
-        return out

@@ -52,8 +52,7 @@ def resolve_depth(backend: str, model: str | Path | None) -> tuple[str, Path | N
 
     ``auto`` (the default everywhere): ``onnx`` when a model file is configured
     (a path, or ``shipped``), else the classical ``shading``. The default is not the
-    shipped model because the tracking benchmark does not favour it (README,
-    "Perception models"). ``onnx`` without a model uses the shipped one; ``shading``
+    shipped model because the tracking benchmark does not favour it (docs/perception-models.md). ``onnx`` without a model uses the shipped one; ``shading``
     takes no model.
 
     Raises BreathVLError for an unknown backend, ``onnx`` with no model at all,

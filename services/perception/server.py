@@ -11,13 +11,13 @@ import time
 
 import grpc
 
+from breathvl import wire
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.perception.stage import LocalPerception
 from breathvl.v1 import perception_pb2, perception_pb2_grpc
-from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import Server, start_server
 from services.common.lru import BuildCache

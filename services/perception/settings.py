@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from breathvl.perception.providers import parse_providers
 from services.common.settings import CommonSettings
 
 
@@ -30,5 +31,5 @@ class PerceptionSettings(CommonSettings):
     workers: int = Field(default=4, ge=1, le=64)
 
     def providers(self) -> list[str] | None:
-        names = [p.strip() for p in self.onnx_providers.split(",") if p.strip()]
-        return names or None
+        """``onnx_providers`` as a list (None = CPU, when it names none)."""
+        return parse_providers(self.onnx_providers, blank_is_default=True)

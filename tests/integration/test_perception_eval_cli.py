@@ -21,6 +21,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from breathvl.airway.io import load_case_map
 from breathvl.cli import main
 from breathvl.io.case import read_case
 
@@ -161,12 +162,12 @@ def test_lumens_named_at_the_true_pose_find_the_carina_landmarks(
 
 # -- ground-truth depth by ray casting ----------------------------------------------------
 def test_ray_cast_ground_truth_equals_depth_npz(depth_case: Path, tmp_path: Path) -> None:
-    from breathvl.perception.evaluation import GroundTruthDepth
+    from breathvl.evaluation.perception import GroundTruthDepth
 
     case = read_case(depth_case)
     stack = np.load(depth_case / "depth.npz")["depth"].astype(np.float32)
     no_npz = read_case(_linked_copy(depth_case, tmp_path / "case11", skip=("depth.npz",)))
-    gt = GroundTruthDepth(no_npz, no_npz.load_map())
+    gt = GroundTruthDepth(no_npz, load_case_map(no_npz))
     assert gt.source == "ray cast"
     for i in (0, 20, 44):
         cast = gt(i, case.poses_gt[i])
@@ -235,7 +236,7 @@ def test_onnx_backends_appear_and_are_scored(depth_case: Path, tmp_path: Path,
 def test_shipped_depth_model_is_used_unless_no_shipped(
         depth_case: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import breathvl.perception.evaluation as pe
+    import breathvl.evaluation.perception as pe
 
     model = constant_depth_model(tmp_path / "depth.onnx")
     monkeypatch.setattr(pe, "shipped_model", lambda task: model if task == "depth" else None)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from breathvl.perception.evaluation import evaluate_perception
+from breathvl.evaluation.perception import evaluate_perception
 from breathvl.perception.model_card import load_card
 from breathvl.perception.shipped import shipped_model, shipped_model_path
 from breathvl.sim.case import CaseSettings, generate_case

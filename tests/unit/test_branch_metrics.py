@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from breathvl.evaluation.branch_metrics import branch_metrics, depth_errors
+from breathvl.metrics.branch_metrics import branch_metrics, depth_errors
 
 
 def test_macro_scores_of_a_hand_worked_confusion():

@@ -14,13 +14,6 @@ from scipy.spatial.transform import Rotation
 
 from breathvl.cli import main
 from breathvl.errors import InvalidCase, RenderingUnavailable
-from breathvl.evaluation.evaluate import (
-    METRIC_KEYS,
-    aggregate_metrics,
-    evaluate,
-    evaluate_folders,
-    format_metrics_table,
-)
 from breathvl.evaluation.report import write_case_report, write_report
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import (
@@ -34,6 +27,13 @@ from breathvl.io.case import (
     write_result,
 )
 from breathvl.io.tum import write_tum
+from breathvl.metrics.evaluate import (
+    METRIC_KEYS,
+    aggregate_metrics,
+    evaluate,
+    evaluate_folders,
+    format_metrics_table,
+)
 
 FPS = 10.0
 K = Intrinsics(fx=100.0, fy=100.0, cx=50.0, cy=50.0, width=100, height=100)  # min side 100

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from breathvl.evaluation.landmark_metrics import (
+from breathvl.metrics.landmark_metrics import (
     LandmarkCounts,
     landmark_f1,
     landmark_threshold_px,

@@ -11,21 +11,21 @@ import numpy as np
 import pytest
 
 from breathvl.errors import BreathVLError, InvalidCase
-from breathvl.evaluation.landmark_metrics import LandmarkCounts
-from breathvl.perception.base import LandmarkDetection
-from breathvl.perception.evaluation import (
+from breathvl.evaluation.perception import read_depth_npz
+from breathvl.evaluation.perception_report import format_perception
+from breathvl.evaluation.perception_scores import (
     LANDMARK_THRESHOLD,
     depth_case_scores,
     depth_errors,
-    format_perception,
     keep_confident,
     landmark_case_scores,
     landmark_frame_counts,
     latency_summary,
-    parse_providers,
-    read_depth_npz,
     summarize_cases,
 )
+from breathvl.metrics.landmark_metrics import LandmarkCounts
+from breathvl.perception.base import LandmarkDetection
+from breathvl.perception.providers import parse_providers
 from breathvl.tracking.tracker import TrackerSettings
 
 # -- depth_errors ------------------------------------------------------------------------
@@ -186,6 +186,16 @@ def test_parse_providers() -> None:
         parse_providers(" , ")
 
 
+def test_parse_providers_reads_blank_text_as_the_default_where_asked() -> None:
+    # the perception service's BREATHVL_ONNX_PROVIDERS and `breathvl track --providers`
+    assert parse_providers("", blank_is_default=True) is None
+    assert parse_providers(" , ", blank_is_default=True) is None
+    assert parse_providers("CPUExecutionProvider ,", blank_is_default=True) == [
+        "CPUExecutionProvider"]
+    with pytest.raises(BreathVLError, match="at least one provider"):
+        parse_providers("")
+
+
 def test_format_perception_shows_every_backend_and_dashes_for_missing_values() -> None:
     lm = {"f1_0.1": 0.25, "f1_1": 0.5, "precision_0.1": 1.0, "recall_0.1": math.nan,
           "precision_1": 1.0, "recall_1": 0.5, "frames": 3, "std": {"f1_0.1": 0.0}}
@@ -203,8 +213,8 @@ def test_format_perception_shows_every_backend_and_dashes_for_missing_values() -
 
 def test_pinhole_map_of_a_camera_without_distortion_is_the_identity() -> None:
     # the corner-origin K is shifted to OpenCV's centre origin: pixel (i, j) samples (j, i)
+    from breathvl.evaluation.perception_scores import pinhole_map, to_pinhole
     from breathvl.geometry import Intrinsics
-    from breathvl.perception.evaluation import pinhole_map, to_pinhole
 
     k = Intrinsics(fx=50.0, fy=50.0, cx=20.0, cy=15.0, width=40, height=30)
     mx, my = pinhole_map(k)

@@ -15,13 +15,8 @@ import pytest
 
 from breathvl.airway.map import VisibleLandmark
 from breathvl.errors import BadFrame
-from breathvl.perception.lumens import (
-    Lumen,
-    LumenBranchTracker,
-    LumenDetector,
-    age_factor,
-    assign_branches,
-)
+from breathvl.perception.lumen_naming import age_factor, assign_branches
+from breathvl.perception.lumens import Lumen, LumenDetector
 
 W, H = 240, 200
 WALL = (235, 160, 150)
@@ -174,29 +169,3 @@ def test_assign_branches_gates_far_candidates_and_scores_quality() -> None:
     assert d.source == "lumen" and d.name == "RB1"
     assert d.visibility == pytest.approx(math.exp(-25 / (2 * 25 ** 2)) * 0.5)
     assert age_factor(1) == 0.5 and age_factor(3) == 0.875
-
-
-def test_branch_tracker_keeps_a_name_through_a_brief_swap_then_follows_evidence() -> None:
-    lumens = [lumen(1, 60, 100, age=5), lumen(2, 140, 100, age=5)]
-    settled = [VisibleLandmark("RB1", 62, 100, 9.0), VisibleLandmark("RB2", 138, 100, 9.0)]
-    # projections wobble to the other side: distance alone would swap the names
-    flipped = [VisibleLandmark("RB1", 108, 100, 9.0), VisibleLandmark("RB2", 92, 100, 9.0)]
-    size = (200, 200)
-    assert {d.name: d.x for d in assign_branches(lumens, flipped, size)} == \
-        {"RB2": 60, "RB1": 140}
-
-    def names(dets: list) -> dict[str, float]:
-        return {d.name: d.x for d in dets}
-
-    tr = LumenBranchTracker()
-    for _ in range(5):
-        assert names(tr.update(lumens, settled, size)) == {"RB1": 60, "RB2": 140}
-    assert names(tr.update(lumens, flipped, size)) == {"RB1": 60, "RB2": 140}
-    assert names(tr.update(lumens, settled, size)) == {"RB1": 60, "RB2": 140}
-    flips = []
-    for _ in range(10):
-        flips.append(names(tr.update(lumens, flipped, size)) == {"RB2": 60, "RB1": 140})
-    assert not flips[0] and flips[-1]
-    assert flips.index(True) <= 5 and all(flips[flips.index(True):])
-    tr.reset()
-    assert tr.votes(1) == {}

@@ -66,7 +66,7 @@ def test_landmark_model_is_off_unless_asked_for(models_dir: Path) -> None:
 
 
 def test_perception_eval_reads_shipped_as_the_shipped_model_too(models_dir: Path) -> None:
-    from breathvl.perception.evaluation import resolve_model
+    from breathvl.evaluation.perception import resolve_model
 
     path = _ship(models_dir, "depth")
     assert resolve_model("depth", "shipped", shipped=False) == path

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from breathvl.evaluation.trajectory_metrics import (
+from breathvl.geometry import Pose
+from breathvl.io.tum import read_tum, write_tum
+from breathvl.metrics.trajectory_metrics import (
     rotation_errors_deg,
     success_rate,
     trajectory_metrics,
     translation_errors_mm,
 )
-from breathvl.geometry import Pose
-from breathvl.io.tum import read_tum, write_tum
 
 
 def _at(x: float, y: float, z: float, rot: np.ndarray | None = None) -> Pose:

@@ -1,5 +1,8 @@
 """The perception backends alone, against a case's ground truth: relative depth,
-landmarks and latency (``breathvl perception eval``).
+landmarks and latency (``breathvl perception eval``): this module runs the backends
+over the cases and writes the results; the scores are those of
+:mod:`breathvl.evaluation.perception_scores`, the tables those of
+:mod:`breathvl.evaluation.perception_report`.
 
 Frames scored: the first ``frames`` frames of each case (all when None) whose label
 has ``has_gt`` true; the others are skipped by every metric (SPEC.md). A stateful
@@ -13,33 +16,26 @@ case's ``depth.npz`` when there is one, else the ray cast of the map's mesh at t
 ground-truth pose through every pixel centre (:func:`breathvl.airway.raycast.z_depth_image`, as
 ``BronchoscopeRenderer.render_depth``, which writes depth.npz). An estimate that
 keeps the frame's distorted pixels (``undistorts`` false) is resampled to the
-pinhole view first (:func:`to_pinhole`; nothing to do for distortion-free cameras).
-Metrics (the standard monocular-depth ones), per frame over the valid pixels (ground
-truth finite and > 0, estimate finite and > 0), after median scaling
-``s = median(gt) / median(pred)``:
-
-* ``abs_rel`` = mean(|s·pred - gt| / gt);
-* ``delta1`` = share of pixels with max(s·pred / gt, gt / (s·pred)) < 1.25.
-
-A frame without a valid pixel is left out (counted in ``skipped_frames``). The
-frame values are averaged within a case; the reported value is the mean over cases
-(``std``: population std over cases; ``per_case``: each case's). Estimates are
+pinhole view first (:func:`~breathvl.evaluation.perception_scores.to_pinhole`;
+nothing to do for distortion-free cameras), then scored by ``abs_rel`` and
+``delta1`` after median scaling. Estimates are
 scored as z-depth whatever their :class:`~breathvl.perception.base.DepthResponse`
 (the shading estimate is about d^0.8 · cos(incidence)^-0.32, so part of its error is
 that it is not z-depth): the question answered is how well each backend gives the
 depth a network is trained to give.
 
 Landmark backends: ``lumens`` (:class:`~breathvl.perception.lumens.LumenDetector`
-over every frame in order, named by :func:`~breathvl.perception.lumens.
+over every frame in order, named by :func:`~breathvl.perception.lumen_naming.
 assign_branches` after the branches visible from the *ground-truth* pose, the
-candidate set of the labels (:func:`lumen_candidates`); the tracker names lumens at
+candidate set of the labels (:func:`~breathvl.evaluation.perception_scores.
+lumen_candidates`); the tracker names lumens at
 its own estimate and among fewer branches, so this is an upper bound of what the
 tracker gets from its lumens; every named lumen is kept, as the tracker does) and
 ``onnx`` (:class:`~breathvl.perception.landmarks.OnnxLandmarkDetector`) when a model
 is given or shipped, keeping detections whose visibility exceeds
 ``TrackerSettings().landmark_threshold`` (0.5, strictly, as the tracker's
 :func:`~breathvl.semantic.consistency.keep_landmarks`). Metrics: F1@β of
-:mod:`breathvl.evaluation.landmark_metrics` (one-to-one matching by name, a hit within
+:mod:`breathvl.metrics.landmark_metrics` (one-to-one matching by name, a hit within
 β·min(H, W) frame pixels), counts summed over a case's frames (micro F1 per case),
 then mean and std over cases; precision and recall likewise.
 
@@ -63,9 +59,9 @@ microseconds). Depth and onnx landmarks run on the scored frames only.
 ``OUT/perception.md`` holds the same numbers as Markdown tables.
 """
 
+
 from __future__ import annotations
 
-import math
 import time
 import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -74,178 +70,39 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.airway.map import AirwayMap, VisibleLandmark
+from breathvl.airway.io import load_case_map
+from breathvl.airway.map import AirwayMap
 from breathvl.airway.raycast import z_depth_image
-from breathvl.errors import BreathVLError, InvalidCase
-from breathvl.evaluation.bench import p50_p95
-from breathvl.evaluation.evaluate import aggregate_metrics, write_metrics
-from breathvl.evaluation.landmark_metrics import (
-    BETAS,
-    Landmark,
-    LandmarkCounts,
-    landmark_threshold_px,
-    match_landmarks,
+from breathvl.errors import InvalidCase
+from breathvl.evaluation.perception_report import format_perception
+from breathvl.evaluation.perception_scores import (
+    DEPTH_KEYS,
+    LANDMARK_KEYS,
+    LANDMARK_THRESHOLD,
+    depth_case_scores,
+    depth_errors,
+    keep_confident,
+    landmark_case_scores,
+    landmark_frame_counts,
+    latency_summary,
+    lumen_candidates,
+    pinhole_map,
+    summarize_cases,
+    to_pinhole,
 )
-from breathvl.geometry import Intrinsics, Pose
+from breathvl.geometry import Pose
 from breathvl.io.case import Case, FrameLabel, read_case
 from breathvl.io.video import read_frames
-from breathvl.perception.base import (
-    DepthEstimator,
-    LandmarkDetection,
-    LandmarkDetector,
-)
+from breathvl.metrics.evaluate import write_metrics
+from breathvl.metrics.landmark_metrics import BETAS, LandmarkCounts
+from breathvl.perception.base import DepthEstimator, LandmarkDetection, LandmarkDetector
 from breathvl.perception.depth import ShadingDepthEstimator
-from breathvl.perception.lumens import LumenDetector, assign_branches
+from breathvl.perception.lumen_naming import assign_branches
+from breathvl.perception.lumens import LumenDetector
 from breathvl.perception.shipped import configured_model, shipped_model
-from breathvl.semantic.consistency import keep_landmarks
-from breathvl.tracking.tracker import TrackerSettings
-
-LANDMARK_THRESHOLD = TrackerSettings().landmark_threshold
-"""A model landmark is kept when its visibility exceeds this (the tracker's rule)."""
-
-CANDIDATE_DISTANCE_MM = 60.0
-"""How far a branch's landmark may be to be a lumen's name: the labels' max_distance
-(:func:`breathvl.sim.labels.label_frame`)."""
-
-DELTA1_RATIO = 1.25
-DEPTH_KEYS = ("abs_rel", "delta1")
-LANDMARK_KEYS = tuple(f"{m}_{b:g}" for b in BETAS for m in ("f1", "precision", "recall"))
-"""``f1_0.1``, ``precision_0.1``, ``recall_0.1``, ``f1_1``, ``precision_1``, ``recall_1``."""
-
-
-# -- depth: pure functions ------------------------------------------------------------
-def valid_depth_mask(pred: NDArray[np.floating[Any]], gt: NDArray[np.floating[Any]]
-                     ) -> NDArray[np.bool_]:
-    """(H, W) True where both the ground truth and the estimate are finite and > 0."""
-    with np.errstate(invalid="ignore"):
-        ok: NDArray[np.bool_] = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
-    return ok
-
-
-def depth_errors(pred: NDArray[np.floating[Any]], gt: NDArray[np.floating[Any]]
-                 ) -> tuple[float, float]:
-    """(abs_rel, delta1) of one frame after median scaling (module docstring).
-
-    Args:
-        pred: (H, W) relative depth, any positive scale (larger is farther).
-        gt: (H, W) ground-truth z-depth, mm; 0 (or not finite) where unknown.
-    Returns:
-        (abs_rel >= 0, delta1 in [0, 1]); (nan, nan) when no pixel is valid.
-    Raises:
-        BreathVLError: the two maps differ in shape.
-    """
-    p = np.asarray(pred, dtype=np.float64)
-    g = np.asarray(gt, dtype=np.float64)
-    if p.shape != g.shape:
-        raise BreathVLError(f"depth estimate has shape {p.shape} but the ground truth "
-                            f"has {g.shape}")
-    ok = valid_depth_mask(p, g)
-    if not ok.any():
-        return math.nan, math.nan
-    p, g = p[ok], g[ok]
-    sp = p * (float(np.median(g)) / float(np.median(p)))
-    abs_rel = float(np.mean(np.abs(sp - g) / g))
-    delta1 = float(np.mean(np.maximum(sp / g, g / sp) < DELTA1_RATIO))
-    return abs_rel, delta1
-
-
-def depth_case_scores(frame_errors: Sequence[tuple[float, float]]) -> dict[str, Any]:
-    """A case's depth metrics from its frames' :func:`depth_errors`: the mean over the
-    frames that have a value (``abs_rel``, ``delta1``; nan when none), ``frames``
-    (frames with a value) and ``skipped_frames`` (frames without a valid pixel)."""
-    kept = [e for e in frame_errors if not (math.isnan(e[0]) or math.isnan(e[1]))]
-    a = np.asarray(kept, dtype=np.float64).reshape(-1, 2)
-    mean = a.mean(axis=0) if len(a) else np.full(2, math.nan)
-    return {"abs_rel": float(mean[0]), "delta1": float(mean[1]), "frames": len(kept),
-            "skipped_frames": len(frame_errors) - len(kept)}
-
-
-def pinhole_map(intrinsics: Intrinsics) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """cv2.remap maps taking a distorted frame-pixel image to the undistorted pinhole
-    view of the same size and K (corner-origin K shifted to OpenCV's centre origin)."""
-    k = intrinsics
-    k_cv = k.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-    mx, my = cv2.initUndistortRectifyMap(k_cv, np.asarray(k.distortion), None, k_cv,
-                                         (k.width, k.height), cv2.CV_32FC1)
-    return np.asarray(mx, np.float32), np.asarray(my, np.float32)
-
-
-def to_pinhole(depth: NDArray[np.float32],
-               maps: tuple[NDArray[np.float32], NDArray[np.float32]]) -> NDArray[np.float32]:
-    """A depth estimate in distorted frame pixels resampled to the pinhole view
-    (bilinear; 0 = invalid outside the frame)."""
-    out = cv2.remap(depth, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=0.0)
-    return np.asarray(out, dtype=np.float32)
-
-
-# -- landmarks: pure functions --------------------------------------------------------
-def _points(items: Sequence[Any]) -> list[Landmark]:
-    return [(str(it.name), float(it.x), float(it.y)) for it in items]
-
-
-def landmark_frame_counts(gt: Sequence[Any], pred: Sequence[Any], width: int, height: int
-                          ) -> dict[float, LandmarkCounts]:
-    """One frame's counts at every β of SPEC.md (``BETAS``).
-
-    Args:
-        gt, pred: objects with ``name``, ``x``, ``y`` (frame pixels, corner origin).
-        width, height: the frame's size, px (hit radius β·min(W, H)).
-    """
-    g, p = _points(gt), _points(pred)
-    return {b: match_landmarks(g, p, landmark_threshold_px(b, width, height)) for b in BETAS}
-
-
-def landmark_case_scores(counts: Mapping[float, LandmarkCounts], frames: int) -> dict[str, Any]:
-    """A case's landmark metrics from its summed counts per β: ``f1_<β>``,
-    ``precision_<β>``, ``recall_<β>`` (micro, from the sums), ``counts_<β>``
-    ({tp, fp, fn}) and ``frames``. All nan when ``frames`` is 0 (F1 would be 1)."""
-    out: dict[str, Any] = {}
-    for b in BETAS:
-        c = counts.get(b, LandmarkCounts())
-        none = frames == 0
-        out[f"f1_{b:g}"] = math.nan if none else c.f1
-        out[f"precision_{b:g}"] = math.nan if none else c.precision
-        out[f"recall_{b:g}"] = math.nan if none else c.recall
-        out[f"counts_{b:g}"] = {"tp": c.tp, "fp": c.fp, "fn": c.fn}
-    out["frames"] = frames
-    return out
-
-
-def keep_confident(detections: Sequence[LandmarkDetection],
-                   threshold: float = LANDMARK_THRESHOLD) -> list[LandmarkDetection]:
-    """The model detections the tracker would keep: visibility > ``threshold``."""
-    return keep_landmarks(list(detections), np.ones(len(detections)), threshold=threshold)
-
-
-def lumen_candidates(amap: AirwayMap, pose: Pose, intrinsics: Intrinsics, branch: str
-                     ) -> list[VisibleLandmark]:
-    """The branches a lumen may be named after at ``pose`` in ``branch``: those whose
-    landmark is visible within ``CANDIDATE_DISTANCE_MM``, other than ``branch`` and its
-    ancestors (the candidate set of the ground-truth labels)."""
-    exclude = {branch, *amap.tree.ancestors(branch)}
-    return amap.visible_branches(pose, intrinsics, max_distance=CANDIDATE_DISTANCE_MM,
-                                 exclude=exclude)
-
-
-def latency_summary(values_ms: Sequence[float]) -> dict[str, Any]:
-    """{``p50``, ``p95``: ms (numpy's linear percentiles; None when empty), ``n``: calls}."""
-    return {**p50_p95(values_ms), "n": len(values_ms)}
-
-
-def summarize_cases(per_case: Mapping[str, Mapping[str, Any]], keys: Sequence[str]
-                    ) -> dict[str, Any]:
-    """Mean over cases of each of ``keys`` (nan where no case has a value), ``std``
-    (population std over cases) and ``per_case``."""
-    agg = aggregate_metrics([{k: m[k] for k in keys} for m in per_case.values()])
-    mean = {k: agg[k]["mean"] if k in agg and agg[k]["mean"] is not None else math.nan
-            for k in keys}
-    return {**mean, "std": {k: agg[k]["std"] if k in agg else None for k in keys},
-            "per_case": {n: dict(m) for n, m in per_case.items()}}
 
 
 # -- case files -----------------------------------------------------------------------
@@ -330,8 +187,7 @@ def _load_map(case: Case) -> AirwayMap:
     missing = [f for f in ("airway.ply", "centerline.json") if not (case.path / f).is_file()]
     if missing:
         raise InvalidCase(f"case folder {case.path} lacks {', '.join(missing)} (the map)")
-    amap: AirwayMap = case.load_map()
-    return amap
+    return load_case_map(case)
 
 
 def scored_frames(labels: Sequence[FrameLabel], frames: int | None) -> int:
@@ -415,17 +271,6 @@ def evaluate_case(case: Case, depth_estimators: Mapping[str, DepthEstimator],
         ground_truth_depth=gt_depth.source)
 
 
-def parse_providers(text: str | None) -> list[str] | None:
-    """``"CUDAExecutionProvider,CPUExecutionProvider"`` -> the list (None stays None)."""
-    if text is None:
-        return None
-    out = [p.strip() for p in text.split(",") if p.strip()]
-    if not out:
-        raise BreathVLError("--providers needs at least one provider name, e.g. "
-                            "CPUExecutionProvider")
-    return out
-
-
 def resolve_model(task: str, given: str | Path | None, shipped: bool) -> Path | None:
     """The model file of ``task``: ``given`` (a path, or ``shipped``), else the shipped
     one when ``shipped`` (None when nothing is shipped)."""
@@ -447,7 +292,7 @@ def evaluate_perception(case_dirs: Sequence[str | Path], out_dir: str | Path,
             shipped one when ``shipped`` and there is one, else no onnx backend.
         frames: at most this many leading frames per case (None = all).
         providers: onnxruntime execution providers (None = CPU).
-        progress: show a progress bar (tqdm, stderr).
+        progress: show a progress bar on stderr (breathvl.progress).
     Returns:
         The content of perception.json.
     Raises:
@@ -485,10 +330,10 @@ def evaluate_perception(case_dirs: Sequence[str | Path], out_dir: str | Path,
     per_case: dict[str, CaseScores] = {}
     bar: Any = None
     if progress:
-        from tqdm import tqdm
+        from breathvl.progress import progress_bar
 
-        bar = tqdm(desc="perception eval", unit="frame",
-                   total=sum(scored_frames(c.labels, frames) for c in cases))
+        bar = progress_bar(desc="perception eval", unit="frame",
+                           total=sum(scored_frames(c.labels, frames) for c in cases))
     try:
         for name, case in zip(names, cases, strict=True):
             depth: dict[str, DepthEstimator] = {"shading": ShadingDepthEstimator(case.intrinsics)}
@@ -535,74 +380,3 @@ def evaluate_perception(case_dirs: Sequence[str | Path], out_dir: str | Path,
     write_metrics(report, out / "perception.json")
     (out / "perception.md").write_text(format_perception(report))
     return report
-
-
-# -- the tables -----------------------------------------------------------------------
-def _f(v: Any) -> str:
-    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
-
-
-def _pm(m: Mapping[str, Any], key: str) -> str:
-    std = (m.get("std") or {}).get(key)
-    return _f(m.get(key)) + ("" if std is None or not math.isfinite(std) else f" ± {std:.3f}")
-
-
-def _ms(lat: Mapping[str, Any] | None) -> str:
-    if not lat:
-        return "–"
-    return "/".join("–" if lat.get(k) is None else f"{lat[k]:.1f}" for k in ("p50", "p95"))
-
-
-def format_perception(report: Mapping[str, Any]) -> str:
-    """perception.json as Markdown: a depth table and a landmark table (mean ± std over
-    cases, frames, latency p50/p95), per-case tables when there are several cases,
-    and the notes."""
-    cases = [Path(c).name for c in report.get("cases", [])]
-    lat = report.get("latency_ms", {})
-    limit = report.get("frames_limit")
-    lines = ["# Perception backends", "",
-             f"{len(cases)} case(s): {', '.join(cases)}"
-             + ("" if limit is None else f" (first {limit} frames each)")
-             + ". Frames with ground truth (has_gt) only; mean ± std over cases.", "",
-             "## Depth (median-scaled z-depth)", "",
-             "| Backend | AbsRel ↓ | δ<1.25 ↑ | frames | skipped | latency p50/p95 ms |",
-             "|---|---|---|---|---|---|"]
-    for b, m in report["depth"].items():
-        lines.append(f"| {b} | {_pm(m, 'abs_rel')} | {_pm(m, 'delta1')} | {m['frames']} | "
-                     f"{m['skipped_frames']} | {_ms(lat.get(f'depth/{b}'))} |")
-    lines += ["", "## Landmarks", "",
-              "| Backend | F1@0.1 ↑ | F1@1 ↑ | P@0.1 | R@0.1 | P@1 | R@1 | frames | "
-              "latency p50/p95 ms |", "|---|---|---|---|---|---|---|---|---|"]
-    for b, m in report["landmarks"].items():
-        cells = " | ".join(_pm(m, k) if k.startswith("f1") else _f(m[k])
-                           for k in ("f1_0.1", "f1_1", "precision_0.1", "recall_0.1",
-                                     "precision_1", "recall_1"))
-        lines.append(f"| {b} | {cells} | {m['frames']} | {_ms(lat.get(f'landmarks/{b}'))} |")
-    if len(cases) > 1:
-        lines += ["", "## Per case", "", "| Case | Backend | AbsRel | δ<1.25 | F1@0.1 | F1@1 |",
-                  "|---|---|---|---|---|---|"]
-        for c in report["depth"]["shading"]["per_case"]:
-            for b, m in report["depth"].items():
-                d = m["per_case"][c]
-                lines.append(f"| {c} | depth/{b} | {_f(d['abs_rel'])} | {_f(d['delta1'])} | | |")
-            for b, m in report["landmarks"].items():
-                d = m["per_case"][c]
-                lines.append(f"| {c} | landmarks/{b} | | | {_f(d['f1_0.1'])} | {_f(d['f1_1'])} |")
-    gt = report.get("ground_truth_depth", {})
-    sources = ", ".join(sorted(set(gt.values()))) or "–"
-    lines += [
-        "", "Notes:", "",
-        f"- Depth ground truth: {sources} (z-depth, mm, undistorted pinhole view). Per "
-        "frame, over pixels where ground truth and estimate are finite and > 0, the "
-        "estimate is scaled by median(gt)/median(pred); AbsRel = mean |s·pred − gt|/gt, "
-        "δ<1.25 = share of pixels with max(s·pred/gt, gt/(s·pred)) < 1.25. Frames without "
-        "a valid pixel are skipped.",
-        "- Landmarks: `lumens` are named after the branches visible from the ground-truth "
-        "pose (an upper bound of the tracker's lumens); `onnx` keeps detections with "
-        f"visibility > {LANDMARK_THRESHOLD}. F1@β: one-to-one by branch name, a hit within "
-        "β·min(H, W) px; micro F1 per case (P, R: precision, recall).",
-        "- Latency: wall time per call (`depth/<backend>`: estimate on scored frames; "
-        "`landmarks/lumens`: detection and tracking on every frame; `landmarks/onnx`: "
-        f"detect on scored frames); total wall time {report.get('wall_s', 0.0):.1f} s.",
-        ""]
-    return "\n".join(lines)

@@ -29,15 +29,15 @@ from typing import Any
 import numpy as np
 
 from breathvl.errors import InvalidCase
-from breathvl.evaluation.branch_metrics import branch_metrics, depth_errors
-from breathvl.evaluation.landmark_metrics import (
+from breathvl.geometry import Pose
+from breathvl.io.case import Case, FrameEstimate, FrameLabel, Result, read_case, read_result
+from breathvl.metrics.branch_metrics import branch_metrics, depth_errors
+from breathvl.metrics.landmark_metrics import (
     Landmark,
     landmark_f1,
     landmark_threshold_px,
 )
-from breathvl.evaluation.trajectory_metrics import TrajectoryMetrics, trajectory_metrics
-from breathvl.geometry import Pose
-from breathvl.io.case import Case, FrameEstimate, FrameLabel, Result, read_case, read_result
+from breathvl.metrics.trajectory_metrics import TrajectoryMetrics, trajectory_metrics
 
 METRIC_KEYS = ("ate_trans_mm", "ate_rot_deg", "sr5", "sr10", "branch_acc", "branch_precision",
                "branch_recall", "branch_f1", "depth_mae", "depth_rmse", "lmk_f1_0.1",
