@@ -197,3 +197,18 @@ def write_built_map(out_dir: str | Path, built: BuiltMap, title: str | None = No
                    notes=notes)
     (out / "build.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return out
+
+
+def describe_built_map(built: BuiltMap, out: Path) -> list[str]:
+    """What ``breathvl map build`` prints about the map written to ``out``: the counts
+    and orientation, one line per naming warning, and where to check the names."""
+    s = built.naming.summary()
+    n = built.naming
+    lines = [f"{out}: {len(built.amap.tree)} branches, {len(built.amap.mesh.faces)} triangles; "
+             f"orientation {n.orientation} ({n.orientation_source}, "
+             f"confidence {n.orientation_confidence:.2f}); main {s.main[0]}/{s.main[1]}, "
+             f"lobar {s.lobar[0]}/{s.lobar[1]}, segmental {s.segmental[0]}/{s.segmental[1]}, "
+             f"{len(n.ambiguous)} ambiguous"]
+    lines += [f"warning: {w}" for w in n.warnings]
+    lines.append(f"check the names: open {out / 'map.html'}")
+    return lines

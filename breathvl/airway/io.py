@@ -3,6 +3,8 @@
 Meshes: STL, PLY, OBJ (trimesh); legacy VTK POLYDATA and VTK XML PolyData (.vtp) by
 breathvl.airway.vtk_formats; legacy UNSTRUCTURED_GRID .vtk and .vtu (meshio).
 
+A case folder's map (:class:`breathvl.io.case.Case`) is read by :func:`load_case_map`.
+
 ``centerline.json`` schema (version 1; extra keys are allowed and kept out of the
 library's way)::
 
@@ -37,7 +39,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import Branch, CenterlineTree
+from breathvl.airway.validation import validate_map
+from breathvl.airway.vtk_formats.legacy import (
+    is_vtk_polydata,
+    read_vtk_polydata,
+    write_vtk_polydata,
+)
+from breathvl.airway.vtk_formats.vtp import read_vtp, write_vtp
 from breathvl.errors import InvalidAirwayMap
+from breathvl.io.case import Case
 from breathvl.io.text import read_utf8
 
 MESH_SUFFIXES = (".stl", ".ply", ".obj", ".vtk", ".vtp", ".vtu", ".off", ".glb")
@@ -128,8 +138,6 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
         InvalidAirwayMap: a missing file, an unknown suffix, a corrupt file (naming
             it and the problem), no triangles.
     """
-    from breathvl.airway import vtk_formats
-
     p = Path(path)
     if not p.is_file():
         raise InvalidAirwayMap(f"mesh file {p} does not exist")
@@ -138,8 +146,8 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
         raise InvalidAirwayMap(f"{p}: unsupported mesh format {suffix!r}; "
                                f"use one of {', '.join(MESH_SUFFIXES)}")
     try:
-        if suffix == ".vtp" or vtk_formats.is_vtk_polydata(p):
-            reader = vtk_formats.read_vtp if suffix == ".vtp" else vtk_formats.read_vtk_polydata
+        if suffix == ".vtp" or is_vtk_polydata(p):
+            reader = read_vtp if suffix == ".vtp" else read_vtk_polydata
             vertices, faces = reader(p)
             mesh = trimesh.Trimesh(vertices, faces, process=False)
         elif suffix in (".vtk", ".vtu"):
@@ -175,14 +183,12 @@ def write_mesh(path: str | Path, mesh: trimesh.Trimesh) -> None:
     (:mod:`breathvl.airway.vtk_formats`, float64 points), ``.vtu`` goes through meshio,
     everything else through trimesh.
     """
-    from breathvl.airway import vtk_formats
-
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix == ".vtk":
-        vtk_formats.write_vtk_polydata(p, mesh.vertices, mesh.faces)
+        write_vtk_polydata(p, mesh.vertices, mesh.faces)
     elif suffix == ".vtp":
-        vtk_formats.write_vtp(p, mesh.vertices, mesh.faces)
+        write_vtp(p, mesh.vertices, mesh.faces)
     elif suffix == ".vtu":
         import meshio
 
@@ -205,10 +211,15 @@ def load_map(mesh_path: str | Path, centerline_path: str | Path, validate: bool 
     amap = AirwayMap(mesh, tree, dict(meta or {}, mesh=str(mesh_path),
                                        centerline=str(centerline_path)))
     if validate:
-        from breathvl.airway.validation import validate_map
-
         validate_map(amap)
     return amap
+
+
+def load_case_map(case: Case, validate: bool = False) -> AirwayMap:
+    """The AirwayMap of a case folder (``airway.ply`` + ``centerline.json``), not
+    validated unless ``validate`` (see :func:`load_map`)."""
+    return load_map(case.path / "airway.ply", case.path / "centerline.json",
+                    validate=validate)
 
 
 def save_map(directory: str | Path, amap: AirwayMap) -> None:

@@ -261,12 +261,11 @@ def map_from_polylines(mesh_path: str | Path, polyline_paths: list[str | Path],
     Raises:
         InvalidAirwayMap: unreadable inputs or a map that does not validate.
     """
-    from breathvl.airway.io import save_map
+    from breathvl.airway.io import read_mesh, save_map
     from breathvl.airway.landmarks import compute_landmarks
     from breathvl.airway.validation import validate_map
-    from breathvl.airway.vtk_formats import read_surface
 
-    mesh = read_surface(mesh_path)
+    mesh = read_mesh(mesh_path)
     polylines = [read_polyline_obj(p) for p in polyline_paths]
     tree = tree_from_polylines(polylines, mesh, orientation)
     amap = AirwayMap(mesh, tree, {"mesh": str(mesh_path),

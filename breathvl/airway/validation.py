@@ -1,11 +1,13 @@
 """Checks that an airway map is usable, and the mesh repair that is offered (never
 applied silently) when it is not.
 
-Mesh checks (:func:`check_mesh`): open edges, non-manifold edges, inconsistent
-winding, inverted faces (negative volume), degenerate and duplicate faces, several
-connected components, units that are obviously not millimetres.
+Mesh checks (:func:`find_mesh_problems`, typed; :func:`check_mesh`, their
+messages): open edges, non-manifold edges, inconsistent winding, inverted faces
+(negative volume), degenerate and duplicate faces, several connected components,
+units that are obviously not millimetres.
 
-Map checks (:func:`check_map`) add the centerline against the mesh:
+Map checks (:func:`validate_map`) add the centerline against the mesh
+(:func:`check_centerline`):
 
 - a branch is flagged when more than ``OUTSIDE_TOLERANCE`` (20 %) of its centerline
   points lie outside the lumen. A few points may graze the wall (a tight bend, the
@@ -17,11 +19,15 @@ Map checks (:func:`check_map`) add the centerline against the mesh:
 
 Centerline checks need a sound mesh: when the mesh has problems they run against
 the repaired mesh if the repair fixes it, and are skipped otherwise.
+
+The same checks on files, and the repair written to a file, are in
+:mod:`breathvl.airway.file_checks`.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 import trimesh
@@ -51,49 +57,98 @@ def _component_sizes(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.sort(np.bincount(labels))[::-1]
 
 
-def check_mesh(mesh: trimesh.Trimesh) -> list[str]:
-    """Problems of an airway surface (mm, inside = lumen, outward normals); one
-    line per problem, empty when the mesh is fine."""
-    problems: list[str] = []
+class MeshProblemKind(Enum):
+    """What is wrong with a mesh (one kind per check of :func:`find_mesh_problems`)."""
+
+    NO_TRIANGLES = "no triangles"
+    OPEN_EDGES = "open edges"
+    NON_MANIFOLD_EDGES = "non-manifold edges"
+    INCONSISTENT_WINDING = "inconsistent winding"
+    DEGENERATE_FACES = "degenerate faces"
+    DUPLICATE_FACES = "duplicate faces"
+    SEVERAL_COMPONENTS = "several components"
+    INVERTED_FACES = "inverted faces"
+    UNITS_LOOK_LIKE_METRES = "units look like metres"
+    UNITS_TOO_LARGE = "units too large"
+
+
+#: the kinds that say the units are not mm (the bounding box's size)
+UNIT_KINDS = frozenset({MeshProblemKind.UNITS_LOOK_LIKE_METRES, MeshProblemKind.UNITS_TOO_LARGE})
+#: the kinds that say the surface is not closed (it has no inside)
+OPEN_SURFACE_KINDS = frozenset({MeshProblemKind.NO_TRIANGLES, MeshProblemKind.OPEN_EDGES,
+                                MeshProblemKind.NON_MANIFOLD_EDGES})
+
+
+@dataclass(frozen=True)
+class MeshProblem:
+    """One problem of a mesh: its kind, and the line that tells the user."""
+
+    kind: MeshProblemKind
+    message: str
+
+
+def find_mesh_problems(mesh: trimesh.Trimesh) -> list[MeshProblem]:
+    """Problems of an airway surface (mm, inside = lumen, outward normals), in a
+    fixed order; empty when the mesh is fine."""
+    K = MeshProblemKind
+    problems: list[MeshProblem] = []
     if len(mesh.faces) == 0:
-        return ["mesh has no triangles"]
+        return [MeshProblem(K.NO_TRIANGLES, "mesh has no triangles")]
     counts = _edge_counts(mesh)
     n_open = int((counts == 1).sum())
     n_nonmanifold = int((counts > 2).sum())
     if n_open:
-        problems.append(f"mesh has {n_open} open edges (holes in the surface)")
+        problems.append(MeshProblem(K.OPEN_EDGES,
+                                    f"mesh has {n_open} open edges (holes in the surface)"))
     if n_nonmanifold:
-        problems.append(f"mesh has {n_nonmanifold} non-manifold edges (shared by more "
-                        "than two faces)")
+        problems.append(MeshProblem(K.NON_MANIFOLD_EDGES,
+                                    f"mesh has {n_nonmanifold} non-manifold edges (shared "
+                                    "by more than two faces)"))
     # a directed edge used twice means two neighbours disagree on the winding
     _, dcounts = np.unique(mesh.edges, axis=0, return_counts=True)
     n_flipped = int((dcounts > 1).sum())
     if n_flipped:
-        problems.append(f"mesh winding is inconsistent across {n_flipped} edges")
+        problems.append(MeshProblem(K.INCONSISTENT_WINDING,
+                                    f"mesh winding is inconsistent across {n_flipped} edges"))
     n_degen = int((mesh.area_faces <= DEGENERATE_AREA).sum())
     if n_degen:
-        problems.append(f"mesh has {n_degen} degenerate (zero-area) faces")
+        problems.append(MeshProblem(K.DEGENERATE_FACES,
+                                    f"mesh has {n_degen} degenerate (zero-area) faces"))
     n_dup = len(mesh.faces) - len(np.unique(np.sort(mesh.faces, axis=1), axis=0))
     if n_dup:
-        problems.append(f"mesh has {n_dup} duplicate faces")
+        problems.append(MeshProblem(K.DUPLICATE_FACES, f"mesh has {n_dup} duplicate faces"))
     sizes = _component_sizes(mesh)
     if len(sizes) > 1:
-        problems.append(f"mesh has {len(sizes)} connected components (faces: "
-                        f"{', '.join(str(int(s)) for s in sizes[:5])}"
-                        f"{', ...' if len(sizes) > 5 else ''}); the airway is one surface")
+        problems.append(MeshProblem(
+            K.SEVERAL_COMPONENTS,
+            f"mesh has {len(sizes)} connected components (faces: "
+            f"{', '.join(str(int(s)) for s in sizes[:5])}"
+            f"{', ...' if len(sizes) > 5 else ''}); the airway is one surface"))
     if not n_open and not n_nonmanifold and not n_flipped:
         volume = float(mesh.volume)
         if volume < 0:
-            problems.append(f"mesh faces are inverted (volume {volume:.1f} mm^3 < 0): "
-                            "normals point into the lumen instead of out of it")
+            problems.append(MeshProblem(
+                K.INVERTED_FACES,
+                f"mesh faces are inverted (volume {volume:.1f} mm^3 < 0): "
+                "normals point into the lumen instead of out of it"))
     diag = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     if diag < METRES_DIAGONAL:
-        problems.append(f"mesh bounding-box diagonal is {diag:.3g}, which looks like "
-                        "metres: scale by 1000 (--scale 1000)")
+        problems.append(MeshProblem(
+            K.UNITS_LOOK_LIKE_METRES,
+            f"mesh bounding-box diagonal is {diag:.3g}, which looks like "
+            "metres: scale by 1000 (--scale 1000)"))
     elif diag > MAX_DIAGONAL:
-        problems.append(f"mesh bounding-box diagonal is {diag:.4g} mm, too large for an "
-                        "airway: the units are not mm (micrometres? scale by 0.001)")
+        problems.append(MeshProblem(
+            K.UNITS_TOO_LARGE,
+            f"mesh bounding-box diagonal is {diag:.4g} mm, too large for an "
+            "airway: the units are not mm (micrometres? scale by 0.001)"))
     return problems
+
+
+def check_mesh(mesh: trimesh.Trimesh) -> list[str]:
+    """The messages of :func:`find_mesh_problems`: one line per problem, empty when
+    the mesh is fine."""
+    return [p.message for p in find_mesh_problems(mesh)]
 
 
 def check_centerline(tree: CenterlineTree, mesh: trimesh.Trimesh,
@@ -200,20 +255,6 @@ def _repair_hint(amap: AirwayMap) -> str:
     return f"run `breathvl map repair --mesh {src} --out OUT`"
 
 
-def check_map(amap: AirwayMap) -> list[str]:
-    """Every problem of a map (mesh, then centerline against the mesh); empty when
-    the map is fine. See the module docstring for the tolerances."""
-    problems = check_mesh(amap.mesh)
-    if not problems:
-        return check_centerline(amap.tree, amap.mesh, amap.raycaster)
-    repaired = repair_mesh(amap.mesh)
-    if check_mesh(repaired):
-        return problems + ["centerline not checked against the mesh until the mesh "
-                           "problems above are fixed"]
-    return problems + [f"{p} (checked against the repaired mesh)"
-                       for p in check_centerline(amap.tree, repaired)]
-
-
 def validate_map(amap: AirwayMap) -> None:
     """Raise InvalidAirwayMap listing every problem of ``amap``.
 
@@ -221,7 +262,8 @@ def validate_map(amap: AirwayMap) -> None:
     ``repaired`` holds the repaired mesh and the messages say how to apply the
     repair; the map itself is never changed.
     """
-    mesh_problems = check_mesh(amap.mesh)
+    found = find_mesh_problems(amap.mesh)
+    mesh_problems = [p.message for p in found]
     repaired = None
     if mesh_problems:
         candidate = repair_mesh(amap.mesh)
@@ -229,7 +271,8 @@ def validate_map(amap: AirwayMap) -> None:
             repaired = candidate
             mesh_problems = [f"{p}; {_repair_hint(amap)}" for p in mesh_problems]
         else:
-            scale = 1000.0 if any("looks like metres" in p for p in mesh_problems) else 1.0
+            scale = 1000.0 if any(p.kind is MeshProblemKind.UNITS_LOOK_LIKE_METRES
+                                  for p in found) else 1.0
             if scale != 1.0 and not check_mesh(repair_mesh(amap.mesh, scale)):
                 src = amap.meta.get("mesh", "IN")
                 mesh_problems.append(f"run `breathvl map repair --mesh {src} --scale 1000 "
@@ -245,56 +288,3 @@ def validate_map(amap: AirwayMap) -> None:
         problems = check_centerline(amap.tree, amap.mesh, amap.raycaster)
     if problems:
         raise InvalidAirwayMap(problems, repaired=repaired)
-
-
-def check_map_files(mesh_path: str | Path, centerline_path: str | Path) -> list[str]:
-    """Every problem of a mesh file and its ``centerline.json`` (reading errors
-    included, one line each); empty when the map is fine."""
-    from breathvl.airway.io import read_centerline
-    from breathvl.airway.vtk_formats import read_surface
-
-    problems: list[str] = []
-    mesh = tree = None
-    try:
-        mesh = read_surface(mesh_path)
-    except InvalidAirwayMap as e:
-        problems += e.problems
-    try:
-        tree = read_centerline(centerline_path)
-    except InvalidAirwayMap as e:
-        problems += e.problems
-    if mesh is None:
-        return problems
-    if tree is None:
-        return problems + check_mesh(mesh)
-    amap = AirwayMap(mesh, tree, {"mesh": str(mesh_path), "centerline": str(centerline_path)})
-    try:
-        validate_map(amap)
-    except InvalidAirwayMap as e:
-        problems += e.problems
-    return problems
-
-
-def repair_mesh_file(mesh_path: str | Path, out_path: str | Path, scale: float = 1.0
-                     ) -> list[str]:
-    """Repair a mesh file into ``out_path``; returns lines saying what was fixed
-    and what is left.
-
-    Raises:
-        InvalidAirwayMap: an unreadable input.
-    """
-    from breathvl.airway.io import write_mesh
-    from breathvl.airway.vtk_formats import read_surface
-
-    mesh = read_surface(mesh_path)
-    before = check_mesh(mesh)
-    repaired = repair_mesh(mesh, scale=scale)
-    after = check_mesh(repaired)
-    write_mesh(out_path, repaired)
-    lines = [f"fixed: {p}" for p in before if p not in after]
-    if scale != 1.0:
-        lines.append(f"scaled by {scale:g}")
-    lines += [f"still: {p}" for p in after]
-    lines.append(f"{len(mesh.faces)} -> {len(repaired.faces)} faces, "
-                 f"volume {float(repaired.volume):.1f} mm^3 -> {out_path}")
-    return lines

@@ -140,7 +140,8 @@ def read_camera(path: str | Path) -> tuple[Intrinsics, float]:
 
 @dataclass
 class Case:
-    """A case folder read into memory (the map and video are loaded on demand)."""
+    """A case folder read into memory (the map and video are loaded on demand: the
+    map by :func:`breathvl.airway.io.load_case_map`)."""
 
     path: Path
     intrinsics: Intrinsics
@@ -153,13 +154,6 @@ class Case:
     @property
     def video_path(self) -> Path:
         return self.path / "video.mp4"
-
-    def load_map(self, validate: bool = False) -> Any:
-        """The case's AirwayMap (airway.ply + centerline.json)."""
-        from breathvl.airway.io import load_map
-
-        return load_map(self.path / "airway.ply", self.path / "centerline.json",
-                        validate=validate)
 
 
 def read_case(path: str | Path) -> Case:

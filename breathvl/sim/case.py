@@ -13,7 +13,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from breathvl import __version__
 from breathvl.airway.io import load_map, save_map
@@ -22,6 +21,7 @@ from breathvl.errors import InvalidCase
 from breathvl.geometry import Intrinsics
 from breathvl.io.case import write_camera, write_jsonl
 from breathvl.io.tum import write_tum
+from breathvl.progress import progress_bar
 from breathvl.sim.degradations import Degrader, plan_degradations
 from breathvl.sim.labels import label_frame
 from breathvl.sim.render import BronchoscopeRenderer, auto_gain
@@ -104,7 +104,8 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
     gain = None
     t1 = time.perf_counter()
     with BronchoscopeRenderer(amap.mesh, k) as renderer:
-        for f in tqdm(range(settings.frames), desc="frames", unit="frame", disable=not progress):
+        for f in progress_bar(range(settings.frames), desc="frames", unit="frame",
+                              disable=not progress):
             pose = traj.poses[f]
             rad, depth = renderer.radiance(pose)
             target = auto_gain(rad)

@@ -1,7 +1,7 @@
 """Phantom patients: a human-like, named airway tree and its watertight surface.
 
 For a seed, :func:`generate_phantom_tree` perturbs the nominal anatomy of
-:mod:`breathvl.sim.anatomy` (lengths and radii by up to +-15 %, directions by up to
+:mod:`breathvl.airway.anatomy` (lengths and radii by up to +-15 %, directions by up to
 ``direction_jitter_deg``), bends each branch gently, and adds one to two further
 generations below every segmental bronchus, named by hierarchy (``RB1.a``,
 ``RB1.a.1``). Branches that would run into an unrelated branch are re-drawn.
@@ -22,9 +22,9 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from breathvl.airway.anatomy import NOMINAL_TREE, SEGMENTAL
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import Branch, CenterlineTree
-from breathvl.sim.anatomy import NOMINAL_TREE, SEGMENTAL
 
 FloatArray = NDArray[np.float64]
 GENERATOR_VERSION = "phantom-1"

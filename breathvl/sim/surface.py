@@ -15,10 +15,10 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 from skimage.measure import marching_cubes
-from tqdm import tqdm
 
 from breathvl.airway.tree import CenterlineTree
 from breathvl.errors import InvalidAirwayMap
+from breathvl.progress import progress_bar
 
 FloatArray = NDArray[np.float64]
 
@@ -54,8 +54,8 @@ def tree_sdf_grid(tree: CenterlineTree, voxel_size: float, blend: float = 1.2,
                                "raise voxel_size or check the units of the tree")
     far = np.float32(pad * 4)
     field = np.full(tuple(shape), far, dtype=np.float32)
-    for branch in tqdm(list(tree), desc="surface", unit="branch", disable=not progress,
-                       leave=False):
+    for branch in progress_bar(list(tree), desc="surface", unit="branch", disable=not progress,
+                               leave=False):
         p, r = branch.points, branch.radii
         blo = np.floor((p.min(axis=0) - r.max() - blend - 2 * voxel_size - origin)
                        / voxel_size).astype(int)

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from breathvl.airway.anatomy import NOMINAL_TREE
 from breathvl.airway.build import build_from_mesh, build_from_segmentation
 from breathvl.airway.io import load_map, save_map
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
 from breathvl.airway.validation import check_mesh
 from breathvl.errors import InvalidAirwayMap
-from breathvl.sim.anatomy import NOMINAL_TREE
 from breathvl.sim.phantom import generate_phantom
 
 SEED = 3

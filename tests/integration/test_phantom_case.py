@@ -18,9 +18,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from breathvl.airway.io import load_map
+from breathvl.airway.anatomy import NOMINAL_TREE, SEGMENTAL
+from breathvl.airway.io import load_case_map, load_map
 from breathvl.io.case import read_case
-from breathvl.sim.anatomy import NOMINAL_TREE, SEGMENTAL
 from breathvl.sim.case import CaseSettings, generate_case
 from breathvl.sim.phantom import PhantomSettings, generate_phantom_tree
 
@@ -134,7 +134,7 @@ def test_camera_is_inside_the_lumen_on_every_frame(heavy_case: Path, clean_case:
 
 def test_labels_are_consistent_with_poses(heavy_case: Path) -> None:
     case = read_case(heavy_case)
-    tree = case.load_map().tree
+    tree = load_case_map(case).tree
     # brute force over densely resampled centerlines, independent of CenterlineTree.closest
     samples, owners, depth = [], [], []
     for b in tree:

@@ -17,8 +17,7 @@ from breathvl.airway import io
 from breathvl.airway.landmarks import compute_landmarks
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.polylines import map_from_polylines, read_polyline_obj, tree_from_polylines
-from breathvl.airway.validation import check_map
-from breathvl.airway.vtk_formats import read_surface
+from breathvl.airway.validation import validate_map
 
 REAL = Path(os.environ.get("BREATHVL_REAL_DATA")
             or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real")
@@ -40,7 +39,7 @@ def polylines() -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def real_map(polylines) -> AirwayMap:
-    mesh = read_surface(MESH)
+    mesh = io.read_mesh(MESH)
     return AirwayMap(mesh, tree_from_polylines(polylines, mesh, "LPS"), {"mesh": str(MESH)})
 
 
@@ -62,7 +61,7 @@ def test_tree_has_one_root_and_one_leaf_per_path(real_map, polylines):
 
 
 def test_real_map_validates_with_centerline_inside(real_map):
-    assert check_map(real_map) == []
+    validate_map(real_map)  # raises on any problem
     inside = real_map.contains(np.concatenate([b.points for b in real_map.tree]))
     assert inside.mean() > 0.95
     radii = np.concatenate([b.radii for b in real_map.tree])

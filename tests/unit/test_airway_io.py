@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from breathvl.airway import io, vtk_formats
+from breathvl.airway import io
 from breathvl.airway.map import AirwayMap
-from breathvl.airway.vtk_formats import read_surface
+from breathvl.airway.vtk_formats.legacy import read_vtk_polydata, write_vtk_polydata
+from breathvl.airway.vtk_formats.vtp import VTP_BLOCK_SIZE, read_vtp, write_vtp
 from breathvl.errors import InvalidAirwayMap
 
 REAL = Path(os.environ.get("BREATHVL_REAL_DATA")
@@ -69,9 +70,9 @@ def _write_ascii_polydata(path, mesh) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def test_legacy_vtk_polydata_is_read_by_read_surface(tmp_path, small_mesh):
+def test_legacy_vtk_polydata_is_read_by_read_mesh(tmp_path, small_mesh):
     _write_ascii_polydata(tmp_path / "p.vtk", small_mesh)
-    back = read_surface(tmp_path / "p.vtk")
+    back = io.read_mesh(tmp_path / "p.vtk")
     np.testing.assert_allclose(_triangles(back), _triangles(small_mesh), atol=2e-4)
 
 
@@ -108,7 +109,7 @@ def test_missing_and_garbage_files_raise_invalid_map(tmp_path):
     (tmp_path / "g.vtk").write_text("# vtk DataFile Version 4.2\nx\nASCII\nDATASET POLYDATA\n"
                                     "POINTS 3 float\n0 0 0 1 0\n")
     with pytest.raises(InvalidAirwayMap, match="g.vtk"):
-        read_surface(tmp_path / "g.vtk")
+        io.read_mesh(tmp_path / "g.vtk")
     (tmp_path / "g.json").write_text("{not json")
     with pytest.raises(InvalidAirwayMap, match="not valid JSON"):
         io.read_centerline(tmp_path / "g.json")
@@ -186,7 +187,7 @@ def _tetra_vtp(fmt: str, byte_order: str, compressed: bool, encoding: str = "raw
 def test_vtp_reader_decodes_hand_built_binary_and_appended_arrays(
         tmp_path, fmt, byte_order, compressed, encoding):
     (tmp_path / "t.vtp").write_bytes(_tetra_vtp(fmt, byte_order, compressed, encoding))
-    vertices, faces = vtk_formats.read_vtp(tmp_path / "t.vtp")
+    vertices, faces = read_vtp(tmp_path / "t.vtp")
     np.testing.assert_array_equal(vertices, TETRA_V)
     np.testing.assert_array_equal(faces, TETRA_F)
     assert io.read_mesh(tmp_path / "t.vtp").is_watertight
@@ -217,7 +218,7 @@ ASCII_VTP = """<?xml version="1.0"?>
 
 def test_vtp_reader_reads_hand_written_ascii_with_quad_and_strip(tmp_path):
     (tmp_path / "a.vtp").write_text(ASCII_VTP)
-    vertices, faces = vtk_formats.read_vtp(tmp_path / "a.vtp")
+    vertices, faces = read_vtp(tmp_path / "a.vtp")
     assert vertices.shape == (5, 3) and vertices[4].tolist() == [0.5, 0.5, 0.25]
     # triangle; quad 1-2-3-4 fanned from 1; strip 0-1-2-3 with the odd triangle flipped
     assert faces.tolist() == [[0, 1, 4], [1, 2, 3], [1, 3, 4], [0, 1, 2], [2, 1, 3]]
@@ -226,7 +227,7 @@ def test_vtp_reader_reads_hand_written_ascii_with_quad_and_strip(tmp_path):
 def test_vtp_writer_writes_zlib_base64_float64_int64(tmp_path, small_mesh):
     from xml.etree import ElementTree as ET
 
-    vtk_formats.write_vtp(tmp_path / "t.vtp", TETRA_V, TETRA_F)
+    write_vtp(tmp_path / "t.vtp", TETRA_V, TETRA_F)
     root = ET.parse(tmp_path / "t.vtp").getroot()
     assert root.attrib["compressor"] == "vtkZLibDataCompressor"
     assert root.attrib["header_type"] == "UInt64"
@@ -244,22 +245,22 @@ def test_vtp_writer_writes_zlib_base64_float64_int64(tmp_path, small_mesh):
     np.testing.assert_array_equal(np.frombuffer(zlib.decompress(packed), "<f8").reshape(4, 3),
                                   TETRA_V)
     # a mesh of several 32 KiB blocks comes back exactly
-    vtk_formats.write_vtp(tmp_path / "m.vtp", small_mesh.vertices, small_mesh.faces)
-    assert small_mesh.vertices.nbytes > 4 * vtk_formats.VTP_BLOCK_SIZE
-    vertices, faces = vtk_formats.read_vtp(tmp_path / "m.vtp")
+    write_vtp(tmp_path / "m.vtp", small_mesh.vertices, small_mesh.faces)
+    assert small_mesh.vertices.nbytes > 4 * VTP_BLOCK_SIZE
+    vertices, faces = read_vtp(tmp_path / "m.vtp")
     np.testing.assert_array_equal(vertices, small_mesh.vertices)
     np.testing.assert_array_equal(faces, small_mesh.faces)
 
 
 @pytest.mark.parametrize("binary", [True, False])
 def test_legacy_vtk_writer_round_trip_is_exact(tmp_path, small_mesh, binary):
-    vtk_formats.write_vtk_polydata(tmp_path / "m.vtk", small_mesh.vertices, small_mesh.faces,
+    write_vtk_polydata(tmp_path / "m.vtk", small_mesh.vertices, small_mesh.faces,
                                    binary=binary)
     data = (tmp_path / "m.vtk").read_bytes()
     assert data.split(b"\n")[2] == (b"BINARY" if binary else b"ASCII")
     if binary:  # the legacy format is big-endian
         assert small_mesh.vertices.astype(">f8").tobytes() in data
-    vertices, faces = vtk_formats.read_vtk_polydata(tmp_path / "m.vtk")
+    vertices, faces = read_vtk_polydata(tmp_path / "m.vtk")
     np.testing.assert_array_equal(vertices, small_mesh.vertices)
     np.testing.assert_array_equal(faces, small_mesh.faces)
 
@@ -271,7 +272,7 @@ def test_legacy_vtk_triangle_strip_and_quad_fan(tmp_path):
         "POLYGONS 1 6\n5 0 2 4 5 1\n"
         "TRIANGLE_STRIPS 1 6\n5 0 1 2 3 4\n"
         "CELL_DATA 2\nSCALARS s float 1\nLOOKUP_TABLE default\n1 2\n")
-    vertices, faces = vtk_formats.read_vtk_polydata(tmp_path / "s.vtk")
+    vertices, faces = read_vtk_polydata(tmp_path / "s.vtk")
     assert len(vertices) == 6
     # pentagon 0-2-4-5-1 fanned from 0, then the strip with alternating winding
     assert faces.tolist() == [[0, 2, 4], [0, 4, 5], [0, 5, 1],
@@ -285,14 +286,14 @@ def test_legacy_vtk_skips_field_and_metadata_blocks(tmp_path):
         "POINTS 3 double\n0 0 0 1 0 0 0 1 0\n"
         "METADATA\nINFORMATION 1\nNAME L2_NORM_RANGE LOCATION vtkDataArray\nDATA 2 0 1\n\n"
         "POLYGONS 2 3\nOFFSETS vtktypeint64\n0 3\nCONNECTIVITY vtktypeint64\n0 1 2\n")
-    vertices, faces = vtk_formats.read_vtk_polydata(tmp_path / "f.vtk")
+    vertices, faces = read_vtk_polydata(tmp_path / "f.vtk")
     assert faces.tolist() == [[0, 1, 2]] and vertices[2].tolist() == [0, 1, 0]
 
 
 def _corrupt_cases(tmp_path, small_mesh) -> dict[str, tuple[bytes, str]]:
-    vtk_formats.write_vtp(tmp_path / "ok.vtp", small_mesh.vertices, small_mesh.faces)
+    write_vtp(tmp_path / "ok.vtp", small_mesh.vertices, small_mesh.faces)
     vtp = (tmp_path / "ok.vtp").read_bytes()
-    vtk_formats.write_vtk_polydata(tmp_path / "ok.vtk", small_mesh.vertices, small_mesh.faces)
+    write_vtk_polydata(tmp_path / "ok.vtk", small_mesh.vertices, small_mesh.faces)
     vtk = (tmp_path / "ok.vtk").read_bytes()
     appended = _tetra_vtp("appended", "LittleEndian", True)
     cut = appended.index(b"\n</AppendedData>")

@@ -11,7 +11,13 @@ from breathvl import cli
 from breathvl.airway import io
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import Branch, CenterlineTree
-from breathvl.airway.validation import check_map, check_mesh, repair_mesh, validate_map
+from breathvl.airway.validation import (
+    MeshProblemKind,
+    check_mesh,
+    find_mesh_problems,
+    repair_mesh,
+    validate_map,
+)
 from breathvl.errors import InvalidAirwayMap
 
 
@@ -23,7 +29,6 @@ def _drop_faces(mesh, idx):
 
 
 def test_sound_map_has_no_problems(small_map):
-    assert check_map(small_map) == []
     validate_map(small_map)
 
 
@@ -65,6 +70,16 @@ def test_mesh_in_metres_says_scale_by_1000_and_offers_no_silent_repair(small_map
     assert check_mesh(repair_mesh(mesh, scale=1000.0)) == []
 
 
+def test_mesh_problems_carry_their_kind_beside_the_message(small_mesh):
+    holed = _drop_faces(small_mesh.copy(), [100])
+    holed.apply_scale(0.001)  # and in metres
+    found = find_mesh_problems(holed)
+    assert [p.kind for p in found] == [MeshProblemKind.OPEN_EDGES,
+                                       MeshProblemKind.UNITS_LOOK_LIKE_METRES]
+    assert [p.message for p in found] == check_mesh(holed)
+    assert "3 open edges" in found[0].message and "looks like metres" in found[1].message
+
+
 def test_two_components_are_reported(small_mesh):
     other = small_mesh.copy()
     other.apply_translation([100.0, 0, 0])
@@ -81,7 +96,9 @@ def test_branch_outside_the_mesh_is_named(small_map):
            for b in small_map.tree]
     # LMB shifted 30 mm sideways: every point outside the lumen, still inside the box
     amap = AirwayMap(small_map.mesh, _relink(bad))
-    problems = check_map(amap)
+    with pytest.raises(InvalidAirwayMap) as e:
+        validate_map(amap)
+    problems = e.value.problems
     assert len(problems) == 1
     assert "1 of 3 branches" in problems[0] and "LMB (100 %)" in problems[0]
 
@@ -93,7 +110,9 @@ def _relink(branches):
 def test_centerline_in_another_frame_is_far_from_the_mesh(small_map):
     far = [Branch(b.name, b.parent, b.children, b.generation, b.points + 500.0, b.radii)
            for b in small_map.tree]
-    problems = check_map(AirwayMap(small_map.mesh, _relink(far)))
+    with pytest.raises(InvalidAirwayMap) as e:
+        validate_map(AirwayMap(small_map.mesh, _relink(far)))
+    problems = e.value.problems
     assert len(problems) == 1 and "far from the mesh" in problems[0]
     assert "100 %" in problems[0]
 

@@ -4,7 +4,10 @@ mesh and an unnamed centerline tree (naming is a separate step).
 - :mod:`~breathvl.airway.build.volume`: masks and their affine (NIfTI, arrays,
   voxelized meshes), cleaning.
 - :mod:`~breathvl.airway.build.surface`: marching cubes, smoothing, decimation.
-- :mod:`~breathvl.airway.build.skeleton`: skeleton, branch graph, centerline tree.
+- :mod:`~breathvl.airway.build.skeleton`: skeleton, branch graph, centerline tree
+  (the graph steps in :mod:`~breathvl.airway.build.skeleton_graph`,
+  :mod:`~breathvl.airway.build.graph_topology`, :mod:`~breathvl.airway.build.graph_geometry`
+  and :mod:`~breathvl.airway.build.branch_polylines`).
 - :mod:`~breathvl.airway.build.checks`: units, tree-likeness, lobar level.
 - :mod:`~breathvl.airway.build.pipeline`: the whole path from a file or a mesh.
 """

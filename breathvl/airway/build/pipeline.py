@@ -40,11 +40,14 @@ from breathvl.airway.landmarks import compute_landmarks
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.raycast import RayCaster
 from breathvl.airway.tree import CenterlineTree
-from breathvl.airway.validation import check_mesh, repair_mesh, validate_map
+from breathvl.airway.validation import (
+    OPEN_SURFACE_KINDS,
+    UNIT_KINDS,
+    find_mesh_problems,
+    repair_mesh,
+    validate_map,
+)
 from breathvl.errors import InvalidAirwayMap
-
-# problems of an input surface that stop a parity voxelization (check_mesh's words)
-_CLOSED_WORDS = ("open edges", "non-manifold", "no triangles")
 
 
 def _tree_summary(tree: CenterlineTree) -> dict[str, Any]:
@@ -144,12 +147,14 @@ def build_from_mesh(mesh: trimesh.Trimesh, scale: float = 1.0, orientation: str 
     m = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale,
                         np.asarray(mesh.faces), process=False)
     # a parity voxelization needs a closed surface, nothing more (trimesh's cached
-    # edge checks; check_mesh itself is slow on large meshes)
+    # edge checks; find_mesh_problems itself is slow on large meshes)
     repaired: list[str] = []
     if not (m.is_watertight and m.is_winding_consistent):
-        before = [p for p in check_mesh(m) if "bounding-box" not in p]  # units: see checks
+        before = [p.message for p in find_mesh_problems(m)
+                  if p.kind not in UNIT_KINDS]  # units: see checks
         m = repair_mesh(m)
-        after = [p for p in check_mesh(m) if any(w in p for w in _CLOSED_WORDS)]
+        # problems of an input surface that stop a parity voxelization
+        after = [p.message for p in find_mesh_problems(m) if p.kind in OPEN_SURFACE_KINDS]
         if after:
             raise InvalidAirwayMap([f"input surface: {p}" for p in after]
                                    + ["the surface must be closed to find its inside; "

@@ -19,7 +19,7 @@ import trimesh
 from scipy import ndimage
 
 from breathvl.airway.build.volume import AirwayVolume
-from breathvl.airway.validation import check_mesh
+from breathvl.airway.validation import UNIT_KINDS, find_mesh_problems
 from breathvl.errors import InvalidAirwayMap
 
 MAX_FACES = 120_000
@@ -46,7 +46,7 @@ def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 def _problems(mesh: trimesh.Trimesh) -> list[str]:
     """check_mesh's problems but its units line (the units are the tree's check,
     :mod:`breathvl.airway.build.checks`, not a surface defect)."""
-    return [p for p in check_mesh(mesh) if "bounding-box" not in p]
+    return [p.message for p in find_mesh_problems(mesh) if p.kind not in UNIT_KINDS]
 
 
 def _closed_one_piece(mesh: trimesh.Trimesh) -> bool:

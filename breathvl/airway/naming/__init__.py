@@ -23,7 +23,7 @@ Rules, in order:
    child of a named branch gets one template name (or a set: a common trunk, or
    nothing: an extra child) so that the whole tree's direction agreement is
    maximal. Priors (:mod:`.template`): the nominal anatomy of
-   :mod:`breathvl.sim.anatomy` blended with the typical vectors of the LiquidFun
+   :mod:`breathvl.airway.anatomy` blended with the typical vectors of the LiquidFun
    classification schema; the standard topology says which names a branch's
    children may carry; variants (a name with no branch of its own: RMB -> RUL,
    RML, RLL; a name one level up: RB6 from RIB) cost a penalty and are reported.

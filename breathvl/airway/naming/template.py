@@ -1,7 +1,7 @@
 """The anatomical template the names come from: the standard airway topology down
 to the segmental bronchi, with a direction prior per branch.
 
-Topology and nominal lengths: :data:`breathvl.sim.anatomy.NOMINAL_TREE` (Trachea;
+Topology and nominal lengths: :data:`breathvl.airway.anatomy.NOMINAL_TREE` (Trachea;
 RMB -> RUL (RB1-3), RIB -> RML (RB4-5), RLL (RB6-10); LMB -> LUL (LB1+2, LB3,
 LLB -> LB4-5), LLL (LB6, LB8-10)).
 
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.sim.anatomy import NOMINAL_TREE
+from breathvl.airway.anatomy import NOMINAL_TREE
 
 FloatArray = NDArray[np.float64]
 

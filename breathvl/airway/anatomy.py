@@ -1,12 +1,14 @@
-"""Nominal adult airway anatomy down to the segmental bronchi.
+"""The anatomical template: nominal adult airway anatomy down to the segmental
+bronchi (topology, lengths, radii, directions). The map builder names trees
+after it (:mod:`breathvl.airway.naming.template`) and the simulator perturbs it
+into phantoms (:mod:`breathvl.sim.phantom`).
 
 Directions are in the RAS patient frame (+x right, +y anterior, +z superior) and
 are unit-normalized on use. Lengths and radii (lumen, mm) are typical adult values
 compiled from standard bronchoscopy anatomy (trachea 10-12 cm long and 16-20 mm
 wide; right main bronchus short, wide and steep, about 25 degrees from the
 tracheal axis; left main bronchus about 4.5-5 cm long at about 45 degrees;
-lobar bronchi 8-12 mm wide; segmental bronchi 5-7 mm wide). Each phantom varies
-lengths and radii by up to +-15 % and directions by a few degrees.
+lobar bronchi 8-12 mm wide; segmental bronchi 5-7 mm wide).
 """
 
 from __future__ import annotations
@@ -69,4 +71,3 @@ NOMINAL_TREE: tuple[NominalBranch, ...] = (
 )
 
 SEGMENTAL = tuple(b.name for b in NOMINAL_TREE if b.name[:2] in ("RB", "LB"))
-LOBAR = ("RUL", "RML", "RLL", "LUL", "LLL")
