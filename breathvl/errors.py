@@ -59,3 +59,17 @@ class StageUnavailable(BreathVLError):
     def __init__(self, stage: str, message: str) -> None:
         self.stage = stage
         super().__init__(f"{stage} unavailable: {message}")
+
+
+class UnknownBackend(BreathVLError):
+    """A semantic backend name that no factory is registered for."""
+
+
+class BackendUnavailable(BreathVLError):
+    """A known semantic backend that cannot be used here (a server, model or setting
+    it needs is missing or wrong)."""
+
+
+class InvalidPrompt(BackendUnavailable):
+    """A prompt file of the ``openai`` semantic backend that cannot be used (missing,
+    not JSON, wrong fields)."""

@@ -1,14 +1,14 @@
 """The semantic loop (SPEC.md): motion context, semantic proposals, the consistency
 check, and the backends that make proposals.
 
-The embedded backend (``atlas``, :mod:`breathvl.semantic.atlas`) is loaded on demand
-by :func:`make_backend`.
+The embedded backend (``atlas``, :mod:`breathvl.semantic.atlas`) and the ``openai``
+one (:mod:`breathvl.semantic.openai`) are loaded on demand by :func:`make_backend`.
+Their exceptions (``UnknownBackend``, ``BackendUnavailable``, ``InvalidPrompt``) are
+in :mod:`breathvl.errors`.
 """
 
 from breathvl.semantic.backend import (
-    BackendUnavailable,
     SemanticBackend,
-    UnknownBackend,
     backend_names,
     make_backend,
     register_backend,
@@ -24,14 +24,12 @@ from breathvl.semantic.context import MotionContext, MotionHistory
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 
 __all__ = [
-    "BackendUnavailable",
     "ConsistencyResult",
     "MotionContext",
     "MotionHistory",
     "ProposedLandmark",
     "SemanticBackend",
     "SemanticProposal",
-    "UnknownBackend",
     "backend_names",
     "check_consistency",
     "keep_landmarks",

@@ -21,20 +21,40 @@ normalized arclength ``p`` along ``branch``, in [0, 1].
 :class:`Answer` itself checks types and required keys only: names, ranges and
 coordinates are checked against the patient's tree and the image by the backend,
 which can then say *which* check failed (unknown branch, depth out of range) rather
-than only that the answer is off-schema.
+than only that the answer is off-schema: :func:`parse_answer` does those checks and
+maps the answer to frame pixels (a :class:`ParsedAnswer`, or a :class:`Rejection`
+naming the failed check); :func:`branch_confidence` reads the model's confidence in
+its branch from the server's logprobs.
+
+The image itself is :func:`encode_frame`: the frame resized to the square model
+image and JPEG-encoded as a ``data:`` URL, as the ``openai`` backend sends it and
+``breathvl vqa export`` writes it for fine-tuning.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import base64
+import json
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from breathvl.perception.base import NamedPoint
+from breathvl.semantic.proposal import ProposedLandmark
 
 MODEL_IMAGE_SIZE = 448
 """Side of the square image the model sees, px (InternVL3.5's input, the paper's 448×448)."""
+
+MODEL_JPEG_QUALITY = 90
+"""JPEG quality of the model's image by default (the openai backend's
+``BREATHVL_VLM_JPEG_QUALITY`` default, and the VQA export's)."""
 
 SCHEMA_NAME = "brea_vl_answer"
 """``response_format.json_schema.name`` of the answer (letters, digits, ``_`` and ``-``
@@ -42,6 +62,9 @@ only, as OpenAI requires)."""
 
 SCHEMA_VERSION = 1
 """Version of the answer's fields; a prompt file names the version it was written for."""
+
+MAX_DESCRIPTION_CHARS = 400
+"""The model's description is cut to this length."""
 
 
 class AnswerLandmark(BaseModel):
@@ -140,3 +163,141 @@ def answer_from_proposal_fields(branch: str, insertion_depth: float,
         out.append(AnswerLandmark(name=str(name), x=round(mx, 1), y=round(my, 1)))
     return Answer(landmarks=out, branch=branch, insertion_depth=round(float(insertion_depth), 3),
                   description=description)
+
+
+# ---- the image the model sees -----------------------------------------------------
+def encode_frame(frame: NDArray[np.uint8], quality: int = MODEL_JPEG_QUALITY) -> str:
+    """(H, W, 3) uint8 RGB -> ``data:image/jpeg;base64,...`` of the frame resized to
+    MODEL_IMAGE_SIZE × MODEL_IMAGE_SIZE (area interpolation)."""
+    side = MODEL_IMAGE_SIZE
+    interp = cv2.INTER_AREA if min(frame.shape[:2]) >= side else cv2.INTER_LINEAR
+    small = cv2.resize(frame, (side, side), interpolation=interp)
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR),
+                            [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise RuntimeError("JPEG encoding failed")
+    return "data:image/jpeg;base64," + base64.b64encode(jpeg.tobytes()).decode("ascii")
+
+
+# ---- checking an answer ------------------------------------------------------------
+@dataclass(frozen=True)
+class ParsedAnswer:
+    """A valid answer, in frame pixels.
+
+    Attributes:
+        branch: in the tree.
+        insertion_depth: clamped to [0, 1].
+        raw_depth: the depth as answered.
+        landmarks: kept landmarks, frame pixels.
+        dropped: landmarks dropped by cause (``unknown_name``, ``outside_image``).
+        description: the model's description (cut), with a note when the depth was
+            clamped or landmarks were dropped.
+    """
+
+    branch: str
+    insertion_depth: float
+    raw_depth: float
+    landmarks: tuple[ProposedLandmark, ...]
+    dropped: dict[str, int]
+    description: str
+
+    @property
+    def depth_clamped(self) -> bool:
+        return self.raw_depth != self.insertion_depth
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """An answer that cannot be used: ``reason`` is a rejection reason of the
+    ``openai`` backend (``empty_answer``, ``malformed_json``, ``off_schema``,
+    ``unknown_branch``), ``detail`` says more, in one line."""
+
+    reason: str
+    detail: str
+
+
+def _no_constants(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
+def parse_answer(content: str | None, branch_names: frozenset[str] | set[str],
+                 frame_w: int, frame_h: int) -> ParsedAnswer | Rejection:
+    """Validate the model's ``content`` against the answer schema and the tree and map
+    it to frame pixels.
+
+    Landmark coordinates are mapped back to frame pixels (``frame_w`` × ``frame_h``);
+    landmarks with a name outside ``branch_names`` or outside the model image are
+    dropped (and counted); a branch outside ``branch_names`` rejects the answer; an
+    insertion depth outside [0, 1] is clamped and noted in the description, which
+    is cut to :data:`MAX_DESCRIPTION_CHARS`.
+    """
+    if content is None or not content.strip():
+        return Rejection("empty_answer", "the model answered nothing")
+    try:
+        doc = json.loads(content, parse_constant=_no_constants)
+    except (json.JSONDecodeError, ValueError) as e:
+        return Rejection("malformed_json", f"the answer is not JSON ({e})")
+    try:
+        answer = Answer.model_validate(doc)
+    except ValidationError as e:
+        where = ", ".join(".".join(str(p) for p in err["loc"]) or "answer"
+                          for err in e.errors()[:3])
+        return Rejection("off_schema", f"the answer does not fit the schema ({where})")
+    if answer.branch not in branch_names:
+        return Rejection("unknown_branch", f"the model answered branch {answer.branch[:40]!r}, "
+                         "which this patient's tree does not have")
+    if not math.isfinite(answer.insertion_depth):  # pydantic accepts 1e999 as inf
+        return Rejection("off_schema", "the insertion depth is not a finite number")
+    depth = min(1.0, max(0.0, answer.insertion_depth))
+    kept: list[ProposedLandmark] = []
+    dropped = {"unknown_name": 0, "outside_image": 0}
+    side = float(MODEL_IMAGE_SIZE)
+    for lm in answer.landmarks:
+        if lm.name not in branch_names:
+            dropped["unknown_name"] += 1
+        elif not (0.0 <= lm.x <= side and 0.0 <= lm.y <= side):
+            dropped["outside_image"] += 1
+        else:
+            x, y = from_model_coords(lm.x, lm.y, frame_w, frame_h)
+            kept.append(ProposedLandmark(lm.name, x, y))
+    description = " ".join(answer.description.split())[:MAX_DESCRIPTION_CHARS]
+    notes = []
+    if depth != answer.insertion_depth:
+        notes.append(f"insertion_depth {answer.insertion_depth:g} was outside [0, 1], "
+                     f"clamped to {depth:g}")
+    if sum(dropped.values()):
+        notes.append(f"dropped {dropped['unknown_name']} landmarks with unknown names and "
+                     f"{dropped['outside_image']} outside the image")
+    if notes:
+        description = (description + " " if description else "") + f"[{'; '.join(notes)}]"
+    return ParsedAnswer(answer.branch, depth, answer.insertion_depth, tuple(kept), dropped,
+                        description)
+
+
+_BRANCH_VALUE = re.compile(r'"branch"\s*:\s*"((?:[^"\\]|\\.)*)"')
+
+
+def branch_confidence(content: str, logprobs: Mapping[str, Any] | None) -> float | None:
+    """``exp(Σ logprob)`` over the tokens that spell the ``branch`` value in
+    ``content``, from an OpenAI ``choices[0].logprobs`` (``{"content": [{"token",
+    "logprob"}, ...]}``); None when there are none or they do not spell ``content``."""
+    if not logprobs or not isinstance(logprobs.get("content"), list):
+        return None
+    tokens = logprobs["content"]
+    try:
+        pieces = [str(t["token"]) for t in tokens]
+        values = [float(t["logprob"]) for t in tokens]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if "".join(pieces) != content:
+        return None
+    m = _BRANCH_VALUE.search(content)
+    if m is None:
+        return None
+    start, end = m.span(1)
+    total, pos = 0.0, 0
+    for piece, lp in zip(pieces, values, strict=True):
+        if pos < end and pos + len(piece) > start:
+            total += lp if math.isfinite(lp) else -math.inf
+        pos += len(piece)
+    return float(math.exp(total)) if total > -math.inf else 0.0

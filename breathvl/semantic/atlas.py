@@ -32,6 +32,9 @@ uniform without a context). The proposal: the branch of highest posterior; its
 insertion depth the likelihood-weighted mean ``p`` of that branch's ``top_k`` best
 entries; landmarks the branches visible from the best entry's pose (defined as the
 ground-truth labels are); confidence the winner's posterior mass.
+
+Where the views are placed, their polar rays and the descriptors are pure functions
+in :mod:`breathvl.semantic.atlas_views`; this module renders and matches the atlas.
 """
 
 from __future__ import annotations
@@ -45,10 +48,8 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from breathvl.airway.landmarks import densify
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
 from breathvl.geometry import Intrinsics, Pose
@@ -59,6 +60,7 @@ from breathvl.perception.base import (
     check_frame,
     response_along_rays,
 )
+from breathvl.semantic.atlas_views import angular_spectrum, describe, polar_grid, view_poses
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 
@@ -209,10 +211,13 @@ class AtlasBackend:
         if depth_response is None:
             depth_response = getattr(depth_estimator, "response", Z_DEPTH_RESPONSE)
         self.depth_response = DepthResponse(*(float(v) for v in depth_response))
-        self._rays, self._sample_maps = _polar_grid(intrinsics, s.rings, s.angles,
-                                                    distorted=self._undistort)
+        self._rays, self._sample_maps = polar_grid(intrinsics, s.rings, s.angles,
+                                                   distorted=self._undistort)
         self._hops = hop_matrix(self.tree)
-        rot, pos, branch, depth = self._view_poses()
+        rot, pos, branch, depth = view_poses(
+            amap, spacing=s.spacing, min_per_branch=s.min_per_branch, lateral=s.lateral,
+            lateral_azimuths=s.lateral_azimuths, tilt_deg=s.tilt_deg,
+            tilt_azimuths=s.tilt_azimuths)
         desc = self._render(rot, pos)
         self._rotations = rot
         self._positions = pos
@@ -220,7 +225,7 @@ class AtlasBackend:
         self._depth = depth
         self._desc = desc
         self._sq_norms = np.einsum("ij,ij->i", desc, desc, dtype=np.float64)
-        self._spectra = self._spectrum(desc).astype(np.float32)
+        self._spectra = angular_spectrum(desc, s.rings, s.angles).astype(np.float32)
         self.build_seconds = time.perf_counter() - t0
 
     @property
@@ -229,68 +234,13 @@ class AtlasBackend:
         return len(self._branch)
 
     # -- construction ---------------------------------------------------------------
-    def _view_poses(self) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
-        """Every atlas view: (N, 3, 3) rotations at roll 0, (N, 3) positions (mm),
-        (N,) branch index and (N,) insertion depth p of the nearest centerline point
-        (the labelling rule of the ground truth)."""
-        s = self.settings
-        pts, tans, rads = [], [], []
-        for b in self.tree:
-            n = max(s.min_per_branch, int(round(b.length / s.spacing)))
-            ps = (np.arange(n) + 0.5) / n
-            pts.append(self.tree.point_at_depth(b.name, ps))
-            tans.append(self.tree.tangent_at_depth(b.name, ps))
-            rads.append(self.tree.radius_at_depth(b.name, ps))
-        x, t, r = np.concatenate(pts), np.concatenate(tans), np.concatenate(rads)
-        t = t / np.linalg.norm(t, axis=1, keepdims=True)
-        ref = np.where((np.abs(t[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-        u = np.cross(t, ref)
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        v = np.cross(t, u)
-        # directions in the local (t, u, v) frame: the tangent, then staggered tilt rings
-        local_dirs = [(1.0, 0.0, 0.0)]
-        for j, tilt_deg in enumerate(s.tilt_deg):
-            tilt = np.deg2rad(tilt_deg)
-            for k in range(s.tilt_azimuths):
-                phi = 2.0 * np.pi * (k + 0.5 * j) / s.tilt_azimuths
-                local_dirs.append((np.cos(tilt), np.sin(tilt) * np.cos(phi),
-                                   np.sin(tilt) * np.sin(phi)))
-        local_offsets = [(0.0, 0.0)]  # in radii, in the (u, v) plane
-        for frac in s.lateral:
-            for k in range(s.lateral_azimuths):
-                phi = 2.0 * np.pi * k / s.lateral_azimuths
-                local_offsets.append((frac * np.cos(phi), frac * np.sin(phi)))
-        ld = np.asarray(local_dirs)       # (K, 3)
-        lo = np.asarray(local_offsets)    # (L, 2)
-        fwd = (ld[None, :, 0, None] * t[:, None] + ld[None, :, 1, None] * u[:, None]
-               + ld[None, :, 2, None] * v[:, None])                        # (M, K, 3)
-        off = ((lo[None, :, 0, None] * u[:, None] + lo[None, :, 1, None] * v[:, None])
-               * r[:, None, None])                                          # (M, L, 3)
-        n_dirs, n_offs = len(ld), len(lo)
-        places = (x[:, None] + off).reshape(-1, 3)                          # (M * L, 3)
-        # label every place as the ground truth labels frames (nearest centerline),
-        # and drop places outside the lumen (offsets at narrowings and bends)
-        place_branch, place_depth = _nearest_centerline(self.tree, places)
-        keep = self.amap.contains(places)
-        place_branch, place_depth = place_branch[keep], place_depth[keep]
-        place_up = np.repeat(u, n_offs, axis=0)[keep]
-        place_fwd = np.repeat(fwd, n_offs, axis=0)[keep]                    # (P, K, 3)
-        places = places[keep]
-        z = place_fwd.reshape(-1, 3)
-        up = np.repeat(place_up, n_dirs, axis=0)
-        y = -(up - np.sum(up * z, axis=1, keepdims=True) * z)   # image-down = -up
-        y /= np.linalg.norm(y, axis=1, keepdims=True)
-        rot = np.stack([np.cross(y, z), y, z], axis=2)             # columns x, y, z
-        return (rot, np.repeat(places, n_dirs, axis=0), np.repeat(place_branch, n_dirs),
-                np.repeat(place_depth, n_dirs))
-
     def _render(self, rotations: FloatArray, positions: FloatArray,
                 chunk: int = 2048) -> NDArray[np.float32]:
         """(N, rings * angles) descriptors of N views: the expected estimator response
         d^a · cos(incidence)^b · cos(ray angle)^c at the polar rays, ``(a, b, c) =
         depth_response``, d the distance along the ray (mm, misses ``_MAX_DEPTH``),
-        through :meth:`_describe`. Chunks run on parallel threads (Embree and numpy
-        release the GIL)."""
+        through :func:`~breathvl.semantic.atlas_views.describe`. Chunks run on
+        parallel threads (Embree and numpy release the GIL)."""
         rays = self._rays
         caster = self.amap.raycaster
         normals = np.asarray(self.amap.mesh.face_normals, dtype=np.float64)
@@ -303,7 +253,7 @@ class AtlasBackend:
             dist, prim = caster.cast(origins, dirs)
             q = response_along_rays(self.depth_response, np.minimum(dist, _MAX_DEPTH), dirs,
                                     prim, normals, np.tile(rays[:, 2], len(rot)))
-            desc, _ = self._describe(q.reshape(len(rot), -1))
+            desc, _ = describe(q.reshape(len(rot), -1), self.settings.max_depth_ratio)
             out[start:start + chunk] = desc
 
         caster.cast(positions[:1], rotations[:1, :, 2])  # commits the BVH once
@@ -311,27 +261,6 @@ class AtlasBackend:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             list(pool.map(one, range(0, len(rotations), chunk)))
         return out
-
-    # -- descriptors ----------------------------------------------------------------
-    def _describe(self, samples: NDArray[np.floating[Any]]) -> tuple[FloatArray, FloatArray]:
-        """(N, D) positive relative depth at the polar rays (any scale per row) ->
-        (N, D) descriptors (clipped, zero-mean log) and their (N,) std."""
-        logz = np.log(np.maximum(np.asarray(samples, dtype=np.float64), 1e-9))
-        logz = np.minimum(logz, logz.min(axis=1, keepdims=True)
-                          + np.log(self.settings.max_depth_ratio))
-        logz -= logz.mean(axis=1, keepdims=True)
-        return logz, logz.std(axis=1)
-
-    def _spectrum(self, desc: NDArray[np.floating[Any]]) -> FloatArray:
-        """(N, D) descriptors -> (N, rings * (angles // 2 + 1)) angular Fourier
-        magnitudes, weighted so that Euclidean distances equal Parseval's."""
-        s = self.settings
-        mag = np.abs(np.fft.rfft(desc.reshape(len(desc), s.rings, s.angles), axis=2))
-        w = np.full(s.angles // 2 + 1, 2.0)
-        w[0] = 1.0
-        if s.angles % 2 == 0:
-            w[-1] = 1.0
-        return (mag * np.sqrt(w / s.angles)).reshape(len(desc), -1)
 
     def frame_samples(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
         """The frame's relative depth at the atlas's polar rays, (D,) float32.
@@ -367,10 +296,10 @@ class AtlasBackend:
         """Posterior over branches for (D,) relative depth at the polar rays
         (:meth:`frame_samples`) and a motion context (``None``: uniform prior)."""
         s = self.settings
-        desc2, contrast = self._describe(np.asarray(samples).reshape(1, -1))
+        desc2, contrast = describe(np.asarray(samples).reshape(1, -1), s.max_depth_ratio)
         desc = desc2[0]
         n, d = self.size, len(desc)
-        spec = self._spectrum(desc2)[0].astype(np.float32)
+        spec = angular_spectrum(desc2, s.rings, s.angles)[0].astype(np.float32)
         bound = (self._sq_norms + float(spec @ spec) - 2.0 * (self._spectra @ spec)) / d
         # exact scores for the most promising entries fix the cut-off for the rest
         first = np.argpartition(bound, min(n - 1, _FIRST))[: min(n, _FIRST)]
@@ -469,46 +398,6 @@ class AtlasBackend:
             if 2.0 * radius * k.fx / max(v.distance, 1e-6) >= s.min_lumen_px:
                 out.append(ProposedLandmark(v.name, v.x, v.y))
         return out
-
-
-def _nearest_centerline(tree: CenterlineTree, points: FloatArray, step: float = 0.2
-                    ) -> tuple[NDArray[np.int64], FloatArray]:
-    """(branch index, insertion depth p) of the nearest centerline point of each of
-    (N, 3) points, as :meth:`CenterlineTree.locate` (to within ``step`` / 2 mm)
-    but through a k-d tree of the centerlines sampled every ``step`` mm."""
-    samples, branch, depth = [], [], []
-    for i, b in enumerate(tree):
-        pts, s = densify(b, step)
-        samples.append(pts)
-        branch.append(np.full(len(pts), i, dtype=np.int64))
-        depth.append(s / max(s[-1], 1e-12))
-    _, j = cKDTree(np.concatenate(samples)).query(points)
-    return np.concatenate(branch)[j], np.concatenate(depth)[j]
-
-
-def _polar_grid(intr: Intrinsics, rings: int, angles: int, distorted: bool
-                ) -> tuple[FloatArray, tuple[NDArray[np.float32], NDArray[np.float32]]]:
-    """The polar grid of the descriptor about the principal point, inside the
-    inscribed circle of the image, ring-major (ring r, angle a at r * angles + a).
-
-    Returns (D, 3) unit camera-frame rays (undistorted pinhole) and the OpenCV remap
-    coordinates, two (rings, angles) float32, of where they land in the estimator's
-    map: the distorted frame when ``distorted``, else the pinhole image."""
-    radius = 0.95 * min(intr.cx, intr.width - intr.cx, intr.cy, intr.height - intr.cy)
-    r = radius * (np.arange(rings) + 0.5) / rings
-    a = 2.0 * np.pi * np.arange(angles) / angles
-    x = (r[:, None] * np.cos(a)[None, :]).ravel() / intr.fx
-    y = (r[:, None] * np.sin(a)[None, :]).ravel() / intr.fy
-    rays = np.stack([x, y, np.ones_like(x)], axis=1)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    if distorted:
-        uv, _ = intr.project(rays)
-    else:
-        uv = np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], axis=1)
-    # OpenCV puts pixel centres at integers; ours have the image corner at 0
-    mx = (uv[:, 0] - 0.5).reshape(rings, angles).astype(np.float32)
-    my = (uv[:, 1] - 0.5).reshape(rings, angles).astype(np.float32)
-    return rays, (mx, my)
 
 
 def hop_matrix(tree: CenterlineTree) -> NDArray[np.int64]:

@@ -15,22 +15,14 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.errors import BreathVLError
+from breathvl.errors import UnknownBackend
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
 
 if TYPE_CHECKING:
     from breathvl.airway.map import AirwayMap
     from breathvl.geometry import Intrinsics
-
-
-class UnknownBackend(BreathVLError):
-    """A semantic backend name that no factory is registered for."""
-
-
-class BackendUnavailable(BreathVLError):
-    """A known semantic backend that cannot be used here (a server, model or setting
-    it needs is missing or wrong)."""
+    from breathvl.semantic.openai.client import OpenAIClient
 
 
 class SemanticBackend(Protocol):
@@ -65,13 +57,29 @@ def _atlas(amap: AirwayMap, intrinsics: Intrinsics, **options: Any) -> SemanticB
     return AtlasBackend(amap, intrinsics, **options)
 
 
-def _openai(amap: AirwayMap, intrinsics: Intrinsics, **options: Any) -> SemanticBackend:
-    """A model behind an OpenAI-compatible server (:mod:`breathvl.semantic.openai_backend`):
-    ``client=`` a shared ``OpenAIClient``, or ``OpenAIConfig`` fields (``base_url``,
-    ``model``, ``api_key_file``, ...) over the ``BREATHVL_VLM_*`` environment."""
-    from breathvl.semantic.openai_backend import OpenAIBackend
+def _openai(amap: AirwayMap, intrinsics: Intrinsics, client: OpenAIClient | None = None,
+            **options: Any) -> SemanticBackend:
+    """A model behind an OpenAI-compatible server (:mod:`breathvl.semantic.openai`):
+    ``client=`` a shared ``OpenAIClient``, or options named as the
+    :class:`~breathvl.semantic.openai.config.OpenAISettings` fields without their
+    ``vlm_`` prefix (``base_url``, ``model``, ``api_key_file``, ...) over the
+    ``BREATHVL_VLM_*`` environment.
 
-    return OpenAIBackend(amap, intrinsics, **options)
+    Raises:
+        BackendUnavailable: both a client and options, no base URL or model, bad
+            settings, a bad prompt file.
+    """
+    from breathvl.errors import BackendUnavailable
+    from breathvl.semantic.openai.backend import OpenAIBackend
+    from breathvl.semantic.openai.client import OpenAIClient
+    from breathvl.semantic.openai.config import OpenAIConfig
+
+    if client is not None and options:
+        raise BackendUnavailable("give the openai backend either a client or options, "
+                                 f"not both (options: {sorted(options)})")
+    if client is None:
+        client = OpenAIClient(OpenAIConfig.resolve(options))
+    return OpenAIBackend(amap, intrinsics, client)
 
 
 _REGISTRY: dict[str, BackendFactory] = {"atlas": _atlas, "openai": _openai}

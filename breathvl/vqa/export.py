@@ -61,20 +61,19 @@ from breathvl.errors import BreathVLError
 from breathvl.io.case import Case, FrameLabel, read_case
 from breathvl.semantic.answer import (
     MODEL_IMAGE_SIZE,
+    MODEL_JPEG_QUALITY,
     SCHEMA_NAME,
     SCHEMA_VERSION,
     Answer,
     answer_from_proposal_fields,
     answer_json_schema,
+    encode_frame,
 )
-from breathvl.semantic.openai_backend import encode_frame
 from breathvl.semantic.prompts import PromptTemplate, load_prompt
 from breathvl.vqa.frames import LabelledFrame, iter_selected, select_frames
 
 FORMAT = "breathvl-vqa"
 FORMAT_VERSION = 1
-JPEG_QUALITY = 90
-"""As the openai backend's default ``jpeg_quality``."""
 SPLITS = ("train", "test")
 
 
@@ -104,7 +103,7 @@ class ExportSettings:
     test_cases: tuple[str, ...] | None = None
     seed: int = 0
     image_size: int = MODEL_IMAGE_SIZE
-    jpeg_quality: int = JPEG_QUALITY
+    jpeg_quality: int = MODEL_JPEG_QUALITY
     prompt: str | Path | None = None
 
 
@@ -156,10 +155,10 @@ def conversation(prompt: PromptTemplate, frame: LabelledFrame, branch_names: Seq
     return turns
 
 
-def model_jpeg(frame: NDArray[np.uint8], quality: int = JPEG_QUALITY) -> bytes:
+def model_jpeg(frame: NDArray[np.uint8], quality: int = MODEL_JPEG_QUALITY) -> bytes:
     """(H, W, 3) uint8 RGB -> the JPEG the openai backend sends for this frame (the
-    same resizing to 448×448 and encoding: :func:`~breathvl.semantic.openai_backend.
-    encode_frame`, whose ``data:`` URL is decoded here)."""
+    same resizing to 448×448 and encoding: :func:`~breathvl.semantic.answer.encode_frame`,
+    whose ``data:`` URL is decoded here)."""
     url = encode_frame(frame, quality)
     return base64.b64decode(url.split(",", 1)[1])
 
@@ -283,9 +282,10 @@ def export_vqa(case_dirs: Sequence[str | Path], out_dir: str | Path,
 
     bar = None
     if progress:
-        from tqdm import tqdm
+        from breathvl.progress import progress_bar
 
-        bar = tqdm(desc="vqa export", unit="frame", total=sum(map(len, selected.values())))
+        bar = progress_bar(desc="vqa export", unit="frame",
+                           total=sum(map(len, selected.values())))
     files = {sp: open(out / f"{sp}.jsonl", "w") for sp in SPLITS}  # noqa: SIM115
     counts = {sp: 0 for sp in SPLITS}
     per_case: list[dict[str, Any]] = []

@@ -4,8 +4,8 @@ motion context (the paper's Tables 3 and 4).
 Every selected labelled frame (:func:`breathvl.vqa.frames.select_frames`) is proposed
 twice: with the ground-truth motion context (the construction the VQA data uses) and
 with none (``context=None``). The metrics are those of SPEC.md and are computed by
-:mod:`breathvl.evaluation.branch_metrics` and :mod:`breathvl.evaluation.landmark_metrics`
-with the conventions of :func:`breathvl.evaluation.evaluate.evaluate`:
+:mod:`breathvl.metrics.branch_metrics` and :mod:`breathvl.metrics.landmark_metrics`
+with the conventions of :func:`breathvl.metrics.evaluate.evaluate`:
 
 * a rejected proposal has no branch: a wrong branch, no depth, no landmarks (the
   frame's ground-truth landmarks are misses);
@@ -42,19 +42,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from breathvl.errors import InvalidCase
-from breathvl.evaluation.branch_metrics import branch_metrics, depth_errors
-from breathvl.evaluation.evaluate import aggregate_metrics, write_metrics
-from breathvl.evaluation.landmark_metrics import (
+from breathvl.airway.io import load_case_map
+from breathvl.errors import InvalidCase, UnknownBackend
+from breathvl.io.case import Case, FrameLabel, read_case
+from breathvl.metrics.branch_metrics import branch_metrics, depth_errors
+from breathvl.metrics.evaluate import aggregate_metrics, write_metrics
+from breathvl.metrics.landmark_metrics import (
     Landmark,
     LandmarkCounts,
     landmark_f1,
     landmark_threshold_px,
 )
-from breathvl.io.case import Case, FrameLabel, read_case
-from breathvl.semantic.backend import UnknownBackend, backend_names, make_backend
+from breathvl.metrics.summary import summarize_values
+from breathvl.semantic.backend import backend_names, make_backend
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.vqa.frames import LabelledFrame, iter_selected, select_frames
 
@@ -136,13 +136,6 @@ def semantic_metrics(groups: Sequence[CaseFrames]) -> dict[str, Any]:
     }
 
 
-def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
-    if not values:
-        return {"p50": None, "p95": None}
-    a = np.asarray(values, dtype=np.float64)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95))}
-
-
 def summarize(per_case: Mapping[str, CaseFrames], latency_ms: Sequence[float] = ()
               ) -> dict[str, Any]:
     """METRICS of one mode (module docstring) from each case's frames."""
@@ -158,7 +151,7 @@ def summarize(per_case: Mapping[str, CaseFrames], latency_ms: Sequence[float] = 
         "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
         "pooled": semantic_metrics(list(per_case.values())),
         "per_case": cases,
-        "latency_ms": _percentiles(latency_ms),
+        "latency_ms": summarize_values(latency_ms),
     }
 
 
@@ -212,13 +205,13 @@ def evaluate_backend(case_dirs: Sequence[str | Path], backend: str, out_dir: str
     try:
         with open(out / "predictions.jsonl", "w") as pred_file:
             for name, case in zip(names, cases, strict=True):
-                model = make_backend(backend, case.load_map(), case.intrinsics, **opts)
+                model = make_backend(backend, load_case_map(case), case.intrinsics, **opts)
                 if progress and bar is None:
                     # only once a backend is built: its errors are not mixed with a bar
-                    from tqdm import tqdm
+                    from breathvl.progress import progress_bar
 
-                    bar = tqdm(desc=f"vqa eval {backend}", unit="frame",
-                               total=sum(map(len, selected.values())))
+                    bar = progress_bar(desc=f"vqa eval {backend}", unit="frame",
+                                       total=sum(map(len, selected.values())))
                 props: dict[str, list[SemanticProposal]] = {m: [] for m in MODES}
                 done: list[LabelledFrame] = []
                 try:

@@ -8,8 +8,7 @@ from typing import NoReturn
 import grpc
 import redis
 
-from breathvl.errors import BadFrame, InvalidAirwayMap
-from breathvl.semantic.backend import BackendUnavailable
+from breathvl.errors import BackendUnavailable, BadFrame, InvalidAirwayMap
 from services.common.metrics import ERRORS
 from services.common.patients import InvalidPatientId, UnknownPatient
 

@@ -64,7 +64,7 @@ class _StatsSource(Protocol):
 
 class VlmStatsCollector:
     """Prometheus collector of the ``openai`` backend's counters: reads
-    ``stats()`` (:class:`breathvl.semantic.openai_backend.VlmStats`) of every client
+    ``stats()`` (:class:`breathvl.semantic.openai.client.VlmStats`) of every client
     added, at scrape time (the library keeps plain counters and needs no server).
     Clients are held weakly; several clients of one service are summed."""
 

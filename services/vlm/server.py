@@ -4,9 +4,10 @@ The backend is chosen by configuration (``BREATHVL_SEMANTIC_BACKEND``, default t
 embedded ``atlas``); one backend per (map version, camera, context source), built
 on first use from the map in Redis and kept in an LRU (the atlas takes seconds to
 build per map). With ``openai`` every patient's backend shares one
-:class:`~breathvl.semantic.openai_backend.OpenAIClient` (one connection pool, one
-circuit breaker for the one model server, ``BREATHVL_VLM_*``), whose counters are
-exported as the ``breathvl_vlm_*`` metrics.
+:class:`~breathvl.semantic.openai.client.OpenAIClient` (one connection pool, one
+circuit breaker for the one model server), configured by the ``vlm_*`` fields of the
+settings (``BREATHVL_VLM_*``), whose counters are exported as the ``breathvl_vlm_*``
+metrics.
 """
 
 from __future__ import annotations
@@ -14,19 +15,20 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import grpc
 import redis
 
+from breathvl import wire
 from breathvl.geometry import Intrinsics
 from breathvl.semantic.backend import (
     SemanticBackend,
     backend_names,
     make_backend,
 )
+from breathvl.tracking.methods import semantic_backend_options
 from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
-from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import Server, start_server
 from services.common.lru import BuildCache
@@ -36,7 +38,7 @@ from services.common.patients import check_patient_id, patient_tag
 from services.vlm.settings import VlmSettings
 
 if TYPE_CHECKING:
-    from breathvl.semantic.openai_backend import OpenAIClient
+    from breathvl.semantic.openai.client import OpenAIClient
 
 SERVICE = "vlm"
 log = logging.getLogger("breathvl.vlm")
@@ -63,9 +65,9 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
         settings. Raises BackendUnavailable (no base URL or model, a bad prompt file)."""
         with self._client_lock:
             if self._client is None:
-                from breathvl.semantic.openai_backend import OpenAIClient, OpenAIConfig
+                from breathvl.semantic.openai.client import OpenAIClient
 
-                config = OpenAIConfig.resolve(self.settings.openai_options(), environ={})
+                config = self.settings.openai_config()
                 self._client = OpenAIClient(config)
                 VLM_STATS.add(SERVICE, self._client)
                 log.info("openai backend client", extra={"model": config.model,
@@ -79,11 +81,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
         def build() -> SemanticBackend:
             t0 = time.perf_counter()
             amap, _ = self.store.get(patient_id, version)
-            options: dict[str, Any] = {}
-            if self_context and name == "atlas":
-                from breathvl.semantic.atlas import AtlasSettings
-
-                options["settings"] = AtlasSettings.for_self_context()
+            options = semantic_backend_options(name, self_context)
             if name == "openai":
                 options["client"] = self.openai_client()
             backend = make_backend(name, amap, k, **options)

@@ -8,15 +8,13 @@ import numpy as np
 import pytest
 
 from breathvl.airway.map import AirwayMap
-from breathvl.errors import BreathVLError
+from breathvl.errors import BackendUnavailable, BreathVLError, UnknownBackend
 from breathvl.geometry import Intrinsics
 from breathvl.semantic import (
-    BackendUnavailable,
     MotionContext,
     MotionHistory,
     ProposedLandmark,
     SemanticProposal,
-    UnknownBackend,
     backend_names,
     make_backend,
     register_backend,

@@ -10,24 +10,22 @@ from pathlib import Path
 
 import pytest
 
+from breathvl.errors import BackendUnavailable, InvalidPrompt
 from breathvl.semantic.answer import (
     MODEL_IMAGE_SIZE,
     SCHEMA_NAME,
     Answer,
-    answer_from_proposal_fields,
-    answer_json_schema,
-    from_model_coords,
-    to_model_coords,
-)
-from breathvl.semantic.backend import BackendUnavailable
-from breathvl.semantic.context import MotionContext
-from breathvl.semantic.openai_backend import (
     ParsedAnswer,
     Rejection,
+    answer_from_proposal_fields,
+    answer_json_schema,
     branch_confidence,
+    from_model_coords,
     parse_answer,
+    to_model_coords,
 )
-from breathvl.semantic.prompts import InvalidPrompt, context_sentence, load_prompt
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.prompts import context_sentence, load_prompt
 from breathvl.semantic.proposal import ProposedLandmark
 
 NAMES = frozenset({"Trachea", "RMB", "LMB"})

@@ -17,17 +17,13 @@ import httpx
 import numpy as np
 import pytest
 
-from breathvl.errors import BadFrame
+from breathvl.errors import BackendUnavailable, BadFrame
 from breathvl.geometry import Intrinsics
-from breathvl.semantic.backend import BackendUnavailable, make_backend
+from breathvl.semantic.backend import make_backend
 from breathvl.semantic.context import MotionContext
-from breathvl.semantic.openai_backend import (
-    ASSUMED_CONFIDENCE,
-    OpenAIBackend,
-    OpenAIClient,
-    OpenAIConfig,
-    redact_url,
-)
+from breathvl.semantic.openai.backend import ASSUMED_CONFIDENCE, OpenAIBackend
+from breathvl.semantic.openai.client import OpenAIClient
+from breathvl.semantic.openai.config import OpenAIConfig, redact_url
 from tests.conftest import y_tree
 
 K = Intrinsics(fx=80.0, fy=80.0, cx=80.0, cy=60.0, width=160, height=120)
@@ -60,11 +56,11 @@ class Clock:
 def backend(handler: Callable[[httpx.Request], httpx.Response], clock: Clock | None = None,
             **config: Any) -> OpenAIBackend:
     clock = clock or Clock()
-    cfg = OpenAIConfig(**{"base_url": "http://vlm.test/v1", "model": "brea-vl",
-                          "backoff_s": 0.1, **config})
+    cfg = OpenAIConfig.resolve({"base_url": "http://vlm.test/v1", "model": "brea-vl",
+                                "backoff_s": 0.1, **config})
     client = OpenAIClient(cfg, transport=httpx.MockTransport(handler), clock=clock,
                           sleep=clock.sleep)
-    return OpenAIBackend(AMAP, K, client=client)
+    return OpenAIBackend(AMAP, K, client)
 
 
 def test_the_request_is_an_openai_chat_completion_with_a_448_jpeg_and_the_schema() -> None:
@@ -240,25 +236,30 @@ def test_a_malformed_frame_raises_bad_frame_and_sends_nothing() -> None:
     assert calls == []
 
 
-def test_configuration_comes_from_options_over_the_environment(tmp_path: Path) -> None:
+def test_configuration_comes_from_options_over_the_environment(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     env = {"BREATHVL_VLM_BASE_URL": "http://env:8000/v1/", "BREATHVL_VLM_MODEL": "env-model",
            "BREATHVL_VLM_TIMEOUT_S": "2.5", "BREATHVL_VLM_API_KEY": "sk-env-key"}
-    c = OpenAIConfig.resolve({"model": "cli-model", "base_url": None}, env)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    c = OpenAIConfig.resolve({"model": "cli-model", "base_url": None})
     assert (c.base_url, c.model, c.timeout_s) == ("http://env:8000/v1", "cli-model", 2.5)
     assert c.chat_url == "http://env:8000/v1/chat/completions"
     key = tmp_path / "key"
     key.write_text("sk-from-file\n")
-    c = OpenAIConfig.resolve({"api_key_file": key}, env)
+    c = OpenAIConfig.resolve({"api_key_file": key})
     assert c.api_key == "sk-from-file"  # the file wins
     assert "sk-" not in repr(c) and "sk-" not in repr(OpenAIClient(c))
+    monkeypatch.setenv("BREATHVL_VLM_TIMEOUT_S", "soon")
     with pytest.raises(BackendUnavailable, match="TIMEOUT_S must be a number"):
-        OpenAIConfig.resolve({}, {**env, "BREATHVL_VLM_TIMEOUT_S": "soon"})
+        OpenAIConfig.resolve({})
+    monkeypatch.setenv("BREATHVL_VLM_TIMEOUT_S", env["BREATHVL_VLM_TIMEOUT_S"])
     with pytest.raises(BackendUnavailable, match="cannot read the API key file"):
-        OpenAIConfig.resolve({"api_key_file": tmp_path / "nope"}, env)
+        OpenAIConfig.resolve({"api_key_file": tmp_path / "nope"})
     with pytest.raises(BackendUnavailable, match="unknown openai backend options"):
-        OpenAIConfig.resolve({"modle": "x"}, env)
+        OpenAIConfig.resolve({"modle": "x"})
     with pytest.raises(BackendUnavailable, match="out of range: timeout_s"):
-        OpenAIConfig.resolve({"timeout_s": 0}, env)
+        OpenAIConfig.resolve({"timeout_s": 0})
 
 
 def test_a_missing_base_url_or_model_names_the_variables(monkeypatch: pytest.MonkeyPatch
@@ -272,5 +273,5 @@ def test_a_missing_base_url_or_model_names_the_variables(monkeypatch: pytest.Mon
     with pytest.raises(BackendUnavailable, match="set BREATHVL_VLM_MODEL "):
         make_backend("openai", AMAP, K, base_url="http://127.0.0.1:1/v1")
     with pytest.raises(BackendUnavailable, match="http"):
-        OpenAIConfig(base_url="vllm:8000", model="m")
+        OpenAIConfig.resolve({"base_url": "vllm:8000", "model": "m"})
     assert redact_url("http://user:pw@host:8000/v1") == "http://***@host:8000/v1"

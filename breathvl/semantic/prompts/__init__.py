@@ -29,8 +29,8 @@ from pathlib import Path
 from string import Template
 from typing import Any
 
+from breathvl.errors import InvalidPrompt
 from breathvl.semantic.answer import MODEL_IMAGE_SIZE, SCHEMA_VERSION
-from breathvl.semantic.backend import BackendUnavailable
 from breathvl.semantic.context import MotionContext
 
 DEFAULT_PROMPT = "brea-vl-v1.json"
@@ -38,10 +38,6 @@ DEFAULT_PROMPT = "brea-vl-v1.json"
 
 _PLACEHOLDERS = frozenset({"motion_context", "branch_names", "image_size"})
 _SCHEMA_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-
-
-class InvalidPrompt(BackendUnavailable):
-    """A prompt file that cannot be used (missing, not JSON, wrong fields)."""
 
 
 def context_sentence(context: MotionContext | None) -> str:
