@@ -18,9 +18,11 @@ import time
 from pathlib import Path
 
 from breathvl.evaluation.bench import run_bench
+from breathvl.registration.options import RegistrationOptions
 from breathvl.sim.case import CaseSettings, generate_case
 from breathvl.tracking.methods import METHODS
 from breathvl.tracking.run import TrackOptions
+from breathvl.tracking.tracker import TrackerSettings
 
 
 def cached_case(root: Path, seed: int, frames: int) -> Path:
@@ -51,13 +53,15 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     cases = [cached_case(args.out / "cases", s, args.frames) for s in seeds]
     methods = [m for m in args.methods.split(",") if m]
-    run_bench(cases, methods, args.out / "tracking", TrackOptions(optimizer="powell"),
-              progress=False)
+    powell = RegistrationOptions(optimizer="powell")
+    run_bench(cases, methods, args.out / "tracking",
+              TrackOptions(settings=TrackerSettings(registration=powell)), progress=False)
     print((args.out / "tracking" / "bench.md").read_text())
     batched = [m for m in args.batched_methods.split(",") if m]
     if batched:
         run_bench(cases, batched, args.out / "tracking-batched",
-                  TrackOptions(optimizer="batched", max_evaluations=90), progress=False)
+                  TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
+                      optimizer="batched", max_evaluations=90))), progress=False)
         print((args.out / "tracking-batched" / "bench.md").read_text())
     return 0
 

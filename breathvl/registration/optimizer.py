@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from breathvl.errors import BreathVLError
 from breathvl.geometry import Pose
 from breathvl.registration.fam import FamCost, FrameObservation
+from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 
 FloatArray = NDArray[np.float64]
 
@@ -95,11 +96,13 @@ def _result(cost: FamCost, observation: FrameObservation, initial: Pose, x: Floa
 
 
 class PowellOptimizer:
-    """scipy Powell with a bounded number of cost evaluations."""
+    """scipy Powell with a bounded number of cost evaluations (default: the
+    :class:`~breathvl.registration.options.RegistrationOptions` budget)."""
 
     name = "powell"
 
-    def __init__(self, max_evaluations: int = 90, space: SearchSpace | None = None,
+    def __init__(self, max_evaluations: int = DEFAULT_REGISTRATION.max_evaluations,
+                 space: SearchSpace | None = None,
                  xtol: float = 0.05, ftol: float = 1e-4) -> None:
         self.max_evaluations = max_evaluations
         self.space = space or SearchSpace()
@@ -142,11 +145,14 @@ class _BudgetSpent(Exception):
 
 class BatchedPatternSearch:
     """Compass search: all 12 axis moves (plus the last successful move, doubled)
-    are costed in one render call; move to the best, else halve the steps."""
+    are costed in one render call; move to the best, else halve the steps. The
+    budget defaults to the :class:`~breathvl.registration.options.RegistrationOptions`
+    one."""
 
     name = "batched"
 
-    def __init__(self, max_evaluations: int = 150, space: SearchSpace | None = None,
+    def __init__(self, max_evaluations: int = DEFAULT_REGISTRATION.max_evaluations,
+                 space: SearchSpace | None = None,
                  min_step_fraction: float = 0.06) -> None:
         self.max_evaluations = max_evaluations
         self.space = space or SearchSpace()
@@ -194,3 +200,8 @@ def make_optimizer(name: str, **options: object) -> Optimizer:
     if name not in OPTIMIZERS:
         raise BreathVLError(f"unknown optimizer {name!r}; known: {', '.join(OPTIMIZERS)}")
     return OPTIMIZERS[name](**options)  # type: ignore[no-any-return, arg-type]
+
+
+def optimizer_for(options: RegistrationOptions) -> Optimizer:
+    """The optimizer ``options`` name, with its budget."""
+    return make_optimizer(options.optimizer, max_evaluations=options.max_evaluations)

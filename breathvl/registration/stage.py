@@ -20,7 +20,8 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import FamCost, FrameObservation
-from breathvl.registration.optimizer import Optimizer, PowellOptimizer
+from breathvl.registration.optimizer import Optimizer, optimizer_for
+from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 
 
 @dataclass(frozen=True)
@@ -88,23 +89,21 @@ class LocalRegistrar:
     Args:
         amap, intrinsics: the patient's map and the scope's camera.
         weights: FAM term weights.
-        render_width: width of the registration depth grid, px.
-        optimizer: :class:`PowellOptimizer` with its defaults when None.
-        reorient_rolls: rolls tried per view direction when ``reorient`` is asked.
+        options: the optimizer and its budget, the depth grid's width and the rolls
+            tried per view direction when ``reorient`` is asked
+            (:attr:`RegistrationOptions.registrar_rolls`).
         threads: threads per render call.
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, weights: CostWeights,
-                 render_width: int = 24, optimizer: Optimizer | None = None,
-                 reorient_rolls: int = 12, threads: int = 1) -> None:
-        if reorient_rolls < 1:
-            raise ValueError(f"reorient_rolls must be >= 1, got {reorient_rolls}")
+                 options: RegistrationOptions = DEFAULT_REGISTRATION, threads: int = 1) -> None:
         self.amap = amap
         self.intrinsics = intrinsics
         self.weights = weights
-        self.render_width = int(render_width)
-        self.optimizer = optimizer or PowellOptimizer()
-        self.reorient_rolls = int(reorient_rolls)
+        self.options = options
+        self.render_width = int(options.render_width)
+        self.optimizer: Optimizer = optimizer_for(options)
+        self.reorient_rolls = options.registrar_rolls
         self.threads = int(threads)
         self._costs: dict[DepthResponse, FamCost] = {}
 

@@ -11,7 +11,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from breathvl.errors import BreathVLError
 from breathvl.registration.cost import CostWeights
@@ -29,6 +31,12 @@ class Method:
     def registers(self) -> bool:
         return self.weights is not None
 
+    @property
+    def self_context(self) -> bool:
+        """The semantic loop's motion context is made of the backend's own answers
+        (the method does not register them: ``semantic-only``)."""
+        return not self.registers
+
 
 METHODS: dict[str, Method] = {
     "depth-reg": Method("depth-reg", CostWeights.depth_only(), semantic=False),
@@ -45,3 +53,18 @@ def get_method(name: str) -> Method:
         return METHODS[name]
     except KeyError:
         raise BreathVLError(f"unknown method {name!r}; known: {', '.join(METHODS)}") from None
+
+
+def semantic_backend_options(backend: str, self_context: bool,
+                             options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The constructor options of the semantic backend ``backend`` for a session:
+    ``options`` as given; when the motion context is the backend's own answers
+    (``self_context``, :attr:`Method.self_context`) and the backend is the ``atlas``
+    with no options given, ``AtlasSettings.for_self_context()`` (its milder prior).
+    The one place of this rule: ``breathvl track`` and the vlm service use it."""
+    out = dict(options or {})
+    if self_context and backend == "atlas" and not out:
+        from breathvl.semantic.atlas import AtlasSettings
+
+        out["settings"] = AtlasSettings.for_self_context()
+    return out

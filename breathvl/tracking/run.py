@@ -15,19 +15,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from breathvl.airway.io import load_map
 from breathvl.errors import InvalidCase
 from breathvl.io.case import FrameEstimate, LandmarkModel, read_camera, write_result
 from breathvl.io.video import count_frames, read_frames
+from breathvl.metrics.summary import summarize_values
 from breathvl.perception.base import DepthEstimator, LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
-from breathvl.registration.optimizer import make_optimizer
 from breathvl.semantic.backend import SemanticBackend
-from breathvl.tracking.methods import Method, get_method
+from breathvl.tracking.methods import Method, get_method, semantic_backend_options
 from breathvl.tracking.schedule import LiveSchedule, ReplaySchedule, SemanticSchedule, paper_frames
+from breathvl.tracking.status import SEMANTIC_ONLY
 from breathvl.tracking.tracker import FrameUpdate, Tracker, TrackerSettings, local_tracker
 
 
@@ -43,13 +42,14 @@ class TrackOptions:
             that every frame gets its own proposal).
         backend: semantic backend name.
         backend_options: passed to the backend's constructor (for ``semantic-only``
-            with the atlas and no options: ``AtlasSettings.for_self_context()``).
+            with the atlas and no options: ``AtlasSettings.for_self_context()``,
+            :func:`~breathvl.tracking.methods.semantic_backend_options`).
         depth_backend, depth_model: depth estimator (``auto``, ``shading`` or ``onnx``
             + file; :func:`breathvl.perception.shipped.resolve_depth`).
         landmark_model: optional ONNX landmark model file, or ``shipped``.
         providers: onnxruntime execution providers.
-        optimizer: ``powell`` or ``batched``; ``max_evaluations`` its budget.
-        settings: tracker settings.
+        settings: tracker settings, the registration's (optimizer, budget, grid,
+            rolls: ``settings.registration``) among them.
         frames: track only the first N frames (None = all).
     """
 
@@ -63,8 +63,6 @@ class TrackOptions:
     depth_model: str | None = None
     landmark_model: str | None = None
     providers: list[str] | None = None
-    optimizer: str = "powell"
-    max_evaluations: int = 60
     settings: TrackerSettings = field(default_factory=TrackerSettings)
     frames: int | None = None
 
@@ -83,13 +81,17 @@ class TrackSummary:
     wall_s: float
     metrics: dict[str, Any] | None
 
+    def describe(self) -> list[str]:
+        """What ``breathvl track`` prints before the metrics table: the counts and
+        the throughput, then each stage's timing p50/p95 (ms)."""
+        stages = ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in self.timing_ms.items())
+        return [f"{self.method}: {self.frames} frames at {self.fps:.1f} frames/s; semantic init "
+                f"on {self.semantic_valid} of {self.proposals} proposals; {self.held} held",
+                f"timing ms p50/p95: {stages}"]
 
-def _timing_stats(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"p50": float("nan"), "p95": float("nan"), "mean": float("nan")}
-    a = np.asarray(values)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
-            "mean": float(a.mean())}
+
+TIMING_STATS = ("p50", "p95", "mean")
+"""The statistics of each stage's timing in ``track.json`` (nan when the stage never ran)."""
 
 
 def semantic_schedule(backend: SemanticBackend, method: Method, fps: float, live: bool,
@@ -123,33 +125,27 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     if method.semantic:
         from breathvl.semantic.backend import make_backend
 
-        backend_options = dict(options.backend_options)
-        if options.backend == "atlas" and not method.registers and not backend_options:
-            from breathvl.semantic.atlas import AtlasSettings
-
-            # semantic-only feeds the context with the backend's own answers
-            backend_options["settings"] = AtlasSettings.for_self_context()
+        backend_options = semantic_backend_options(options.backend, method.self_context,
+                                                   options.backend_options)
         backend = make_backend(options.backend, amap, intrinsics, **backend_options)
         schedule = semantic_schedule(backend, method, fps, options.live, options.every,
                                      options.delay)
-    optimizer = make_optimizer(options.optimizer, max_evaluations=options.max_evaluations)
     tracker = local_tracker(amap, intrinsics, method, depth, schedule=schedule,
-                            landmark_detector=landmarks, optimizer=optimizer,
-                            settings=options.settings)
+                            landmark_detector=landmarks, settings=options.settings)
     return tracker, fps
 
 
 def frame_estimate(u: FrameUpdate) -> FrameEstimate:
     """The ``frames.jsonl`` record of one tracked frame."""
     proposal = u.proposal
-    if u.status == "semantic-only":
+    if u.status == SEMANTIC_ONLY:
         lms = [] if proposal is None else [
             LandmarkModel(name=lm.name, x=lm.x, y=lm.y) for lm in proposal.landmarks]
     else:
         lms = [LandmarkModel(name=d.name, x=d.x, y=d.y) for d in u.landmarks]
     return FrameEstimate(
         t=u.timestamp, frame=u.frame, branch=u.branch, insertion_depth=u.insertion_depth,
-        landmarks=lms, semantic_valid=u.semantic_valid, status=u.status,
+        landmarks=lms, semantic_valid=u.semantic_valid, status=str(u.status),
         cost=u.cost, timing_ms={k: round(v, 3) for k, v in u.timing_ms.items()},
         proposal=None if proposal is None else proposal.to_dict())
 
@@ -177,9 +173,10 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
             total = min(total, options.frames) if total > 0 else options.frames
         bar = None
         if progress:
-            from tqdm import tqdm
+            from breathvl.progress import progress_bar
 
-            bar = tqdm(desc=f"track {options.method}", unit="frame", total=options.frames)
+            bar = progress_bar(desc=f"track {options.method}", unit="frame",
+                               total=options.frames)
         for i, frame in enumerate(frames):
             if options.frames is not None and i >= options.frames:
                 break
@@ -207,15 +204,16 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
         stages["semantic"] = latencies
     metrics = None
     if (case / "poses_gt.tum").exists() and (case / "labels.jsonl").exists():
-        from breathvl.evaluation.evaluate import evaluate_folders
+        from breathvl.metrics.evaluate import evaluate_folders
 
         metrics = evaluate_folders(case, out)
     summary = TrackSummary(
         method=options.method, frames=len(updates),
         semantic_valid=sum(u.semantic_valid for u in updates),
         proposals=sum(u.proposal is not None for u in updates),
-        held=sum(u.status.startswith("held") for u in updates),
-        timing_ms={k: _timing_stats(v) for k, v in stages.items()},
+        held=sum(u.status.held for u in updates),
+        timing_ms={k: summarize_values(v, TIMING_STATS, empty=float("nan"))
+                   for k, v in stages.items()},
         fps=len(updates) / wall, wall_s=wall, metrics=metrics)
     (out / "track.json").write_text(json.dumps(
         {k: v for k, v in asdict(summary).items() if k != "metrics"}, indent=2) + "\n")

@@ -52,9 +52,10 @@ from breathvl.perception.base import (
     LandmarkDetector,
     check_frame,
 )
-from breathvl.perception.lumens import LumenDetector, assign_branches
+from breathvl.perception.lumen_naming import assign_branches
+from breathvl.perception.lumens import LumenDetector
 from breathvl.perception.stage import LocalPerception, Perception
-from breathvl.registration.optimizer import Optimizer, PowellOptimizer
+from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.stage import LocalRegistrar, Registrar
 from breathvl.semantic.consistency import (
     REASON_UNREACHABLE,
@@ -67,6 +68,7 @@ from breathvl.semantic.context import MotionContext, MotionHistory
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.methods import Method
 from breathvl.tracking.schedule import SemanticSchedule
+from breathvl.tracking.status import NO_STRUCTURE, OK, SEMANTIC_ONLY, FrameStatus
 
 
 def root_branch(tree: CenterlineTree) -> str:
@@ -92,7 +94,6 @@ class TrackerSettings:
     """Tunable parts of the tracker.
 
     Attributes:
-        render_width: width of the registration depth grid, px.
         min_confidence: a proposal below this confidence is not used.
         max_hops: a proposal's branch must be this close (tree edges) to the motion
             context's current branch.
@@ -105,15 +106,14 @@ class TrackerSettings:
             this has no structure; the frame is held, not registered.
         use_motion_context: give the semantic backend the motion context (off for
             the ablation).
-        reorient_rolls: on frames that start from a semantic pose (and the first
-            frame), choose the start's rotation among this many rolls of two view
-            directions by the cost (0 = off; see :meth:`Tracker._reorient`).
         relocalize_after: accept a proposal that fails only the reachability check
             when this many consecutive confident proposals agree on where the scope
             is (0 = never; see :meth:`Tracker._relocalize`).
+        registration: the optimizer, its budget, the depth grid's width and the
+            reorientation's rolls (on frames that start from a semantic pose, and
+            the first frame; ``reorient_rolls`` 0 = off).
     """
 
-    render_width: int = 24
     min_confidence: float = 0.5
     max_hops: int = 2
     landmark_threshold: float = 0.5
@@ -122,7 +122,7 @@ class TrackerSettings:
     min_structure: float = 0.08
     use_motion_context: bool = True
     relocalize_after: int = 2
-    reorient_rolls: int = 12
+    registration: RegistrationOptions = DEFAULT_REGISTRATION
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,7 @@ class FrameUpdate:
         cost: FAM cost at ``pose`` (None when not registered).
         timing_ms: wall time per stage (``perception``, ``registration``,
             ``semantic`` on frames the semantic loop took, ``frame``).
-        status: ``ok``, ``held:<why>`` or ``semantic-only``.
+        status: registered (``ok``), held (``held:<why>``) or ``semantic-only``.
         landmarks: the landmarks used by ``L_lmk`` (frame pixels).
         proposal: the proposal that arrived for this frame, if any.
     """
@@ -150,7 +150,7 @@ class FrameUpdate:
     semantic_valid: bool
     cost: float | None
     timing_ms: dict[str, float]
-    status: str
+    status: FrameStatus
     landmarks: tuple[LandmarkDetection, ...] = ()
     proposal: SemanticProposal | None = None
 
@@ -296,7 +296,7 @@ class Tracker:
             branch, depth = self._where(start)
         timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
         return FrameUpdate(index, timestamp, start, branch, depth, semantic_valid, None, timing,
-                           "semantic-only", (), proposal)
+                           SEMANTIC_ONLY, (), proposal)
 
     def _register(self, frame: NDArray[np.uint8], index: int, timestamp: float, start: Pose,
                   semantic_valid: bool, proposal: SemanticProposal | None,
@@ -308,7 +308,7 @@ class Tracker:
             percept = self.perception.perceive(frame)
         except StageUnavailable as e:
             return self._held(index, timestamp, start, semantic_valid, proposal, timing,
-                              t_frame, f"held:{e.stage}-unavailable", ())
+                              t_frame, FrameStatus.stage_unavailable(e.stage), ())
         lumens = self.lumens.track(percept.lumens, frame.shape[:2])
         detections: list[LandmarkDetection] = []
         if percept.landmarks:
@@ -327,26 +327,27 @@ class Tracker:
         if not self._has_structure(percept.depth):
             timing["registration"] = 0.0
             return self._held(index, timestamp, start, semantic_valid, proposal, timing,
-                              t_frame, "held:no-structure", tuple(detections))
+                              t_frame, NO_STRUCTURE, tuple(detections))
 
         t1 = time.perf_counter()
-        reorient = (semantic_valid or index == 0) and s.reorient_rolls > 0
+        reorient = (semantic_valid or index == 0) and s.registration.reorients
         try:
             result = self.registrar.register(percept.depth, percept.response, detections, start,
                                              reorient)
         except StageUnavailable as e:
             timing["registration"] = (time.perf_counter() - t1) * 1000.0
             return self._held(index, timestamp, start, semantic_valid, proposal, timing,
-                              t_frame, f"held:{e.stage}-unavailable", tuple(detections))
+                              t_frame, FrameStatus.stage_unavailable(e.stage),
+                              tuple(detections))
         timing["registration"] = (time.perf_counter() - t1) * 1000.0
         branch, p = self._where(result.pose)
         timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
         return FrameUpdate(index, timestamp, result.pose, branch, p, semantic_valid, result.cost,
-                           timing, "ok", result.landmarks, proposal)
+                           timing, OK, result.landmarks, proposal)
 
     def _held(self, index: int, timestamp: float, start: Pose, semantic_valid: bool,
               proposal: SemanticProposal | None, timing: dict[str, float], t_frame: float,
-              status: str, landmarks: tuple[LandmarkDetection, ...]) -> FrameUpdate:
+              status: FrameStatus, landmarks: tuple[LandmarkDetection, ...]) -> FrameUpdate:
         """The update of a frame that was not registered: the pose stays ``start``."""
         branch, p = self._where(start)
         timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
@@ -361,16 +362,13 @@ class Tracker:
 def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                   depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
                   landmark_detector: LandmarkDetector | None = None,
-                  optimizer: Optimizer | None = None,
                   settings: TrackerSettings | None = None) -> Tracker:
-    """A tracker whose perception and registration run in this process."""
+    """A tracker whose perception and registration run in this process; the
+    registration as ``settings.registration`` says."""
     settings = settings or TrackerSettings()
     registrar = None
     if method.registers:
         assert method.weights is not None, f"method {method.name} registers without weights"
-        registrar = LocalRegistrar(amap, intrinsics, method.weights,
-                                   render_width=settings.render_width,
-                                   optimizer=optimizer or PowellOptimizer(),
-                                   reorient_rolls=max(1, settings.reorient_rolls))
+        registrar = LocalRegistrar(amap, intrinsics, method.weights, settings.registration)
     return Tracker(amap, intrinsics, method, LocalPerception(depth_estimator, landmark_detector),
                    registrar=registrar, schedule=schedule, settings=settings)

@@ -18,7 +18,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from breathvl import __version__
 from breathvl.airway.real_sources import LICENCES, may_ship_derivatives
 from breathvl.errors import BreathVLError
-from breathvl.evaluation.landmark_metrics import LandmarkCounts, match_landmarks
+from breathvl.metrics.landmark_metrics import LandmarkCounts, match_landmarks
 from breathvl.perception.landmarks import decode_heatmaps
 from breathvl.perception.model_card import LandmarkOutputSpec, card_path
 from breathvl.training.cases import CasePlan, default_plan, generate_all
@@ -80,6 +80,18 @@ class ModelsSettings:
     min_name_count: int = 20
     val_every: int = 8
     workers: int = 2
+
+    @classmethod
+    def for_run(cls, real: bool = True, depth_epochs: int | None = None,
+                landmark_epochs: int | None = None) -> ModelsSettings:
+        """The defaults on :func:`default_plan` (``real``: with the real airway
+        data), each run's epochs replaced where given (``breathvl models train``)."""
+        cfg = cls(plan=default_plan(real=real))
+        if depth_epochs is not None:
+            cfg = replace(cfg, depth=replace(cfg.depth, epochs=depth_epochs))
+        if landmark_epochs is not None:
+            cfg = replace(cfg, landmarks=replace(cfg.landmarks, epochs=landmark_epochs))
+        return cfg
 
 
 def _log(msg: str, progress: bool) -> None:

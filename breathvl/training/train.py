@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import nn
-from tqdm import tqdm
 
+from breathvl.progress import progress_bar
 from breathvl.training.dataset import INPUT_SPEC, Samples
 
 
@@ -176,8 +176,8 @@ def train(net: nn.Module, name: str, data: Samples, loss_fn: Loss, settings: Tra
         order = rng.permutation(len(data))
         net.train()
         losses = []
-        bar = tqdm(range(steps_per_epoch), desc=f"{name} {epoch + 1}/{settings.epochs}",
-                   unit="batch", disable=not progress, leave=False)
+        bar = progress_bar(range(steps_per_epoch), desc=f"{name} {epoch + 1}/{settings.epochs}",
+                           unit="batch", disable=not progress, leave=False)
         for s in bar:
             idx = np.sort(order[s * settings.batch_size:(s + 1) * settings.batch_size])
             x = to_input(data.images[idx], rng if settings.augment else None)

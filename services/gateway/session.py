@@ -13,9 +13,15 @@ import math
 import uuid
 from dataclasses import dataclass, field
 
+from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
+from breathvl.registration.options import (
+    DEFAULT_REGISTRATION,
+    OPTIMIZER_NAMES,
+    RegistrationOptions,
+)
 from breathvl.tracking.methods import Method, get_method
 from breathvl.tracking.run import semantic_schedule
 from breathvl.tracking.tracker import Tracker, TrackerSettings
@@ -26,7 +32,6 @@ from breathvl.v1 import (
     semantic_pb2_grpc,
     tracking_pb2,
 )
-from services.common import wire
 from services.common.grpc_server import channel
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
@@ -36,7 +41,7 @@ from services.gateway.stages import RemotePerception, RemoteRegistrar, RemoteSem
 
 SCHEDULES = ("live", "replay")
 BACKPRESSURE = ("drop", "wait")
-OPTIMIZERS = ("powell", "batched")
+OPTIMIZERS = OPTIMIZER_NAMES
 MAX_FPS = 240.0
 
 class InvalidSession(BreathVLError, ValueError):
@@ -111,8 +116,33 @@ class Session:
         self.tracker.close()
 
 
-def _options(msg: tracking_pb2.OpenSession, settings: GatewaySettings
-             ) -> tuple[str, int | None, int | None, str, int, int, str]:
+@dataclass(frozen=True)
+class SessionOptions:
+    """The validated ``OpenSession.options``, defaults filled in.
+
+    Attributes:
+        schedule: the semantic loop, ``live`` or ``replay``.
+        every, delay: the replay schedule in frames (None = the paper's 240 ms).
+        max_pending: frames received and not yet tracked, at most.
+        backpressure: ``drop`` or ``wait`` when ``max_pending`` frames wait.
+        tracker: the tracker's settings: the motion context ablation and the
+            registration (optimizer and budget; grid and rolls at their defaults).
+    """
+
+    schedule: str
+    every: int | None
+    delay: int | None
+    max_pending: int
+    backpressure: str
+    tracker: TrackerSettings
+
+    @property
+    def live(self) -> bool:
+        return self.schedule == "live"
+
+
+def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) -> SessionOptions:
+    """The options of ``msg``. Raises InvalidSession naming the bad field."""
     o = msg.options
     backpressure = o.backpressure or "drop"
     if backpressure not in BACKPRESSURE:
@@ -122,7 +152,7 @@ def _options(msg: tracking_pb2.OpenSession, settings: GatewaySettings
     if schedule not in SCHEDULES:
         raise InvalidSession(f"options.semantic_schedule must be one of {', '.join(SCHEDULES)}, "
                              f"got {schedule!r}")
-    optimizer = o.optimizer or "powell"
+    optimizer = o.optimizer or DEFAULT_REGISTRATION.optimizer
     if optimizer not in OPTIMIZERS:
         raise InvalidSession(f"options.optimizer must be one of {', '.join(OPTIMIZERS)}, "
                              f"got {optimizer!r}")
@@ -131,8 +161,14 @@ def _options(msg: tracking_pb2.OpenSession, settings: GatewaySettings
     pending = o.max_pending_frames or settings.max_pending_frames
     if pending > 256:
         raise InvalidSession("options.max_pending_frames must be at most 256")
-    return (schedule, o.semantic_every or None, o.semantic_delay or None, optimizer,
-            o.max_evaluations or 60, pending, backpressure)
+    registration = RegistrationOptions(
+        optimizer=optimizer,
+        max_evaluations=o.max_evaluations or DEFAULT_REGISTRATION.max_evaluations)
+    return SessionOptions(
+        schedule=schedule, every=o.semantic_every or None, delay=o.semantic_delay or None,
+        max_pending=pending, backpressure=backpressure,
+        tracker=TrackerSettings(use_motion_context=not o.no_motion_context,
+                                registration=registration))
 
 
 def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Session:
@@ -152,34 +188,31 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
         raise InvalidSession(f"camera: {e}") from None
     if not (math.isfinite(msg.fps) and 0.0 < msg.fps <= MAX_FPS):
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
-    schedule, every, delay, optimizer, evals, pending, backpressure = _options(msg, settings)
+    options = session_options(msg, settings)
     version = downstream.store.resolve(patient_id, msg.map_version)
     amap = downstream.map(patient_id, version)
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
     camera = wire.intrinsics_to_proto(k)
-    tracker_settings = TrackerSettings(use_motion_context=not msg.options.no_motion_context)
     registrar = None
     if method.registers:
         assert method.weights is not None
         registrar = RemoteRegistrar(downstream.registration, map_ref, camera, method.weights,
-                                    settings.stage_timeout_s,
-                                    render_width=tracker_settings.render_width,
-                                    optimizer=optimizer, max_evaluations=evals,
-                                    reorient_rolls=max(1, tracker_settings.reorient_rolls))
+                                    settings.stage_timeout_s, options.tracker.registration)
     semantic = None
     loop = None
     if method.semantic:
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
-                                         self_context=not method.registers)
-        loop = semantic_schedule(semantic, method, msg.fps, live=schedule == "live",
-                                 every=every, delay=delay)
+                                         self_context=method.self_context)
+        loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
+                                 every=options.every, delay=options.delay)
     downstream.prepare(map_ref, camera, registers=method.registers,
-                       semantic=method.semantic, self_context=not method.registers)
+                       semantic=method.semantic, self_context=method.self_context)
     perception = RemotePerception(downstream.perception, camera, settings.stage_timeout_s)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
-                      settings=tracker_settings)
+                      settings=options.tracker)
     return Session(id=uuid.uuid4().hex, patient_id=patient_id, version=version, method=method,
-                   intrinsics=k, fps=float(msg.fps), schedule=schedule, max_pending=pending,
-                   backpressure=backpressure, tracker=tracker, semantic=semantic)
+                   intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
+                   max_pending=options.max_pending, backpressure=options.backpressure,
+                   tracker=tracker, semantic=semantic)

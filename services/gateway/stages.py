@@ -10,8 +10,9 @@ Failure policy:
   held (:class:`~breathvl.errors.StageUnavailable`), the session goes on;
 - a frame the service refuses (INVALID_ARGUMENT) is a :class:`BadFrame`;
 - the semantic service is never waited for: a call that fails becomes a rejected
-  proposal (:data:`REASON_SEMANTIC_UNAVAILABLE`) and ``available`` turns False until
-  a call succeeds again.
+  proposal, a :class:`SemanticUnavailable` (its ``rejected`` starts with
+  :data:`REASON_SEMANTIC_UNAVAILABLE`), and ``available`` turns False until a call
+  succeeds again.
 """
 
 from __future__ import annotations
@@ -23,12 +24,14 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
+from breathvl import wire
 from breathvl.errors import BadFrame, StageUnavailable
 from breathvl.geometry import Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.stage import Percept
 from breathvl.registration.cost import CostWeights
-from breathvl.registration.optimizer import make_optimizer
+from breathvl.registration.optimizer import optimizer_for
+from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.stage import Registered, optimizer_reach
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
@@ -41,9 +44,14 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
-from services.common import wire
 
 REASON_SEMANTIC_UNAVAILABLE = "semantic service unavailable"
+
+
+class SemanticUnavailable(SemanticProposal):
+    """The rejection :class:`RemoteSemanticBackend` answers when the vlm service
+    did not: not a proposal of the service (the gateway neither counts nor forwards
+    it), told apart by its type."""
 
 
 def _stage_error(stage: str, e: grpc.RpcError) -> Exception:
@@ -80,23 +88,24 @@ class RemotePerception:
 
 
 class RemoteRegistrar:
-    """Registration by the registration service on one patient's map version."""
+    """Registration by the registration service on one patient's map version, as
+    ``options`` say (the rolls sent: :attr:`RegistrationOptions.registrar_rolls`)."""
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
                  camera: common_pb2.CameraIntrinsics, weights: CostWeights, timeout: float,
-                 render_width: int = 24, optimizer: str = "powell", max_evaluations: int = 60,
-                 reorient_rolls: int = 12) -> None:
+                 options: RegistrationOptions = DEFAULT_REGISTRATION) -> None:
         self.stub = registration_pb2_grpc.RegistrationStub(channel)
         self.map_ref = map_ref
         self.camera = camera
         self.weights = wire.weights_to_proto(weights)
         self.timeout = timeout
-        self.render_width = render_width
-        self.optimizer = optimizer
-        self.max_evaluations = max_evaluations
-        self.reorient_rolls = reorient_rolls
+        self.options = options
+        self.render_width = options.render_width
+        self.optimizer = options.optimizer
+        self.max_evaluations = options.max_evaluations
+        self.reorient_rolls = options.registrar_rolls
         # the box the service's optimizer searches, for the centerline term's reach
-        self._reach = optimizer_reach(make_optimizer(optimizer, max_evaluations=max_evaluations))
+        self._reach = optimizer_reach(optimizer_for(options))
 
     @property
     def reach(self) -> float:
@@ -164,7 +173,8 @@ class RemoteSemanticBackend:
             code = e.code().name if hasattr(e, "code") else "UNKNOWN"
             message = f"{REASON_SEMANTIC_UNAVAILABLE}: {code}: {e.details() if hasattr(e, 'details') else e}"
             self._set(False, message)
-            return SemanticProposal.rejection(message, frame=frame_index, latency_ms=0.0,
-                                              backend=self.name)
+            rejection = SemanticProposal.rejection(message, frame=frame_index, latency_ms=0.0,
+                                                   backend=self.name)
+            return SemanticUnavailable(**vars(rejection))
         self._set(True, "")
         return wire.proposal_from_proto(res)

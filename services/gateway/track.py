@@ -24,14 +24,14 @@ from typing import Any
 import grpc
 import redis
 
+from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.tracking.tracker import FrameUpdate
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from services.common import wire
 from services.common.metrics import ERRORS, FRAMES, PROPOSALS, SESSIONS, STAGE_LATENCY
 from services.common.patients import InvalidPatientId, UnknownPatient, patient_tag
 from services.gateway.session import Downstream, InvalidSession, Session, open_session
-from services.gateway.stages import REASON_SEMANTIC_UNAVAILABLE
+from services.gateway.stages import SemanticUnavailable
 
 SERVICE = "gateway"
 log = logging.getLogger("breathvl.gateway")
@@ -52,7 +52,7 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
         frame=u.frame, timestamp=u.timestamp, pose=wire.pose_to_proto(u.pose),
         branch=u.branch or "", insertion_depth=u.insertion_depth or 0.0,
         semantic_valid=u.semantic_valid, cost=math.nan if u.cost is None else u.cost,
-        latency_ms=latency, status=u.status,
+        latency_ms=latency, status=str(u.status),
         landmarks=[wire.landmark_to_proto(d) for d in u.landmarks])
 
 
@@ -198,7 +198,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                 yield tracking_pb2.TrackResponse(status=session.status(
                     "tracking", why or "semantic service is available again"))
         p = update.proposal
-        if p is not None and not (p.rejected or "").startswith(REASON_SEMANTIC_UNAVAILABLE):
+        if p is not None and not isinstance(p, SemanticUnavailable):
             session.proposals += 1
             PROPOSALS.labels(SERVICE, "rejected" if p.rejected else "received").inc()
             if update.semantic_valid:

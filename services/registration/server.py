@@ -16,11 +16,15 @@ from dataclasses import dataclass
 import grpc
 import redis
 
+from breathvl import wire
 from breathvl.airway.map import AirwayMap
-from breathvl.registration.optimizer import make_optimizer
+from breathvl.registration.options import (
+    DEFAULT_REGISTRATION,
+    OPTIMIZER_NAMES,
+    RegistrationOptions,
+)
 from breathvl.registration.stage import LocalRegistrar
 from breathvl.v1 import common_pb2, registration_pb2, registration_pb2_grpc
-from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import Server, start_server
 from services.common.lru import BuildCache
@@ -30,7 +34,7 @@ from services.common.patients import check_patient_id, patient_tag
 from services.registration.settings import RegistrationSettings
 
 SERVICE = "registration"
-OPTIMIZERS = ("powell", "batched")
+OPTIMIZERS = OPTIMIZER_NAMES
 log = logging.getLogger("breathvl.registration")
 
 
@@ -38,6 +42,21 @@ log = logging.getLogger("breathvl.registration")
 class _Slot:
     registrar: LocalRegistrar
     lock: threading.Lock
+
+
+def registration_options(request: registration_pb2.RegisterRequest,
+                         settings: RegistrationSettings) -> RegistrationOptions:
+    """The request's registration options; 0 or empty = the default (the grid's
+    width: the service's ``render_width`` setting). ValueError for an unknown
+    optimizer."""
+    optimizer = request.optimizer or DEFAULT_REGISTRATION.optimizer
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {optimizer!r}; known: {', '.join(OPTIMIZERS)}")
+    return RegistrationOptions(
+        optimizer=optimizer,
+        max_evaluations=request.max_evaluations or DEFAULT_REGISTRATION.max_evaluations,
+        render_width=request.render_width or settings.render_width,
+        reorient_rolls=request.reorient_rolls or DEFAULT_REGISTRATION.reorient_rolls)
 
 
 class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
@@ -83,20 +102,13 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
             k = wire.intrinsics_from_proto(request.camera)
             depth = wire.depth_from_proto(request.depth)
             weights = wire.weights_from_proto(request.weights)
-            optimizer = request.optimizer or "powell"
-            if optimizer not in OPTIMIZERS:
-                raise ValueError(f"unknown optimizer {optimizer!r}; known: {', '.join(OPTIMIZERS)}")
-            width = request.render_width or s.render_width
-            rolls = request.reorient_rolls or 12
-            evals = request.max_evaluations or 60
-            key = (patient_id, version, k, weights, width, optimizer, evals, rolls)
+            options = registration_options(request, s)
+            key = (patient_id, version, k, weights, options)
 
             def build() -> _Slot:
                 amap = self._map(patient_id, version)
-                return _Slot(LocalRegistrar(
-                    amap, k, weights, render_width=width,
-                    optimizer=make_optimizer(optimizer, max_evaluations=evals),
-                    reorient_rolls=rolls, threads=s.render_threads), threading.Lock())
+                return _Slot(LocalRegistrar(amap, k, weights, options,
+                                            threads=s.render_threads), threading.Lock())
 
             slot = self.registrars.get(key, build)
             with slot.lock:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from breathvl.registration.options import DEFAULT_REGISTRATION
 from services.common.settings import CommonSettings
 
 
@@ -18,6 +19,6 @@ class RegistrationSettings(CommonSettings):
 
     registration_port: int = Field(default=50053, ge=0, le=65535)
     map_cache_size: int = Field(default=8, ge=1, le=1024)
-    render_width: int = Field(default=24, ge=8, le=256)
+    render_width: int = Field(default=DEFAULT_REGISTRATION.render_width, ge=8, le=256)
     render_threads: int = Field(default=1, ge=1, le=64)
     workers: int = Field(default=4, ge=1, le=64)

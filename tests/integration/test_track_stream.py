@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 import redis
 
+from breathvl import wire
 from breathvl.airway.io import load_map
 from breathvl.io.case import read_camera
 from breathvl.io.tum import read_tum
 from breathvl.io.video import read_frames
 from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.status import FrameState, FrameStatus
 from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
-from services.common import wire
 from services.common.maps import MapStore
 from tests.stack.services import TOKEN, Stack, start_stack
 
@@ -256,5 +257,6 @@ def test_registration_restart_the_session_goes_on(stack: Stack, case_dir: Path,
     thread.join(60)
     poses = kinds(rest, "pose")
     assert [p.frame for p in poses] == list(range(20, FRAMES))
-    assert all(p.status == "ok" or p.status.startswith("held:") for p in poses)
+    assert all(FrameStatus.parse(p.status).state in (FrameState.OK, FrameState.HELD)
+               for p in poses)
     assert poses[-1].status == "ok", "registration answers again after its restart"

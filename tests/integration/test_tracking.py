@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from breathvl.airway.io import load_case_map
 from breathvl.io.case import read_case, read_result
 from breathvl.io.tum import read_tum
 from breathvl.tracking.run import TrackOptions, track_case
@@ -67,7 +68,7 @@ def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path)
 
 
 def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path: Path) -> None:
-    amap = read_case(case_dir).load_map()
+    amap = load_case_map(read_case(case_dir))
     start = initial_pose(amap.tree)
     assert amap.tree.locate(start.position[None])[0] == ["Trachea"]
     for method in ("depth-reg", "semantic-only"):

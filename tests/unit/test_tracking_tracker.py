@@ -6,6 +6,7 @@ import numpy as np
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
+from breathvl.registration.options import RegistrationOptions
 from breathvl.semantic.consistency import REASON_UNREACHABLE
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.methods import get_method
@@ -26,8 +27,11 @@ def _proposal(branch: str) -> SemanticProposal:
 
 def _tracker(small_map: AirwayMap, after: int) -> Tracker:
     k = Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=32.0, width=64, height=64)
+    # 90 evaluations: PowellOptimizer's default before RegistrationOptions held the budget
+    registration = RegistrationOptions(max_evaluations=90)
     return local_tracker(small_map, k, get_method("fam"), _FlatDepth(),  # type: ignore[arg-type]
-                         settings=TrackerSettings(relocalize_after=after))
+                         settings=TrackerSettings(relocalize_after=after,
+                                                  registration=registration))
 
 
 def test_two_agreeing_unreachable_proposals_relocalize(small_map: AirwayMap) -> None:
@@ -71,5 +75,5 @@ def test_a_frame_without_structure_holds_the_pose(small_map: AirwayMap) -> None:
     t = _tracker(small_map, after=2)
     before = t.state.pose
     u = t.process(np.full((64, 64, 3), 128, dtype=np.uint8), 0, 0.0)
-    assert u.status == "held:no-structure"
+    assert str(u.status) == "held:no-structure" and u.status.held
     assert u.pose is before and u.cost is None
