@@ -100,6 +100,15 @@ class Pose:
         return -q if q[0] < 0 else q
 
     @property
+    def quaternion_wxyz_as_computed(self) -> FloatArray:
+        """(4,) unit quaternion (w, x, y, z) as scipy computes it from the rotation
+        matrix, without choosing a sign (w may be negative; ``q`` and ``-q`` are the
+        same rotation). The wire sends this one (:func:`breathvl.wire.pose_to_proto`);
+        :attr:`quaternion_wxyz` is its canonical form."""
+        x, y, z, w = Rotation.from_matrix(self.rotation).as_quat()
+        return np.array([w, x, y, z])
+
+    @property
     def forward(self) -> FloatArray:
         """Optical axis (camera +z) in world coordinates."""
         return self.rotation[:, 2].copy()

@@ -7,7 +7,8 @@
 #
 # Stages:
 #   builder  wheels of the library (breathvl + services + the generated breathvl.v1
-#            gRPC code, which is committed), the client and every pinned dependency;
+#            gRPC code, which is committed) with its `services` extra (what services/
+#            needs beyond the library), the client and every pinned dependency;
 #   runtime  python:3.11-slim-bookworm + Mesa's offscreen OpenGL (EGL, OSMesa), the
 #            wheels installed offline, no compiler, a non-root user (uid 10001).
 #
@@ -23,10 +24,10 @@ COPY pyproject.toml README.md ./
 COPY breathvl ./breathvl
 COPY services ./services
 COPY clients/python ./clients/python
-# the library with its pinned dependencies; the client and pyrender without theirs
-# (pyrender pins a PyOpenGL that breaks OSMesa; its other dependencies are pinned in
-# pyproject.toml, as `make setup` does)
-RUN pip wheel --wheel-dir /wheels . \
+# the library with its pinned dependencies and the services extra; the client and
+# pyrender without theirs (pyrender pins a PyOpenGL that breaks OSMesa; its other
+# dependencies are pinned in pyproject.toml, as `make setup` does)
+RUN pip wheel --wheel-dir /wheels ".[services]" \
  && pip wheel --wheel-dir /wheels --no-deps ./clients/python "pyrender==0.1.45"
 
 
@@ -38,7 +39,7 @@ RUN apt-get update \
         libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libgomp1 \
  && rm -rf /var/lib/apt/lists/*
 COPY --from=builder /wheels /tmp/wheels
-RUN pip install --no-index --find-links /tmp/wheels breathvl breathvl-client \
+RUN pip install --no-index --find-links /tmp/wheels "breathvl[services]" breathvl-client \
  && pip install --no-index --no-deps --find-links /tmp/wheels pyrender \
  && if [ "$ONNX_GPU" = "1" ]; then \
         pip uninstall -y onnxruntime \

@@ -341,7 +341,9 @@ def grpc_serving(target: str, layout: Layout, timeout: float = 1.0) -> str:
 
     host, port = target.rsplit(":", 1)
     try:
-        ok, why = check_grpc(host, int(port), timeout=timeout, env=layout.env_in)
+        ok, why = check_grpc(host, int(port), timeout=timeout,
+                             tls_cert=layout.env_in.get("BREATHVL_TLS_CERT"),
+                             tls_ca=layout.env_in.get("BREATHVL_TLS_CA"))
     except OSError as e:
         return str(e)
     return "ok" if ok else why
@@ -350,7 +352,7 @@ def grpc_serving(target: str, layout: Layout, timeout: float = 1.0) -> str:
 def worker_registered(layout: Layout) -> str:
     from services.common.healthcheck import check_rq_worker
 
-    ok, why = check_rq_worker({"BREATHVL_REDIS_URL": layout.redis_url})
+    ok, why = check_rq_worker(layout.redis_url)
     return "ok" if ok else why
 
 

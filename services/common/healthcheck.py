@@ -20,9 +20,11 @@ import argparse
 import os
 import socket
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from services.common.settings import CommonSettings
 
 
 def serving_status(channel: Any, service: str = "", timeout: float = 3.0
@@ -38,15 +40,16 @@ def serving_status(channel: Any, service: str = "", timeout: float = 3.0
 
 
 def check_grpc(host: str, port: int, service: str = "", timeout: float = 3.0,
-               env: Mapping[str, str] = os.environ,
+               tls_cert: str | Path | None = None, tls_ca: str | Path | None = None,
                server_name: str | None = None) -> tuple[bool, str]:
-    """(serving, why) of the gRPC health check on ``host:port``."""
+    """(serving, why) of the gRPC health check on ``host:port``: over TLS when the
+    server's ``tls_cert`` is given, verified against ``tls_ca`` (or that
+    certificate itself when no CA is given); raises OSError for an unreadable file."""
     import grpc
 
     target = f"{host}:{port}"
-    cert = env.get("BREATHVL_TLS_CERT")
-    if cert:
-        ca = env.get("BREATHVL_TLS_CA") or cert
+    if tls_cert:
+        ca = tls_ca or tls_cert
         options = [("grpc.ssl_target_name_override", server_name)] if server_name else []
         creds = grpc.ssl_channel_credentials(Path(ca).read_bytes())
         channel = grpc.secure_channel(target, creds, options=options)
@@ -60,12 +63,13 @@ def check_grpc(host: str, port: int, service: str = "", timeout: float = 3.0,
     return serving, f"{target}: {status}"
 
 
-def check_rq_worker(env: Mapping[str, str] = os.environ) -> tuple[bool, str]:
-    """(alive, why): an RQ worker registered from this host whose pid is alive."""
+def check_rq_worker(redis_url: str) -> tuple[bool, str]:
+    """(alive, why): an RQ worker registered from this host, in the Redis at
+    ``redis_url``, whose pid is alive."""
     import redis
     from rq import Worker
 
-    url = env.get("BREATHVL_REDIS_URL", "redis://127.0.0.1:6379/0")
+    url = redis_url
     host = socket.gethostname()
     try:
         conn = redis.Redis.from_url(url, socket_timeout=3, socket_connect_timeout=3)
@@ -99,14 +103,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rq-worker", action="store_true",
                    help="check this host's RQ worker instead of a gRPC port")
     args = p.parse_args(argv)
+    settings = CommonSettings()  # the container's own settings
     try:
         if args.rq_worker:
-            ok, why = check_rq_worker()
+            ok, why = check_rq_worker(settings.redis_url)
         elif args.port is None:
             p.error("give a PORT (or --rq-worker)")
         else:
             ok, why = check_grpc(args.host, args.port, args.service, args.timeout,
-                                 server_name=args.server_name)
+                                 settings.tls_cert, settings.tls_ca, args.server_name)
     except OSError as e:  # an unreadable TLS file
         ok, why = False, str(e)
     print(("healthy: " if ok else "unhealthy: ") + why)

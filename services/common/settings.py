@@ -1,7 +1,8 @@
 """Settings shared by every service, from environment variables (pydantic-settings).
 
-Every variable is ``BREATHVL_`` + the field name in capitals; the README has the
-table. Each service extends :class:`CommonSettings` with its own fields.
+Every variable is ``BREATHVL_`` + the field name in capitals; docs/configuration.md
+has the table. Each service extends :class:`CommonSettings` with its own fields (the
+gateway and the worker through :class:`JobSettings`, the QA jobs' fields they share).
 """
 
 from __future__ import annotations
@@ -36,3 +37,17 @@ class CommonSettings(BaseSettings):
     tls_key: Path | None = None
     tls_ca: Path | None = None
     internal_tls: bool = False
+
+
+class JobSettings(CommonSettings):
+    """Fields of the QA jobs that the gateway (which submits them) and the worker
+    (which runs them) share.
+
+    Attributes:
+        data_dir: job uploads and results (``{data_dir}/jobs/{job_id}``, the same
+            folder for the gateway and the workers).
+        job_ttl_s: how long finished jobs and their results are kept, s.
+    """
+
+    data_dir: Path = Path("out/stack/data")
+    job_ttl_s: int = Field(default=7 * 24 * 3600, ge=60)

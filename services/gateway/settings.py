@@ -6,11 +6,13 @@ from pathlib import Path
 
 from pydantic import Field
 
-from services.common.settings import CommonSettings
+from services.common.settings import JobSettings
 
 
-class GatewaySettings(CommonSettings):
-    """Attributes:
+class GatewaySettings(JobSettings):
+    """The gateway's fields; ``data_dir`` and ``job_ttl_s`` are :class:`JobSettings`'.
+
+    Attributes:
         grpc_port: the ``Tracker`` gRPC port.
         rest_port: the REST API (``/v1/...``, ``/docs``, ``/healthz``, ``/readyz``,
             ``/metrics``).
@@ -22,9 +24,8 @@ class GatewaySettings(CommonSettings):
         max_sessions: concurrent ``Track`` streams.
         max_pending_frames: default per-session back-pressure bound.
         max_upload_mb: largest REST upload (video or mesh), MB.
-        data_dir: job uploads and results (shared with the workers).
-        job_timeout_s: a job running longer is failed.
-        job_ttl_s: how long finished jobs and their results are kept.
+        job_timeout_s: a job running longer is failed (the worker's RQ work horse is
+            killed), s.
     """
 
     grpc_port: int = Field(default=50051, ge=0, le=65535)
@@ -39,6 +40,4 @@ class GatewaySettings(CommonSettings):
     max_sessions: int = Field(default=8, ge=1, le=256)
     max_pending_frames: int = Field(default=4, ge=1, le=256)
     max_upload_mb: int = Field(default=512, ge=1, le=16384)
-    data_dir: Path = Path("out/stack/data")
     job_timeout_s: int = Field(default=3600, ge=10)
-    job_ttl_s: int = Field(default=7 * 24 * 3600, ge=60)

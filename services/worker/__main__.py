@@ -1,10 +1,10 @@
 """``python -m services.worker``: an RQ worker running the gateway's QA jobs.
 
-Reads ``BREATHVL_REDIS_URL`` and ``BREATHVL_DATA_DIR`` (GatewaySettings: the worker
-shares the gateway's Redis and data folder) and works on the ``breathvl-jobs``
+Reads ``BREATHVL_REDIS_URL`` and ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`: the
+worker shares the gateway's Redis and data folder) and works on the ``breathvl-jobs``
 queue until SIGTERM or SIGINT (RQ's warm shutdown: a running job is finished first;
 a second signal stops it at once). Each job runs in a forked work horse, killed
-after ``BREATHVL_JOB_TIMEOUT_S``.
+after ``BREATHVL_JOB_TIMEOUT_S`` (which the gateway sets on each job).
 """
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ import sys
 import redis
 from rq import Queue, Worker
 
+from services.common.jobs import QUEUE_NAME
 from services.common.logs import configure_logging
-from services.gateway.settings import GatewaySettings
-from services.worker.jobs import QUEUE_NAME, remove_expired_jobs
+from services.worker.jobs import remove_expired_jobs
+from services.worker.settings import WorkerSettings
 
 
 class JobWorker(Worker):
@@ -41,7 +42,7 @@ class JobWorker(Worker):
 
 
 def main() -> int:
-    settings = GatewaySettings()
+    settings = WorkerSettings()
     log = configure_logging("worker", settings.log_level)
     connection = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=5.0)
     try:

@@ -1,27 +1,16 @@
 """QA jobs: track an uploaded case folder on an RQ worker.
 
-A job's files live in ``{data_dir}/jobs/{job_id}/`` (``data_dir`` is shared by the
-gateway and the workers)::
-
-    case/       video.mp4, camera.json, airway.ply, centerline.json,
-                and with ground truth poses_gt.tum, labels.jsonl (written by the gateway)
-    results/    poses.tum, frames.jsonl, track.json, and with ground truth
-                metrics.json and report.html (written by :func:`track_job`)
-
-The RQ job id is the folder name (:data:`JOB_ID_PATTERN`, a uuid4 in hex). The job's
-``meta`` holds what the gateway reports: ``frames_done``, ``frames_total``, ``error``
-(a one-line message when the job failed), ``notes`` (what was not produced and why)
-and the submission's ``patient_id``, ``method`` and ``map_version``.
+The job contract (queue, job function, folder layout, result files, job ids, meta
+keys) is in :mod:`services.common.jobs`, shared with the gateway that submits them;
+this module runs them (:func:`track_job`) and removes expired job folders.
 """
 
 from __future__ import annotations
 
 import logging
-import re
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,43 +20,13 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job
 
 from breathvl.errors import BreathVLError
+from services.common.jobs import RESULT_FILES, JobPaths, is_job_id
+from services.worker.settings import WorkerSettings
 
-QUEUE_NAME = "breathvl-jobs"
-JOB_FUNCTION = "services.worker.jobs.track_job"
-JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
-_JOB_ID = re.compile(JOB_ID_PATTERN)
-RESULT_FILES = ("poses.tum", "frames.jsonl", "metrics.json", "track.json", "report.html")
-"""Every file a job may produce, in the order they are listed (the report's plots are
-embedded in ``report.html``)."""
 PROGRESS_EVERY = 10
 """Progress is saved into the job's meta every this many frames (and on the last)."""
 
 log = logging.getLogger("breathvl.worker")
-
-
-def is_job_id(job_id: str) -> bool:
-    return isinstance(job_id, str) and _JOB_ID.fullmatch(job_id) is not None
-
-
-@dataclass(frozen=True)
-class JobPaths:
-    """Where one job's files live."""
-
-    root: Path
-
-    @classmethod
-    def of(cls, data_dir: str | Path, job_id: str) -> JobPaths:
-        if not is_job_id(job_id):  # the id becomes a folder name: never a path
-            raise ValueError("invalid job id: it must be 32 lowercase hex digits")
-        return cls(Path(data_dir) / "jobs" / job_id)
-
-    @property
-    def case(self) -> Path:
-        return self.root / "case"
-
-    @property
-    def results(self) -> Path:
-        return self.root / "results"
 
 
 class ProgressRecorder:
@@ -111,16 +70,15 @@ def track_job(job_id: str, method: str = "breath-vl",
     (:func:`remove_expired_jobs`).
 
     Args:
-        data_dir: default ``BREATHVL_DATA_DIR`` (GatewaySettings).
+        data_dir: default ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`).
     Returns:
         ``{"frames", "fps", "results"}`` (RQ keeps it as the job's result).
     Raises:
         Whatever tracking raised; its one-line message is saved as ``meta["error"]``.
     """
     from breathvl.tracking.run import TrackOptions, track_case
-    from services.gateway.settings import GatewaySettings
 
-    settings = GatewaySettings()
+    settings = WorkerSettings()
     root = Path(data_dir) if data_dir is not None else settings.data_dir
     paths = JobPaths.of(root, job_id)
     job = get_current_job()
@@ -161,9 +119,9 @@ def track_job(job_id: str, method: str = "breath-vl",
 
 def _write_report(paths: JobPaths) -> None:
     """``report.html`` of the results against the case, as ``breathvl report`` does."""
-    from breathvl.evaluation.evaluate import evaluate
     from breathvl.evaluation.report import write_report
     from breathvl.io.case import read_case, read_result
+    from breathvl.metrics.evaluate import evaluate
 
     case = read_case(paths.case)
     result = read_result(paths.results)

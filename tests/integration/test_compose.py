@@ -141,9 +141,10 @@ def test_dockerfile_is_multi_stage_and_runs_as_non_root() -> None:
     assert users and users[-1].split(":")[0] not in ("root", "0")
     for pkg in ("libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libosmesa6"):
         assert pkg in text
-    # the last stage installs the library, the services and the client
+    # the last stage installs the library, the services (its `services` extra) and
+    # the client
     runtime = text.split("AS runtime", 1)[1]
-    assert "breathvl breathvl-client" in runtime
+    assert '"breathvl[services]" breathvl-client' in runtime
 
 
 def test_build_context_leaves_out_the_venv_and_outputs() -> None:

@@ -28,9 +28,9 @@ from breathvl.io.tum import read_tum
 from breathvl.sim.case import CaseSettings, generate_case
 from breathvl.tracking.run import TrackOptions, track_case
 from services.common.grpc_server import start_server
+from services.common.jobs import JOB_FUNCTION, QUEUE_NAME, JobPaths
 from services.gateway.rest import create_app
 from services.gateway.settings import GatewaySettings
-from services.worker.jobs import JOB_FUNCTION, QUEUE_NAME, JobPaths
 from tests.stack.processes import ServiceProcess, free_port, redis_server
 
 TOKEN = "x" * 32

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import redis
 
+from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import InvalidAirwayMap
 from breathvl.geometry import Intrinsics, Pose
@@ -31,7 +32,6 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
-from services.common import wire
 from services.common.grpc_server import channel, start_server
 from services.common.maps import MapStore
 from services.common.patients import UnknownPatient

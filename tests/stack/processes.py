@@ -90,7 +90,7 @@ def wait_grpc_healthy(target: str, timeout: float = 60.0, service: str = "") -> 
     deadline = time.monotonic() + timeout
     last = ""
     while time.monotonic() < deadline:
-        serving, last = check_grpc(host, int(port), service, timeout=1.0, env={})
+        serving, last = check_grpc(host, int(port), service, timeout=1.0)
         if serving:
             return
         time.sleep(0.1)

@@ -1,7 +1,7 @@
 """breathvl-client's Track loop against a fake in-process gRPC Tracker server.
 
 The fake (``EchoTracker``) decodes every frame with the gateway's own decoder
-(``services.common.wire.decode_image``), answers ``ready``, then one PoseUpdate per
+(``breathvl.wire.decode_image``), answers ``ready``, then one PoseUpdate per
 frame whose position is (index, 2·index, 3) mm and whose orientation is a known
 rotation, optionally a SemanticProposal before chosen frames, FrameErrors for
 chosen frames, or a gRPC error status.
@@ -24,15 +24,14 @@ import numpy as np
 import pytest
 from breathvl_client import cli
 from breathvl_client.grpc_track import TrackConfig, TrackStream
-from breathvl_client.wire import encode_image, pose_from_proto, proposal_to_dict
 from scipy.spatial.transform import Rotation
 
+from breathvl import wire
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import FrameEstimate, read_jsonl, write_camera
 from breathvl.io.tum import read_tum
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
-from services.common import wire as service_wire
 
 TOKEN = "test-token-0123456789"
 W, H = 32, 24
@@ -98,7 +97,7 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
         n = 0
         while (req := inbox.get()) is not None:
             f = req.frame
-            rgb = service_wire.decode_image(f.image)
+            rgb = wire.decode_image(f.image)
             self.frames.append((int(f.index), f.timestamp, rgb, time.monotonic()))
             if self.delay_s:
                 time.sleep(self.delay_s)
@@ -110,7 +109,7 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
                     message="vlm service unavailable"))
             if f.index in self.proposals_before:
                 yield tracking_pb2.TrackResponse(
-                    proposal=service_wire.proposal_to_proto(proposal_for(int(f.index))))
+                    proposal=wire.proposal_to_proto(proposal_for(int(f.index))))
             with self._lock:
                 self._answered += 1
             if f.index in self.error_frames:
@@ -119,7 +118,7 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
             else:
                 yield tracking_pb2.TrackResponse(pose=tracking_pb2.PoseUpdate(
                     frame=f.index, timestamp=f.timestamp,
-                    pose=service_wire.pose_to_proto(echo_pose(int(f.index))),
+                    pose=wire.pose_to_proto(echo_pose(int(f.index))),
                     branch="Trachea" if f.index < 3 else "RMB", insertion_depth=0.1 * f.index,
                     semantic_valid=f.index in self.proposals_before, cost=0.5,
                     latency_ms={"perception": 2.0, "registration": 10.0 + f.index,
@@ -248,30 +247,6 @@ def test_proposal_is_attached_to_the_pose_that_follows_it(tracker_server: Any) -
     assert out.collector.proposals == 1
 
 
-def test_wire_conversions_agree_with_the_services_conversions() -> None:
-    p = proposal_for(5)
-    assert proposal_to_dict(service_wire.proposal_to_proto(p)) == p.to_dict()
-    rejected = SemanticProposal(branch=None, insertion_depth=0.0, landmarks=(), description="",
-                                confidence=0.0, frame=1, latency_ms=0.0, backend="atlas",
-                                rejected="timeout")
-    assert proposal_to_dict(service_wire.proposal_to_proto(rejected)) == rejected.to_dict()
-    pose = echo_pose(4)
-    back = pose_from_proto(service_wire.pose_to_proto(pose))
-    np.testing.assert_allclose(back.rotation, pose.rotation, atol=1e-12)
-    np.testing.assert_allclose(back.position, pose.position)
-    k = camera()
-    assert service_wire.intrinsics_from_proto(cli_intrinsics_proto(k)) == k
-    frame = frames(1)[0]
-    for fmt in ("raw", "png"):
-        np.testing.assert_array_equal(service_wire.decode_image(encode_image(frame, fmt)), frame)
-
-
-def cli_intrinsics_proto(k: Intrinsics) -> common_pb2.CameraIntrinsics:
-    from breathvl_client.wire import intrinsics_to_proto
-
-    return intrinsics_to_proto(k)
-
-
 # -- the command, end to end against the fake ---------------------------------------
 def write_video(path: Path, n: int, fps: float = 10.0) -> None:
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
@@ -360,7 +335,7 @@ def test_frame_errors_are_warned_counted_and_the_stream_goes_on(
 
 def pose_response(k: int) -> tracking_pb2.TrackResponse:
     return tracking_pb2.TrackResponse(pose=tracking_pb2.PoseUpdate(
-        frame=k, timestamp=k / 10, pose=service_wire.pose_to_proto(echo_pose(k)),
+        frame=k, timestamp=k / 10, pose=wire.pose_to_proto(echo_pose(k)),
         branch="Trachea", status="ok"))
 
 

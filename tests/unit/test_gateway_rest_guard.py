@@ -14,9 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from services.common.auth import MissingToken
+from services.common.jobs import JobPaths, is_job_id
 from services.gateway.rest import create_app
 from services.gateway.settings import GatewaySettings
-from services.worker.jobs import JobPaths, ProgressRecorder, is_job_id
+from services.worker.jobs import ProgressRecorder
 
 TOKEN = "t" * 32
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -37,9 +37,9 @@ from numpy.typing import NDArray
 
 from breathvl.geometry import Intrinsics
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl.wire import encode_image, intrinsics_to_proto
 from breathvl_client.errors import ClientError, TrackStreamError
 from breathvl_client.results import TrackCollector
-from breathvl_client.wire import encode_image, intrinsics_to_proto
 
 SCHEDULES = ("live", "replay")
 

@@ -1,13 +1,13 @@
-"""Progress bars on stderr (tqdm): frames answered per second and the current branch
-for ``track``, frames done for ``jobs wait``. Warnings are written above the bar."""
+"""Progress bars on stderr (:mod:`breathvl.progress`: tqdm on a terminal, a line every
+few seconds otherwise): frames answered per second and the current branch for ``track``,
+frames done for ``jobs wait``. Warnings are written above the bar."""
 
 from __future__ import annotations
 
 import sys
 from typing import Any
 
-from tqdm import tqdm
-
+from breathvl.progress import progress_bar, write
 from breathvl_client.results import TrackCollector
 
 
@@ -16,8 +16,8 @@ class TrackBar:
     drops and whether semantic proposals are available."""
 
     def __init__(self, total: int | None, desc: str = "track", enabled: bool = True) -> None:
-        self._bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr,
-                         dynamic_ncols=True, disable=not enabled, smoothing=0.1)
+        self._bar = progress_bar(total=total or None, desc=desc, unit="frame", file=sys.stderr,
+                                 dynamic_ncols=True, disable=not enabled, smoothing=0.1)
         self._enabled = enabled
 
     def answered(self, collector: TrackCollector) -> None:
@@ -33,7 +33,7 @@ class TrackBar:
         self._bar.update(1)
 
     def warn(self, message: str) -> None:
-        tqdm.write(message, file=sys.stderr)
+        write(message, file=sys.stderr)
 
     def close(self) -> None:
         self._bar.close()
@@ -43,8 +43,8 @@ class JobBar:
     """The ``jobs wait`` bar: frames done of frames total, and the job's state."""
 
     def __init__(self, desc: str, enabled: bool = True) -> None:
-        self._bar = tqdm(total=None, desc=desc, unit="frame", file=sys.stderr,
-                         dynamic_ncols=True, disable=not enabled)
+        self._bar = progress_bar(total=None, desc=desc, unit="frame", file=sys.stderr,
+                                 dynamic_ncols=True, disable=not enabled)
 
     def update(self, job: dict[str, Any]) -> None:
         progress = job.get("progress") or {}

@@ -28,21 +28,23 @@ is left out. Records are written in frame order whatever order the answers came 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from breathvl.geometry import Pose
 from breathvl.io.case import FrameEstimate, LandmarkModel, write_result
+from breathvl.metrics.summary import summarize_values
+from breathvl.tracking.status import FrameState, FrameStatus, is_held
 from breathvl.v1 import tracking_pb2
-from breathvl_client.wire import finite_or_none, landmark_dicts, pose_from_proto, proposal_to_dict
+from breathvl.wire import finite_or_none, landmark_dicts, pose_from_proto, proposal_to_dict
 
 DROPPED = "FRAME_DROPPED"
 MAX_LISTED_ERRORS = 200
 """``track.json`` lists at most this many frame errors (all are counted)."""
+LATENCY_STATS = ("p50", "p95", "p99", "mean", "max")
+"""The statistics of each latency list in ``track.json`` (ms; non-finite values left
+out; None when none is left)."""
 
 
 @dataclass(frozen=True)
@@ -119,7 +121,7 @@ class TrackCollector:
                                                 float(msg.timestamp)))
             return False
         proposal, self.pending_proposal = self.pending_proposal, None
-        if msg.status == "semantic-only" and proposal is not None:
+        if msg.status == FrameState.SEMANTIC_ONLY and proposal is not None:
             # as breathvl track: semantic-only frames carry the proposal's landmarks
             lms = [LandmarkModel(**d) for d in proposal["landmarks"]]
         else:
@@ -205,9 +207,11 @@ class TrackCollector:
         codes: dict[str, int] = {}
         for e in self.errors:
             codes[e.code] = codes.get(e.code, 0) + 1
-        timing = {k: percentiles(v) for k, v in self.latency_ms.items()}
+        timing = {k: summarize_values(v, LATENCY_STATS, finite_only=True)
+                  for k, v in self.latency_ms.items()}
         if self.roundtrip_ms:
-            timing["roundtrip"] = percentiles(self.roundtrip_ms)
+            timing["roundtrip"] = summarize_values(self.roundtrip_ms, LATENCY_STATS,
+                                                 finite_only=True)
         return {
             **extra,
             "frames": len(self.frames),
@@ -218,7 +222,7 @@ class TrackCollector:
             "frame_errors": [e.__dict__ for e in self.errors[:MAX_LISTED_ERRORS]],
             "proposals": self.proposals,
             "semantic_valid": sum(bool(f.semantic_valid) for f in self.frames),
-            "held": sum((f.status or "").startswith("held") for f in self.frames),
+            "held": sum(is_held(f.status) for f in self.frames),
             "held_by_client": len(self.records()[2]) - len(self.frames),
             "fps": len(self.frames) / wall_s if wall_s > 0 else None,
             "fps_steady": self.steady_fps,
@@ -230,7 +234,7 @@ class TrackCollector:
 
 def held_status(code: str) -> str:
     """``FRAME_DROPPED`` -> ``held:frame-dropped``."""
-    return "held:" + code.lower().replace("_", "-")
+    return str(FrameStatus.frame_error(code))
 
 
 def status_to_dict(s: tracking_pb2.SessionStatus) -> dict[str, Any]:
@@ -239,16 +243,6 @@ def status_to_dict(s: tracking_pb2.SessionStatus) -> dict[str, Any]:
             "frames_tracked": int(s.frames_tracked), "frames_dropped": int(s.frames_dropped),
             "frames_rejected": int(s.frames_rejected), "proposals": int(s.proposals),
             "map_version": int(s.map_version), "method": s.method}
-
-
-def percentiles(values: list[float]) -> dict[str, float | None]:
-    """p50, p95, p99, mean and max of ``values`` (ms); None when there are none."""
-    a = np.asarray([v for v in values if math.isfinite(v)], dtype=np.float64)
-    if a.size == 0:
-        return {"p50": None, "p95": None, "p99": None, "mean": None, "max": None}
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
-            "p99": float(np.percentile(a, 99)), "mean": float(a.mean()),
-            "max": float(a.max())}
 
 
 def write_track_result(out: str | Path, collector: TrackCollector,

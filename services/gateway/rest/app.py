@@ -29,6 +29,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import breathvl
 from breathvl.errors import InvalidAirwayMap, InvalidCase
 from services.common.auth import bearer_matches, load_token
+from services.common.jobs import QUEUE_NAME
 from services.common.maps import MapStore
 from services.common.metrics import ERRORS
 from services.common.patients import InvalidPatientId, UnknownPatient
@@ -41,7 +42,6 @@ from services.gateway.rest.deps import (
     too_large_detail,
 )
 from services.gateway.settings import GatewaySettings
-from services.worker.jobs import QUEUE_NAME
 
 log = logging.getLogger("breathvl.gateway.rest")
 

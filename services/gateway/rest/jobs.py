@@ -27,6 +27,7 @@ from breathvl.geometry import Intrinsics
 from breathvl.io.case import FrameLabel, read_camera, read_jsonl
 from breathvl.io.tum import read_tum
 from breathvl.tracking.methods import METHODS, get_method
+from services.common.jobs import JOB_FUNCTION, RESULT_FILES, JobPaths, is_job_id
 from services.common.metrics import ERRORS
 from services.common.patients import check_patient_id, patient_tag
 from services.gateway.rest.deps import (
@@ -38,7 +39,6 @@ from services.gateway.rest.deps import (
     require_token,
     save_upload,
 )
-from services.worker.jobs import JOB_FUNCTION, RESULT_FILES, JobPaths, is_job_id
 
 log = logging.getLogger("breathvl.gateway.rest")
 

@@ -1,25 +1,21 @@
-"""Library <-> wire conversions (services/common/wire.py) and the small service
-helpers that need no network: auth, patient ids, the build cache."""
+"""Library <-> wire conversions (``breathvl.wire``, shared by the services and the
+client), each tested both ways, and the checks on what comes off the wire."""
 
 from __future__ import annotations
-
-import threading
-import time
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
+from breathvl.registration.cost import CostWeights
+from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.v1 import common_pb2
-from services.common import wire
-from services.common.auth import MissingToken, bearer_matches, load_token
-from services.common.lru import BuildCache
-from services.common.patients import InvalidPatientId, check_patient_id, patient_tag
 
 
 def test_pose_goes_as_position_and_scalar_first_quaternion() -> None:
@@ -96,53 +92,55 @@ def test_depth_response_landmarks_lumens_proposals_round_trip() -> None:
     assert wire.proposal_from_proto(wire.proposal_to_proto(rej)) == rej
 
 
-def test_patient_ids_are_strict_and_never_logged_verbatim() -> None:
-    for ok in ("P1", "phantom-11", "a_b-C"):
-        assert check_patient_id(ok) == ok
-    for bad in ("", "-x", "../x", "a b", "x" * 65, "p\n1", "é"):
-        with pytest.raises(InvalidPatientId, match="must match"):
-            check_patient_id(bad)
-    assert patient_tag("P1") != "P1" and len(patient_tag("P1")) == 10
+def test_pose_keeps_the_quaternion_sign_scipy_gives() -> None:
+    # 270 degrees about z: scipy's quaternion has w < 0; the wire sends it as is
+    rot = Rotation.from_euler("z", 270, degrees=True).as_matrix()
+    pose = Pose(rot, np.zeros(3))
+    msg = wire.pose_to_proto(pose)
+    q = [msg.orientation.w, msg.orientation.x, msg.orientation.y, msg.orientation.z]
+    assert q == list(pose.quaternion_wxyz_as_computed)
+    np.testing.assert_allclose(np.abs(q), np.abs(pose.quaternion_wxyz), atol=1e-15)
+    np.testing.assert_allclose(wire.pose_from_proto(msg).rotation, rot, atol=1e-12)
 
 
-def test_api_token_from_file_or_env(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    f = tmp_path / "token"
-    f.write_text("file-token-0123456789\n")
-    assert load_token("env-token-0123456789", f) == "file-token-0123456789"
-    assert load_token("env-token-0123456789", None) == "env-token-0123456789"
-    with pytest.raises(MissingToken, match="BREATHVL_API_TOKEN"):
-        load_token(None, None)
-    with pytest.raises(MissingToken, match="at least"):
-        load_token("short", None)
-    with pytest.raises(MissingToken, match="cannot read"):
-        load_token(None, tmp_path / "absent")
-    assert bearer_matches("Bearer env-token-0123456789", "env-token-0123456789")
-    for header in (None, "", "env-token-0123456789", "Bearer wrong", "Basic env-token-0123456789"):
-        assert not bearer_matches(header, "env-token-0123456789")
+@pytest.mark.parametrize("position, w", [((float("nan"), 0.0, 0.0), 1.0),
+                                         ((0.0, 0.0, 0.0), float("inf"))])
+def test_pose_from_proto_refuses_non_finite_values(position: tuple[float, float, float],
+                                                    w: float) -> None:
+    x, y, z = position
+    msg = common_pb2.Pose(position=common_pb2.Vec3(x=x, y=y, z=z),
+                          orientation=common_pb2.Quaternion(w=w))
+    with pytest.raises(ValueError, match="finite"):
+        wire.pose_from_proto(msg)
 
 
-def test_build_cache_builds_each_key_once_and_evicts_the_least_recent() -> None:
-    cache: BuildCache[int] = BuildCache(2)
-    builds: list[str] = []
+def test_encode_image_refuses_a_frame_that_is_not_rgb_and_an_unknown_format() -> None:
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        wire.encode_image(np.zeros((4, 4), np.uint8), "png")
+    with pytest.raises(ValueError, match="unknown image format 'gif'"):
+        wire.encode_image(np.zeros((4, 4, 3), np.uint8), "gif")
 
-    def slow(key: str) -> int:
-        builds.append(key)
-        time.sleep(0.05)
-        return len(builds)
 
-    threads = [threading.Thread(target=cache.get, args=("a", lambda: slow("a")))
-               for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert builds == ["a"]
-    cache.get("b", lambda: slow("b"))
-    cache.get("a", lambda: slow("a"))  # a is now the most recent
-    cache.get("c", lambda: slow("c"))  # evicts b
-    assert len(cache) == 2
-    cache.get("b", lambda: slow("b"))
-    assert builds == ["a", "b", "c", "b"]
-    with pytest.raises(RuntimeError):
-        cache.get("d", lambda: (_ for _ in ()).throw(RuntimeError("boom")))
-    assert cache.get("d", lambda: 7) == 7
+def test_weights_and_motion_context_round_trip() -> None:
+    w = CostWeights(depth=1.0, landmarks=0.5, centerline=0.25)
+    assert wire.weights_from_proto(wire.weights_to_proto(w)) == w
+    c = MotionContext(("Trachea", "RMB"))
+    assert wire.context_from_proto(wire.context_to_proto(c)) == c
+
+
+def test_proposal_to_dict_is_the_librarys_to_dict() -> None:
+    p = SemanticProposal(branch="RMB", insertion_depth=0.25,
+                         landmarks=(ProposedLandmark("RUL", 10.5, 4.0),),
+                         description="carina ahead", confidence=0.8, frame=4,
+                         latency_ms=12.5, backend="atlas", rejected=None)
+    assert wire.proposal_to_dict(wire.proposal_to_proto(p)) == p.to_dict()
+    rejected = SemanticProposal(branch=None, insertion_depth=0.0, landmarks=(), description="",
+                                confidence=0.0, frame=1, latency_ms=0.0, backend="atlas",
+                                rejected="timeout")
+    assert wire.proposal_to_dict(wire.proposal_to_proto(rejected)) == rejected.to_dict()
+
+
+def test_finite_or_none() -> None:
+    assert wire.finite_or_none(1.5) == 1.5
+    assert wire.finite_or_none(float("nan")) is None
+    assert wire.finite_or_none(float("-inf")) is None

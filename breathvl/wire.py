@@ -1,17 +1,23 @@
-"""Conversions between the library's types and the protos (``breathvl.v1``).
+"""Conversions between the library's values and the wire contract (``breathvl.v1``).
 
-One place for every mapping, so that units and frames stay those of common.proto:
-mm, camera-to-CT poses as position + quaternion (w, x, y, z), corner-origin pixels.
+The one place for every mapping, used by the services and by the client
+(``breathvl-client``), so that units and frames stay those of ``common.proto``: mm,
+camera-to-CT poses as position + unit quaternion (w, x, y, z), pixel coordinates with
+the origin at the top-left pixel's corner, in the pixels of the frame as sent.
+
+Every ``*_from_proto`` checks what comes off the wire and raises ``ValueError`` (or
+:class:`~breathvl.errors.BadFrame` for images) with a message naming the bad field.
+The ``*_dict`` helpers give the client's ``frames.jsonl`` records.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from breathvl.errors import BadFrame
 from breathvl.geometry import Intrinsics, Pose
@@ -23,33 +29,49 @@ from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.v1 import common_pb2 as pb
 
 MAX_FRAME_PIXELS = 4096 * 4096
+"""Largest frame (width x height, px) accepted off the wire."""
+IMAGE_FORMATS = ("jpeg", "png", "raw")
+"""Frame encodings of :func:`encode_image` (``jpg`` is accepted for ``jpeg``)."""
+_EXTENSIONS = {"png": ".png", "jpeg": ".jpg", "jpg": ".jpg"}
 
 
 # -- poses and cameras ---------------------------------------------------------------
 def pose_to_proto(pose: Pose) -> pb.Pose:
-    x, y, z, w = Rotation.from_matrix(pose.rotation).as_quat()
+    """Camera-to-CT pose (mm) as position + the rotation's unit quaternion, with the
+    sign scipy gives it (:attr:`Pose.quaternion_wxyz_as_computed`)."""
+    w, x, y, z = pose.quaternion_wxyz_as_computed
     p = pose.position
     return pb.Pose(position=pb.Vec3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
                    orientation=pb.Quaternion(w=float(w), x=float(x), y=float(y), z=float(z)))
 
 
 def pose_from_proto(msg: pb.Pose) -> Pose:
-    """Raises ValueError for a zero or non-finite quaternion or position."""
-    q = np.array([msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w])
+    """Camera-to-CT pose (mm); the quaternion is normalized (:meth:`Pose.from_quaternion`).
+
+    Raises ValueError for a non-finite position or quaternion, or a zero quaternion.
+    """
+    o = msg.orientation
+    # the norm is summed in scipy's (x, y, z, w) order, as it always was: the
+    # rotation matrices are bit-identical to those of earlier releases
+    q = np.array([o.x, o.y, o.z, o.w])
     p = np.array([msg.position.x, msg.position.y, msg.position.z])
     n = float(np.linalg.norm(q))
-    if not np.all(np.isfinite(q)) or not np.all(np.isfinite(p)) or n < 1e-9:
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))) or n < 1e-9:
         raise ValueError("pose needs a finite position and a non-zero quaternion")
-    return Pose(Rotation.from_quat(q / n).as_matrix(), p)
+    x, y, z, w = q / n
+    return Pose.from_quaternion(p, np.array([w, x, y, z]))
 
 
 def intrinsics_to_proto(k: Intrinsics) -> pb.CameraIntrinsics:
+    """The camera: focal lengths and principal point in px, the frames' size, OpenCV
+    distortion (k1 k2 p1 p2 k3)."""
     return pb.CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width,
                                height=k.height, distortion=list(k.distortion))
 
 
 def intrinsics_from_proto(msg: pb.CameraIntrinsics) -> Intrinsics:
-    """Raises ValueError naming the bad field."""
+    """The camera (no distortion when none is sent); raises ValueError naming the bad
+    field."""
     dist = list(msg.distortion) or [0.0] * 5
     if len(dist) != 5:
         raise ValueError(f"camera distortion needs 5 coefficients (k1 k2 p1 p2 k3), "
@@ -65,15 +87,21 @@ def intrinsics_from_proto(msg: pb.CameraIntrinsics) -> Intrinsics:
 
 # -- images and depth ----------------------------------------------------------------
 def encode_image(frame: NDArray[np.uint8], fmt: str = "raw", quality: int = 95) -> pb.Image:
-    """An (H, W, 3) uint8 RGB frame as an Image: ``raw``, ``png`` or ``jpeg``."""
+    """An (H, W, 3) uint8 RGB frame as an Image: ``raw`` (the RGB bytes, row-major),
+    ``png`` (lossless) or ``jpeg`` (lossy, ``quality`` 0-100).
+
+    Raises ValueError for a frame that is not (H, W, 3) or an unknown format.
+    """
     frame = np.ascontiguousarray(frame, dtype=np.uint8)
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"a frame must be (H, W, 3) RGB, got shape {frame.shape}")
     if fmt == "raw":
         return pb.Image(raw=pb.RawImage(height=frame.shape[0], width=frame.shape[1],
                                         rgb=frame.tobytes()))
-    ext = {"png": ".png", "jpeg": ".jpg", "jpg": ".jpg"}.get(fmt)
+    ext = _EXTENSIONS.get(fmt)
     if ext is None:
-        raise ValueError(f"unknown image format {fmt!r}: raw, png or jpeg")
-    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext == ".jpg" else []
+        raise ValueError(f"unknown image format {fmt!r}: {', '.join(IMAGE_FORMATS)}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if ext == ".jpg" else []
     ok, buf = cv2.imencode(ext, cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), params)
     if not ok:
         raise ValueError(f"cannot encode the frame as {fmt}")
@@ -102,12 +130,14 @@ def decode_image(msg: pb.Image) -> NDArray[np.uint8]:
 
 
 def depth_to_proto(depth: NDArray[np.floating]) -> pb.DepthMap:
+    """An (H, W) depth map (mm) as little-endian float32 bytes, row-major."""
     d = np.ascontiguousarray(depth, dtype="<f4")
     return pb.DepthMap(height=d.shape[0], width=d.shape[1], float32=d.tobytes())
 
 
 def depth_from_proto(msg: pb.DepthMap) -> NDArray[np.float32]:
-    """Raises ValueError for a size that does not match the bytes."""
+    """The (H, W) float32 depth map (mm); raises ValueError for a size that does not
+    match the bytes."""
     h, w = int(msg.height), int(msg.width)
     if h <= 0 or w <= 0 or len(msg.float32) != h * w * 4:
         raise ValueError(f"depth map of {w}x{h} needs {h * w * 4} bytes, got {len(msg.float32)}")
@@ -136,6 +166,7 @@ def landmark_to_proto(d: LandmarkDetection) -> pb.Landmark:
 
 
 def landmark_from_proto(msg: pb.Landmark) -> LandmarkDetection:
+    """A detection (px); an empty ``source`` is ``model``."""
     return LandmarkDetection(msg.name, float(msg.x), float(msg.y), float(msg.visibility),
                              msg.source or "model")
 
@@ -163,6 +194,7 @@ def context_from_proto(msg: pb.MotionContext) -> MotionContext:
 
 
 def proposal_to_proto(p: SemanticProposal) -> pb.SemanticProposal:
+    """A proposal; a missing branch or rejection reason goes as the empty string."""
     return pb.SemanticProposal(
         branch=p.branch or "", insertion_depth=p.insertion_depth,
         landmarks=[pb.ProposedLandmark(name=lm.name, x=lm.x, y=lm.y) for lm in p.landmarks],
@@ -176,3 +208,24 @@ def proposal_from_proto(msg: pb.SemanticProposal) -> SemanticProposal:
         landmarks=tuple(ProposedLandmark(lm.name, lm.x, lm.y) for lm in msg.landmarks),
         description=msg.description, confidence=msg.confidence, frame=int(msg.frame),
         latency_ms=msg.latency_ms, backend=msg.backend, rejected=msg.rejected or None)
+
+
+# -- the client's frames.jsonl records -----------------------------------------------
+def landmark_dicts(landmarks: Any) -> list[dict[str, Any]]:
+    """``[{"name", "x", "y"}]`` (px) of repeated Landmark or ProposedLandmark."""
+    return [{"name": lm.name, "x": float(lm.x), "y": float(lm.y)} for lm in landmarks]
+
+
+def proposal_to_dict(msg: pb.SemanticProposal) -> dict[str, Any]:
+    """The proposal as ``SemanticProposal.to_dict()`` of the library writes it in
+    ``frames.jsonl`` (``branch`` and ``rejected`` are null when empty)."""
+    return {"branch": msg.branch or None, "insertion_depth": float(msg.insertion_depth),
+            "landmarks": landmark_dicts(msg.landmarks), "description": msg.description,
+            "confidence": float(msg.confidence), "frame": int(msg.frame),
+            "latency_ms": float(msg.latency_ms), "backend": msg.backend,
+            "rejected": msg.rejected or None}
+
+
+def finite_or_none(v: float) -> float | None:
+    """NaN and infinities (e.g. the cost of a frame that was not registered) as None."""
+    return float(v) if math.isfinite(v) else None
