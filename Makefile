@@ -22,9 +22,11 @@ help:
 	@echo "               copied into breathvl/perception/models"
 	@echo "make bench   - timed measurements, printed, not asserted: case generation speed;"
 	@echo "               every tracking method on five cached phantom cases; the Track"
-	@echo "               stream's frame rate against the library's; perception with and"
-	@echo "               without the learned models (held-out metrics, tracking), and the"
-	@echo "               models on real bronchoscope video (a picture) -> $(OUT)/bench/"
+	@echo "               stream's frame rate against the library's; concurrent live"
+	@echo "               sessions at 15 fps until p95 > 100 ms or > 1 % drops; perception"
+	@echo "               with and without the learned models (held-out metrics, tracking);"
+	@echo "               the models on real bronchoscope video (a picture); the fault table"
+	@echo "               (each process SIGKILLed under load) -> $(OUT)/bench/"
 
 setup:
 	@bash scripts/setup.sh
@@ -58,8 +60,10 @@ bench: setup
 	$(BIN)/python bench/case_generation.py --frames 1000 --out $(OUT)/bench
 	$(BIN)/python bench/tracking.py --out $(OUT)/bench
 	$(BIN)/python bench/stack_throughput.py --out $(OUT)/bench
+	$(BIN)/python bench/load.py --out $(OUT)/bench
 	$(BIN)/python bench/perception.py --out $(OUT)/bench
 	$(BIN)/python bench/real_video_perception.py --out $(OUT)/bench/real-video
+	$(BIN)/python bench/faults.py --out $(OUT)/bench
 
 models: setup
 	$(BIN)/breathvl models train --out $(OUT)/models --ship breathvl/perception/models

@@ -4,7 +4,8 @@
 #
 #   python3 scripts/stack.py token     # once: the API token, out/stack/api-token (for
 #                                      # the client) and out/stack/secrets/api-token
-#                                      # (the compose secret; its folder is mode 700)
+#                                      # (the compose secret; its folder is mode 700),
+#                                      # and Redis' password, out/stack/secrets/redis-password
 #   docker-compose up -d --build       # gRPC on 127.0.0.1:50051, REST on 127.0.0.1:8080
 #   breathvl-client patients upload --id P --mesh airway.ply --centerline centerline.json
 #   docker-compose --profile gpu up -d # + perception-gpu (ONNX on CUDA); point the
@@ -19,7 +20,10 @@
 # service; only the gateway also joins `public`, the one network with published
 # ports (on BREATHVL_PUBLISH_ADDR, default 127.0.0.1; 0.0.0.0 to serve the tower).
 # Redis persists with AOF into the `redis-data` volume; job uploads and results live
-# in `jobs-data`, shared by the gateway and the worker.
+# in `jobs-data`, shared by the gateway and the worker. Redis requires a password
+# (`requirepass`, the secret `redis_password`); every service reads it from
+# BREATHVL_REDIS_PASSWORD_FILE and puts it into BREATHVL_REDIS_URL. docs/security.md
+# has the threat model.
 
 x-service: &service
   image: breathvl:0.1.0
@@ -30,6 +34,7 @@ x-service: &service
   networks: [internal]
   security_opt: ["no-new-privileges:true"]
   cap_drop: [ALL]
+  secrets: [redis_password]
   depends_on:
     redis:
       condition: service_healthy
@@ -37,6 +42,7 @@ x-service: &service
 x-env: &env
   BREATHVL_BIND: 0.0.0.0
   BREATHVL_REDIS_URL: redis://redis:6379/0
+  BREATHVL_REDIS_PASSWORD_FILE: /run/secrets/redis_password
   BREATHVL_LOG_LEVEL: ${BREATHVL_LOG_LEVEL:-INFO}
 
 x-healthcheck: &healthcheck
@@ -48,15 +54,26 @@ x-healthcheck: &healthcheck
 services:
   redis:
     image: redis:7
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec",
-              "--save", "", "--protected-mode", "no"]
+    # the password from the secret, never empty (redis overwrites its command line with
+    # its process title once started); protected mode refuses other hosts should it
+    # ever run without one; the image's entrypoint then drops to the redis user
+    command:
+      - sh
+      - -c
+      - >-
+        pw="$$(cat /run/secrets/redis_password)";
+        [ -n "$$pw" ] || { echo "redis: the secret redis_password is empty" >&2; exit 1; };
+        exec docker-entrypoint.sh redis-server --requirepass "$$pw" --protected-mode yes
+        --appendonly yes --appendfsync everysec --save ""
     restart: unless-stopped
+    secrets: [redis_password]
     volumes:
       - redis-data:/data
     networks: [internal]
     security_opt: ["no-new-privileges:true"]
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      test: ["CMD-SHELL",
+             "REDISCLI_AUTH=\"$$(cat /run/secrets/redis_password)\" redis-cli ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 10
@@ -105,7 +122,7 @@ services:
       BREATHVL_REGISTRATION_TARGET: registration:50053
       BREATHVL_VLM_TARGET: ${BREATHVL_VLM_HOST:-vlm}:50054
       BREATHVL_DATA_DIR: /data
-    secrets: [api_token]
+    secrets: [api_token, redis_password]
     volumes:
       - jobs-data:/data
     ports:
@@ -283,3 +300,5 @@ volumes:
 secrets:
   api_token:
     file: ${BREATHVL_API_TOKEN_SECRET:-./out/stack/secrets/api-token}
+  redis_password:
+    file: ${BREATHVL_REDIS_PASSWORD_SECRET:-./out/stack/secrets/redis-password}

@@ -27,9 +27,20 @@ from breathvl.registration.cost import CostWeights
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.v1 import common_pb2 as pb
+from breathvl.v1 import tracking_pb2
 
 MAX_FRAME_PIXELS = 4096 * 4096
 """Largest frame (width x height, px) accepted off the wire."""
+MIN_FRAME_SIDE = 8
+"""Smallest camera width or height (px) accepted off the wire."""
+FOCAL_RANGE = (0.05, 50.0)
+"""Focal lengths accepted off the wire, as multiples of the image's larger side (px):
+fields of view from about 1 to about 170 degrees; smaller values are intrinsics in
+normalized units, not pixels."""
+MAX_DISTORTION = 100.0
+"""Largest absolute distortion coefficient accepted off the wire."""
+MAX_FRAME_INDEX = 2**63 - 1
+"""Largest frame index accepted off the wire (proposals carry it as an int64)."""
 IMAGE_FORMATS = ("jpeg", "png", "raw")
 """Frame encodings of :func:`encode_image` (``jpg`` is accepted for ``jpeg``)."""
 _EXTENSIONS = {"png": ".png", "jpeg": ".jpg", "jpg": ".jpg"}
@@ -71,16 +82,37 @@ def intrinsics_to_proto(k: Intrinsics) -> pb.CameraIntrinsics:
 
 def intrinsics_from_proto(msg: pb.CameraIntrinsics) -> Intrinsics:
     """The camera (no distortion when none is sent); raises ValueError naming the bad
-    field."""
+    field: a non-finite value, an image size outside [MIN_FRAME_SIDE, MAX_FRAME_PIXELS],
+    focal lengths outside FOCAL_RANGE, a principal point outside the image, or a
+    distortion coefficient beyond MAX_DISTORTION."""
     dist = list(msg.distortion) or [0.0] * 5
     if len(dist) != 5:
         raise ValueError(f"camera distortion needs 5 coefficients (k1 k2 p1 p2 k3), "
                          f"got {len(dist)}")
-    values = [msg.fx, msg.fy, msg.cx, msg.cy, *dist]
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError("camera intrinsics must be finite numbers")
-    if msg.width * msg.height > MAX_FRAME_PIXELS:
-        raise ValueError(f"camera image size {msg.width}x{msg.height} is too large")
+    for name, v in (("fx", msg.fx), ("fy", msg.fy), ("cx", msg.cx), ("cy", msg.cy)):
+        if not math.isfinite(v):
+            raise ValueError(f"camera intrinsics must be finite numbers, got {name}={v}")
+    if not all(math.isfinite(v) for v in dist):
+        raise ValueError(f"camera intrinsics must be finite numbers, got distortion={dist}")
+    w, h = int(msg.width), int(msg.height)
+    if min(w, h) < MIN_FRAME_SIDE:
+        raise ValueError(f"camera image size {w}x{h} is too small: width and height must "
+                         f"be at least {MIN_FRAME_SIDE} px")
+    if w * h > MAX_FRAME_PIXELS:
+        raise ValueError(f"camera image size {w}x{h} is too large (at most "
+                         f"{MAX_FRAME_PIXELS} pixels)")
+    lo, hi = FOCAL_RANGE[0] * max(w, h), FOCAL_RANGE[1] * max(w, h)
+    for name, f in (("fx", msg.fx), ("fy", msg.fy)):
+        if not lo <= f <= hi:
+            raise ValueError(f"camera {name}={f:g} px is outside [{lo:g}, {hi:g}] px for a "
+                             f"{w}x{h} image (focal lengths in pixels, not normalized)")
+    for name, c, size in (("cx", msg.cx, w), ("cy", msg.cy, h)):
+        if not 0.0 <= c <= size:
+            raise ValueError(f"camera {name}={c:g} px is outside the {w}x{h} image "
+                             f"([0, {size}] px)")
+    if any(abs(v) > MAX_DISTORTION for v in dist):
+        raise ValueError(f"camera distortion coefficients must be within "
+                         f"+-{MAX_DISTORTION:g}, got {dist}")
     return Intrinsics(fx=msg.fx, fy=msg.fy, cx=msg.cx, cy=msg.cy, width=int(msg.width),
                       height=int(msg.height), distortion=tuple(dist))  # type: ignore[arg-type]
 
@@ -108,25 +140,93 @@ def encode_image(frame: NDArray[np.uint8], fmt: str = "raw", quality: int = 95) 
     return pb.Image(encoded=buf.tobytes())
 
 
-def decode_image(msg: pb.Image) -> NDArray[np.uint8]:
-    """The (H, W, 3) uint8 RGB frame of an Image; raises BadFrame saying why."""
+_NOT_DECODABLE = "frame is not a decodable JPEG or PNG image"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...);
+# 0xC4 (Huffman tables), 0xC8 (reserved) and 0xCC (arithmetic coding) are not frames
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def encoded_size(data: bytes) -> tuple[int, int]:
+    """(width, height) px that a JPEG or PNG says it has, read from its header without
+    decoding it; raises BadFrame for anything else."""
+    if data.startswith(_PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise BadFrame(f"{_NOT_DECODABLE} (PNG without its IHDR header)")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if not data.startswith(b"\xff\xd8"):
+        raise BadFrame(f"{_NOT_DECODABLE} (neither a JPEG nor a PNG signature)")
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            break
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+            continue
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                break
+            return (int.from_bytes(data[i + 7:i + 9], "big"),
+                    int.from_bytes(data[i + 5:i + 7], "big"))
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no frame header
+            break
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    raise BadFrame(f"{_NOT_DECODABLE} (JPEG without a frame header)")
+
+
+def _check_size(w: int, h: int, width: int | None, height: int | None, what: str) -> None:
+    if w <= 0 or h <= 0 or w * h > MAX_FRAME_PIXELS:
+        raise BadFrame(f"{what} has an invalid size {w}x{h} (at most {MAX_FRAME_PIXELS} "
+                       "pixels)")
+    if (width is not None and w != width) or (height is not None and h != height):
+        raise BadFrame(f"frame is {w}x{h} px but the camera is {width}x{height} px")
+
+
+def decode_image(msg: pb.Image, width: int | None = None,
+                 height: int | None = None) -> NDArray[np.uint8]:
+    """The (H, W, 3) uint8 RGB frame of an Image; raises BadFrame saying why.
+
+    The size is checked before anything is decoded (from a JPEG's or PNG's header): at
+    most MAX_FRAME_PIXELS, and exactly ``width`` x ``height`` when they are given.
+    """
     kind = msg.WhichOneof("data")
     if kind == "encoded":
         if not msg.encoded:
             raise BadFrame("empty encoded frame")
-        img = cv2.imdecode(np.frombuffer(msg.encoded, dtype=np.uint8), cv2.IMREAD_COLOR)
+        _check_size(*encoded_size(msg.encoded), width, height, "encoded frame")
+        try:
+            img = cv2.imdecode(np.frombuffer(msg.encoded, dtype=np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error:
+            img = None
         if img is None:
-            raise BadFrame("frame is not a decodable JPEG or PNG image")
+            raise BadFrame(f"{_NOT_DECODABLE} (truncated or corrupt)")
         return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     if kind == "raw":
         h, w = int(msg.raw.height), int(msg.raw.width)
-        if h <= 0 or w <= 0 or h * w > MAX_FRAME_PIXELS:
-            raise BadFrame(f"raw frame has an invalid size {w}x{h}")
+        _check_size(w, h, width, height, "raw frame")
         if len(msg.raw.rgb) != h * w * 3:
             raise BadFrame(f"raw frame of {w}x{h} needs {h * w * 3} RGB bytes, "
                            f"got {len(msg.raw.rgb)}")
         return np.frombuffer(msg.raw.rgb, dtype=np.uint8).reshape(h, w, 3)
     raise BadFrame("frame has no image data (set encoded or raw)")
+
+
+def frame_from_proto(msg: tracking_pb2.Frame, width: int | None = None,
+                     height: int | None = None) -> tuple[NDArray[np.uint8], int, float]:
+    """(the (H, W, 3) uint8 RGB image, the index, the timestamp in s) of a ``Frame``;
+    raises BadFrame for an index beyond MAX_FRAME_INDEX, a timestamp that is not a
+    finite number, or an image :func:`decode_image` refuses."""
+    index = int(msg.index)
+    if index > MAX_FRAME_INDEX:
+        raise BadFrame(f"frame index {index} is too large (at most {MAX_FRAME_INDEX})")
+    if not math.isfinite(msg.timestamp):
+        raise BadFrame(f"frame timestamp must be a finite number of seconds, got "
+                       f"{msg.timestamp}")
+    return decode_image(msg.image, width, height), index, float(msg.timestamp)
 
 
 def depth_to_proto(depth: NDArray[np.floating]) -> pb.DepthMap:

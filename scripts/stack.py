@@ -6,7 +6,7 @@
     python scripts/stack.py up     [--out OUT] [--timeout S]
     python scripts/stack.py down   [--out OUT]
     python scripts/stack.py status [--out OUT]
-    python scripts/stack.py token  [--out OUT]   (the token; and its copy for compose)
+    python scripts/stack.py token  [--out OUT]   (the token; its copy and a Redis password for compose)
 
 ``up`` starts redis-server (127.0.0.1, port ``$BREATHVL_STACK_REDIS_PORT``, default
 6380 so that a system Redis on 6379 is left alone; AOF persistence, data in
@@ -184,6 +184,20 @@ def write_compose_secret(token_file: Path, secret: Path) -> Path:
     tmp.write_text(token_file.read_text())
     os.chmod(tmp, 0o644)
     os.replace(tmp, secret)
+    return secret
+
+
+def ensure_compose_password(secret: Path) -> Path:
+    """Create the compose secret ``secret`` (Redis' password) when absent, mode 644 in
+    a mode-700 folder as :func:`write_compose_secret`; kept once made (the running
+    containers use it)."""
+    secret.parent.mkdir(parents=True, exist_ok=True)
+    os.chmod(secret.parent, 0o700)
+    if not secret.is_file() or not secret.read_text().strip():
+        tmp = secret.with_name(secret.name + ".tmp")
+        tmp.write_text(secrets.token_urlsafe(32) + "\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, secret)
     return secret
 
 
@@ -545,6 +559,8 @@ def main(argv: list[str] | None = None) -> int:
             token = ensure_token(layout.token_file)
             secret = write_compose_secret(token, layout.run / "secrets" / "api-token")
             say(f"API token {token} (for breathvl-client); compose secret {secret}")
+            redis_pw = ensure_compose_password(layout.run / "secrets" / "redis-password")
+            say(f"Redis password (compose secret) {redis_pw}")
             return 0
         if args.json:
             files = pid_files(layout)

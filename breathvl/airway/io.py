@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,10 @@ from breathvl.io.text import read_utf8
 
 MESH_SUFFIXES = (".stl", ".ply", ".obj", ".vtk", ".vtp", ".vtu", ".off", ".glb")
 BLOB_MAGIC = b"BVLMAP1\n"
+MAX_BLOB_UNPACKED_BYTES = 1 << 30
+"""The most a map blob may unpack to (1 GiB; a 130k-triangle airway unpacks to about
+5 MB): a blob that claims more is refused before anything is decompressed."""
+BLOB_MEMBERS = ("vertices.npy", "faces.npy", "tree.npy", "meta.npy")
 
 
 class BranchModel(BaseModel):
@@ -242,10 +247,30 @@ def map_to_blob(amap: AirwayMap) -> bytes:
     return BLOB_MAGIC + buf.getvalue()
 
 
-def map_from_blob(blob: bytes) -> AirwayMap:
-    """Inverse of :func:`map_to_blob`. Raises InvalidAirwayMap on a foreign or corrupt blob."""
+def _check_blob_members(payload: bytes, max_unpacked: int) -> None:
+    """Refuse a blob whose archive is not the four members of :func:`map_to_blob`, or
+    whose members declare more than ``max_unpacked`` bytes in all (a zip bomb)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(payload)) as zf:
+            infos = zf.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError) as e:
+        raise InvalidAirwayMap(f"corrupt airway map blob: {e}") from None
+    names = sorted(i.filename for i in infos)
+    if names != sorted(BLOB_MEMBERS):
+        raise InvalidAirwayMap(f"corrupt airway map blob: members {names}, expected "
+                               f"{sorted(BLOB_MEMBERS)}")
+    unpacked = sum(i.file_size for i in infos)
+    if unpacked > max_unpacked:
+        raise InvalidAirwayMap(f"airway map blob unpacks to {unpacked} bytes, more than the "
+                               f"{max_unpacked} allowed")
+
+
+def map_from_blob(blob: bytes, max_unpacked: int = MAX_BLOB_UNPACKED_BYTES) -> AirwayMap:
+    """Inverse of :func:`map_to_blob`. Raises InvalidAirwayMap on a foreign or corrupt
+    blob, or one that would unpack to more than ``max_unpacked`` bytes."""
     if not blob.startswith(BLOB_MAGIC):
         raise InvalidAirwayMap("not an airway map blob (bad magic header)")
+    _check_blob_members(blob[len(BLOB_MAGIC):], max_unpacked)
     try:
         with np.load(io.BytesIO(blob[len(BLOB_MAGIC):]), allow_pickle=False) as z:
             vertices, faces = z["vertices"], z["faces"]

@@ -23,11 +23,11 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Intrinsics, Pose
@@ -89,7 +89,8 @@ class FrameEstimate(BaseModel):
 
 class CameraModel(BaseModel):
     model_config = ConfigDict(extra="allow")
-    K: list[list[float]]
+    K: Annotated[list[Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]],
+                 Field(min_length=3, max_length=3, description="3x3 camera matrix, px")]
     distortion: list[float] = Field(default_factory=lambda: [0.0] * 5)
     width: int = Field(gt=0)
     height: int = Field(gt=0)

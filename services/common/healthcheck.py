@@ -65,7 +65,7 @@ def check_grpc(host: str, port: int, service: str = "", timeout: float = 3.0,
 
 def check_rq_worker(redis_url: str) -> tuple[bool, str]:
     """(alive, why): an RQ worker registered from this host, in the Redis at
-    ``redis_url``, whose pid is alive."""
+    ``redis_url``, whose process is alive (:func:`worker_is_alive`)."""
     import redis
     from rq import Worker
 
@@ -77,9 +77,55 @@ def check_rq_worker(redis_url: str) -> tuple[bool, str]:
     except redis.RedisError as e:
         return False, f"redis: {e}"
     for w in workers:
-        if w.hostname == host and w.pid is not None and _alive(w.pid):
+        if w.hostname == host and worker_is_alive(w, host):
             return True, f"worker {w.name} (pid {w.pid}) is {w.state}"
     return False, f"no live RQ worker of host {host} registered ({len(workers)} in all)"
+
+
+def check_job_workers(connection: Any, queue: str | None = None) -> tuple[bool, str]:
+    """(any alive, why): whether an RQ worker on ``queue`` (default the QA job queue)
+    is registered in Redis (``connection``) and alive (:func:`worker_is_alive`);
+    raises redis.RedisError when Redis does not answer."""
+    from rq import Worker
+
+    from services.common.jobs import QUEUE_NAME
+
+    name = queue or QUEUE_NAME
+    workers = [w for w in Worker.all(connection=connection) if name in w.queue_names()]
+    host = socket.gethostname()
+    alive = [w for w in workers if worker_is_alive(w, host)]
+    if alive:
+        return True, f"{len(alive)} worker{'s' if len(alive) != 1 else ''} on queue {name}"
+    dead = f" ({len(workers)} registered, none alive)" if workers else ""
+    return False, f"no live worker on queue {name}{dead}: jobs wait until one starts"
+
+
+def worker_is_alive(worker: Any, host: str | None = None) -> bool:
+    """Whether a worker registered in Redis (an ``rq.Worker`` of ``Worker.all``: its
+    registration has not expired) still runs. Seen from the worker's own host
+    (``host``, default this one) its process must be alive and not a newer process
+    that reused its pid (started after the worker registered); from another host the
+    live registration is all there is to go by."""
+    if worker.hostname != (host or socket.gethostname()):
+        return True
+    pid = worker.pid
+    if pid is None or not _alive(pid):
+        return False
+    started = _process_start_time(pid)
+    birth = worker.birth_date.timestamp() if worker.birth_date is not None else None
+    return started is None or birth is None or started <= birth + 1.0
+
+
+def _process_start_time(pid: int) -> float | None:
+    """Unix time ``pid`` started (from /proc; None where there is no /proc), +-1 s."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        ticks = int(stat.rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        btime = next(int(line.split()[1]) for line in Path("/proc/stat").read_text()
+                     .splitlines() if line.startswith("btime "))
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+    return btime + ticks / os.sysconf("SC_CLK_TCK")
 
 
 def _alive(pid: int) -> bool:

@@ -13,8 +13,20 @@ The gateway puts :data:`JOB_FUNCTION` on the RQ queue :data:`QUEUE_NAME` with th
 arguments ``(job_id, method)``. The RQ job id is the folder name
 (:data:`JOB_ID_PATTERN`, a uuid4 in hex). The job's ``meta`` holds what the gateway
 reports: ``frames_done``, ``frames_total``, ``error`` (a one-line message when the job
-failed), ``notes`` (what was not produced and why) and the submission's
+failed), ``notes`` (what was not produced and why), ``retries`` (how many times the job
+was enqueued again because its worker died while running it) and the submission's
 ``patient_id``, ``method`` and ``map_version``.
+
+A job whose worker died while running it (the worker and its work horse killed
+together: an OOM kill, a lost node) is *abandoned*: a worker finds it when it starts
+and every :data:`RECOVERY_INTERVAL_S` s after (``services.worker.recovery``), enqueues
+it again :data:`MAX_RETRIES` time(s) with its progress reset, and fails it with
+:data:`ABANDONED_ERROR` when it is abandoned again. A job that fails by itself (bad
+input, a tracking error, its timeout) is not retried; a work horse killed alone (the
+worker lives on) is retried once the same way, by RQ, then fails with RQ's reason
+(``Work-horse terminated unexpectedly; ... (signal 9)``). A worker counts as dead when
+its registration in Redis expired (:data:`WORKER_TTL_S` after its last heartbeat) or,
+seen from its own host, when its process is gone.
 """
 
 from __future__ import annotations
@@ -31,6 +43,20 @@ _JOB_ID = re.compile(JOB_ID_PATTERN)
 RESULT_FILES = ("poses.tum", "frames.jsonl", "metrics.json", "track.json", "report.html")
 """Every file a job may produce, in the order they are listed (the report's plots are
 embedded in ``report.html``)."""
+MAX_RETRIES = 1
+"""How many times an abandoned job is enqueued again before it fails."""
+ABANDONED_ERROR = "worker died while running the job; retried once"
+"""``meta["error"]`` of a job abandoned more than :data:`MAX_RETRIES` times."""
+WORKER_TTL_S = 45
+"""An idle worker's registration in Redis expires this long after its last heartbeat
+(RQ's default 420 s; a busy one's :data:`JOB_MONITORING_INTERVAL_S` + 60 s): a worker
+killed on another host counts as dead after that. An idle worker beats every
+``WORKER_TTL_S - 15`` s."""
+JOB_MONITORING_INTERVAL_S = 10
+"""A busy worker's heartbeat period, s (RQ's default 30 s)."""
+RECOVERY_INTERVAL_S = 30
+"""A worker looks for abandoned jobs when it starts and, while idle, at least this often
+(RQ's maintenance interval, s; it runs between jobs and between heartbeats)."""
 
 
 def is_job_id(job_id: str) -> bool:

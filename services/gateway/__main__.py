@@ -9,23 +9,24 @@ from __future__ import annotations
 import redis
 import uvicorn
 
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl.v1 import tracking_pb2
 from services.common.auth import BearerTokenInterceptor, MissingToken, load_token
 from services.common.grpc_server import Server, start_server
 from services.common.logs import configure_logging
 from services.common.maps import MapStore
+from services.common.settings import load_settings
 from services.gateway.session import Downstream
 from services.gateway.settings import GatewaySettings
-from services.gateway.track import TrackerServicer
+from services.gateway.track import TrackerServicer, add_tracker_to_server
 
 
 def serve_grpc(settings: GatewaySettings, token: str) -> tuple[Server, Downstream]:
     store = MapStore(redis.Redis.from_url(settings.redis_url, socket_timeout=5.0))
     downstream = Downstream(settings, store)
-    servicer = TrackerServicer(downstream, settings.max_sessions)
+    servicer = TrackerServicer(downstream, settings.max_sessions, settings.open_timeout_s)
     server = start_server(
         settings.bind, settings.grpc_port,
-        lambda s: tracking_pb2_grpc.add_TrackerServicer_to_server(servicer, s),
+        lambda s: add_tracker_to_server(servicer, s),  # malformed requests: FrameError
         [tracking_pb2.DESCRIPTOR.services_by_name["Tracker"].full_name],
         # one thread per open stream plus its reader, and health checks
         max_workers=2 * settings.max_sessions + 4,
@@ -35,7 +36,7 @@ def serve_grpc(settings: GatewaySettings, token: str) -> tuple[Server, Downstrea
 
 
 def main() -> None:
-    settings = GatewaySettings()
+    settings = load_settings(GatewaySettings, "gateway")
     log = configure_logging("gateway", settings.log_level)
     try:
         token = load_token(settings.api_token, settings.api_token_file)

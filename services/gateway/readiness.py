@@ -1,4 +1,7 @@
-"""Readiness of the gateway: Redis answers and every internal service is SERVING.
+"""Readiness of the gateway: Redis answers and every internal service is SERVING
+(:func:`check_ready`, what gates ``/readyz``), and whether QA jobs can run: a live
+worker is registered in Redis (:func:`check_jobs`, reported beside, not gating: the
+``Track`` stream and the map routes work without a worker).
 
 Each dependency is checked with a short deadline, all at once, so that ``/readyz``
 answers within about one deadline even when everything is down.
@@ -15,11 +18,12 @@ import grpc
 import redis
 
 from services.common.grpc_server import channel
-from services.common.healthcheck import serving_status
+from services.common.healthcheck import check_job_workers, serving_status
 from services.gateway.settings import GatewaySettings
 
 READY_TIMEOUT_S = 1.0
 OK = "ok"
+JOBS_UNAVAILABLE = "unavailable"
 
 
 def check_redis(url: str, timeout: float = READY_TIMEOUT_S) -> str:
@@ -50,12 +54,28 @@ def check_grpc_health(target: str, timeout: float = READY_TIMEOUT_S, tls: bool =
     return OK
 
 
-def check_ready(settings: GatewaySettings,
-                timeout: float = READY_TIMEOUT_S) -> dict[str, str]:
-    """``{"redis", "perception", "registration", "vlm"}`` -> ``ok`` or the reason."""
+def check_jobs(url: str, timeout: float = READY_TIMEOUT_S) -> str:
+    """``ok`` when a live RQ worker is registered on the job queue in the Redis at
+    ``url``, else ``unavailable: <why>``."""
+    client = redis.Redis.from_url(url, socket_connect_timeout=timeout, socket_timeout=timeout)
+    try:
+        alive, why = check_job_workers(client)
+    except redis.RedisError as e:
+        return f"{JOBS_UNAVAILABLE}: the job queue (Redis) does not answer: {e}"
+    finally:
+        client.close()
+    return OK if alive else f"{JOBS_UNAVAILABLE}: {why}"
+
+
+def check_ready(settings: GatewaySettings, timeout: float = READY_TIMEOUT_S,
+                jobs: bool = False) -> dict[str, str]:
+    """``{"redis", "perception", "registration", "vlm"}`` -> ``ok`` or the reason, and
+    with ``jobs`` also ``"jobs"`` (:func:`check_jobs`), in the same deadline."""
     checks: dict[str, Callable[[], str]] = {
         "redis": lambda: check_redis(settings.redis_url, timeout),
     }
+    if jobs:
+        checks["jobs"] = lambda: check_jobs(settings.redis_url, timeout)
     for name, target in (("perception", settings.perception_target),
                          ("registration", settings.registration_target),
                          ("vlm", settings.vlm_target)):
@@ -67,4 +87,5 @@ def check_ready(settings: GatewaySettings,
 
 
 def is_ready(checks: dict[str, str]) -> bool:
-    return all(v == OK for v in checks.values())
+    """Every check but ``jobs`` is ``ok``."""
+    return all(v == OK for k, v in checks.items() if k != "jobs")

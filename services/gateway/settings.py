@@ -22,6 +22,9 @@ class GatewaySettings(JobSettings):
         stage_timeout_s: deadline of one perception or registration call.
         semantic_timeout_s: deadline of one semantic proposal call.
         max_sessions: concurrent ``Track`` streams.
+        open_timeout_s: a ``Track`` stream whose OpenSession has not arrived this long
+            after the call started is cancelled, so that idle connections cannot hold
+            the session slots, s.
         max_pending_frames: default per-session back-pressure bound.
         max_upload_mb: largest REST upload (video or mesh), MB.
         job_timeout_s: a job running longer is failed (the worker's RQ work horse is
@@ -38,6 +41,7 @@ class GatewaySettings(JobSettings):
     stage_timeout_s: float = Field(default=5.0, gt=0)
     semantic_timeout_s: float = Field(default=10.0, gt=0)
     max_sessions: int = Field(default=8, ge=1, le=256)
+    open_timeout_s: float = Field(default=10.0, gt=0, le=3600)
     max_pending_frames: int = Field(default=4, ge=1, le=256)
     max_upload_mb: int = Field(default=512, ge=1, le=16384)
     job_timeout_s: int = Field(default=3600, ge=10)

@@ -23,6 +23,7 @@ from typing import Any
 
 import grpc
 import redis
+from google.protobuf.message import DecodeError
 
 from breathvl import wire
 from breathvl.errors import BadFrame
@@ -37,6 +38,42 @@ SERVICE = "gateway"
 log = logging.getLogger("breathvl.gateway")
 
 _END = ("end",)
+
+
+class MalformedRequest:
+    """A request message that does not parse as a ``TrackRequest``: the stream
+    answers it (a ``FrameError``, or INVALID_ARGUMENT in place of the OpenSession)
+    instead of gRPC ending the call with INTERNAL."""
+
+    def __init__(self, size: int, reason: str) -> None:
+        self.size = size
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return (f"a request of {self.size} bytes does not parse as a TrackRequest "
+                f"({self.reason})")
+
+
+Request = tracking_pb2.TrackRequest | MalformedRequest
+
+
+def parse_request(data: bytes) -> Request:
+    """The ``Track`` stream's request deserializer: never raises."""
+    try:
+        return tracking_pb2.TrackRequest.FromString(data)
+    except DecodeError as e:
+        return MalformedRequest(len(data), str(e) or "DecodeError")
+
+
+def add_tracker_to_server(servicer: TrackerServicer, server: grpc.Server) -> None:
+    """``add_TrackerServicer_to_server`` with :func:`parse_request` as the request
+    deserializer."""
+    handlers = {"Track": grpc.stream_stream_rpc_method_handler(
+        servicer.Track, request_deserializer=parse_request,
+        response_serializer=tracking_pb2.TrackResponse.SerializeToString)}
+    name = tracking_pb2.DESCRIPTOR.services_by_name["Tracker"].full_name
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, handlers),))
+    server.add_registered_method_handlers(name, handlers)
 
 
 def _error(frame: int, code: str, message: str) -> tracking_pb2.TrackResponse:
@@ -57,27 +94,48 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
 
 
 class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
-    def __init__(self, downstream: Downstream, max_sessions: int) -> None:
+    def __init__(self, downstream: Downstream, max_sessions: int,
+                 open_timeout_s: float = 10.0) -> None:
         self.downstream = downstream
+        self.max_sessions = max_sessions
+        self.open_timeout_s = open_timeout_s
         self._slots = threading.BoundedSemaphore(max_sessions)
 
-    def Track(self, request_iterator: Iterator[tracking_pb2.TrackRequest],  # noqa: N802
+    def Track(self, request_iterator: Iterator[Request],  # noqa: N802
               context: grpc.ServicerContext) -> Iterator[tracking_pb2.TrackResponse]:
         if not self._slots.acquire(blocking=False):
             ERRORS.labels(SERVICE, "too_many_sessions").inc()
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                          "too many open Track sessions; try again later")
+                          f"too many open Track sessions: the gateway holds at most "
+                          f"{self.max_sessions} (BREATHVL_MAX_SESSIONS={self.max_sessions}); "
+                          "try again when one has closed")
         try:
             yield from self._track(request_iterator, context)
         finally:
             self._slots.release()
 
-    def _open(self, request_iterator: Iterator[tracking_pb2.TrackRequest],
+    def _cancel_idle(self, context: grpc.ServicerContext) -> None:
+        ERRORS.labels(SERVICE, "open_timeout").inc()
+        log.info("track stream cancelled: no OpenSession within %.1f s", self.open_timeout_s)
+        context.cancel()
+
+    def _open(self, request_iterator: Iterator[Request],
               context: grpc.ServicerContext) -> Session:
+        # a stream that holds a slot without opening is cancelled (its slot comes back)
+        idle = threading.Timer(self.open_timeout_s, self._cancel_idle, (context,))
+        idle.daemon = True
+        idle.start()
         try:
             first = next(request_iterator)
         except StopIteration:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "empty stream: send OpenSession first")
+        finally:
+            idle.cancel()
+        if isinstance(first, MalformedRequest):
+            ERRORS.labels(SERVICE, "invalid_session").inc()
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                          f"the first request of a Track stream must be OpenSession: {first}")
+            raise AssertionError("unreachable: context.abort raises")
         if first.WhichOneof("request") != "open":
             context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                           "the first request of a Track stream must be OpenSession")
@@ -94,7 +152,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
             context.abort(grpc.StatusCode.UNAVAILABLE, f"map store unavailable: {e}")
         raise AssertionError("unreachable: context.abort raises")
 
-    def _track(self, request_iterator: Iterator[tracking_pb2.TrackRequest],
+    def _track(self, request_iterator: Iterator[Request],
                context: grpc.ServicerContext) -> Iterator[tracking_pb2.TrackResponse]:
         session = self._open(request_iterator, context)
         SESSIONS.labels(SERVICE).inc()
@@ -110,9 +168,15 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
         def read() -> None:
             try:
                 for req in request_iterator:
-                    if req.WhichOneof("request") != "frame":
+                    if isinstance(req, MalformedRequest):
+                        events.put(("error", 0, "BAD_FRAME", str(req)))
+                        continue
+                    kind = req.WhichOneof("request")
+                    if kind != "frame":
                         events.put(("error", 0, "BAD_REQUEST",
-                                    "OpenSession may be sent once, as the first request"))
+                                    "OpenSession may be sent once, as the first request"
+                                    if kind == "open" else
+                                    "a TrackRequest with neither open nor frame set"))
                         continue
                     if session.backpressure == "wait":
                         while not slots.acquire(timeout=0.5):
@@ -153,6 +217,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     continue
                 if kind == "error":
                     session.frames_rejected += 1
+                    FRAMES.labels(SERVICE, "rejected").inc()
                     yield _error(event[1], event[2], event[3])
                     continue
                 slots.release()
@@ -178,8 +243,9 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                                              f"previous frame's {session.last_index}")
             return
         try:
-            frame = wire.decode_image(msg.image)
-            update = session.tracker.process(frame, index, float(msg.timestamp))
+            k = session.intrinsics
+            frame, index, timestamp = wire.frame_from_proto(msg, k.width, k.height)
+            update = session.tracker.process(frame, index, timestamp)
         except BadFrame as e:
             session.frames_rejected += 1
             FRAMES.labels(SERVICE, "rejected").inc()

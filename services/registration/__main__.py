@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from services.common.runner import run_service
+from services.common.settings import load_settings
 from services.registration.server import serve
 from services.registration.settings import RegistrationSettings
 
 
 def main() -> None:
-    settings = RegistrationSettings()
+    settings = load_settings(RegistrationSettings, "registration")
     run_service("registration", settings, serve, map_cache_size=settings.map_cache_size)
 
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from services.common.runner import run_service
+from services.common.settings import load_settings
 from services.vlm.server import serve
 from services.vlm.settings import VlmSettings
 
 
 def main() -> None:
-    settings = VlmSettings()
+    settings = load_settings(VlmSettings, "vlm")
     run_service("vlm", settings, serve, backend=settings.semantic_backend)
 
 

@@ -4,24 +4,48 @@ Reads ``BREATHVL_REDIS_URL`` and ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`:
 worker shares the gateway's Redis and data folder) and works on the ``breathvl-jobs``
 queue until SIGTERM or SIGINT (RQ's warm shutdown: a running job is finished first;
 a second signal stops it at once). Each job runs in a forked work horse, killed
-after ``BREATHVL_JOB_TIMEOUT_S`` (which the gateway sets on each job).
+after ``BREATHVL_JOB_TIMEOUT_S`` (which the gateway sets on each job), and killed with
+the worker when the worker is killed. When it starts and between jobs the worker
+retries or fails the jobs of workers that died (:mod:`services.worker.recovery`).
 """
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
 import sys
+from typing import Any
 
 import redis
 from rq import Queue, Worker
+from rq.job import Job
 
-from services.common.jobs import QUEUE_NAME
+from services.common.jobs import (
+    JOB_MONITORING_INTERVAL_S,
+    QUEUE_NAME,
+    RECOVERY_INTERVAL_S,
+    WORKER_TTL_S,
+)
 from services.common.logs import configure_logging
+from services.common.settings import load_settings
 from services.worker.jobs import remove_expired_jobs
+from services.worker.recovery import recover_abandoned_jobs
 from services.worker.settings import WorkerSettings
+
+PR_SET_PDEATHSIG = 1
 
 
 class JobWorker(Worker):
-    """RQ's Worker with a pub/sub thread that polls every second instead of every 60 s.
+    """RQ's Worker with
+
+    - a registration that expires :data:`~services.common.jobs.WORKER_TTL_S` after the
+      last heartbeat, a heartbeat every :data:`JOB_MONITORING_INTERVAL_S` s during a
+      job, and maintenance every :data:`RECOVERY_INTERVAL_S` s, which first recovers
+      abandoned jobs (:func:`recover_abandoned_jobs`);
+    - a work horse that dies with the worker (Linux ``PR_SET_PDEATHSIG``): a killed
+      worker leaves no horse running on, which would race the job's retry;
+    - a pub/sub thread that polls every second instead of every 60 s.
 
     With redis-py 8 the thread, once unsubscribed at shutdown, waits out its whole
     poll interval before RQ's ``join`` returns: an idle worker took up to a minute to
@@ -30,6 +54,24 @@ class JobWorker(Worker):
     """
 
     PUBSUB_POLL_S = 1.0
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("worker_ttl", WORKER_TTL_S)
+        kwargs.setdefault("job_monitoring_interval", JOB_MONITORING_INTERVAL_S)
+        kwargs.setdefault("maintenance_interval", RECOVERY_INTERVAL_S)
+        super().__init__(*args, **kwargs)
+        self.worker_pid = os.getpid()
+
+    def run_maintenance_tasks(self) -> None:
+        try:
+            recover_abandoned_jobs(self.connection)
+        except redis.RedisError as e:  # RQ's own maintenance below reconnects
+            self.log.warning("Worker %s: recovering abandoned jobs failed: %s", self.name, e)
+        super().run_maintenance_tasks()
+
+    def main_work_horse(self, job: Job, queue: Queue) -> None:
+        _die_with_parent(self.worker_pid)
+        super().main_work_horse(job, queue)
 
     def subscribe(self) -> None:
         self.log.info("Worker %s: subscribing to channel %s", self.name,
@@ -41,8 +83,20 @@ class JobWorker(Worker):
             exception_handler=self._pubsub_exception_handler)
 
 
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux; elsewhere
+    nothing); exit at once if the parent is already gone."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 def main() -> int:
-    settings = WorkerSettings()
+    settings = load_settings(WorkerSettings, "worker")
     log = configure_logging("worker", settings.log_level)
     connection = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=5.0)
     try:

@@ -21,6 +21,7 @@ from rq.job import Job
 
 from breathvl.errors import BreathVLError
 from services.common.jobs import RESULT_FILES, JobPaths, is_job_id
+from services.worker.recovery import arm_retries, disarm_retries
 from services.worker.settings import WorkerSettings
 
 PROGRESS_EVERY = 10
@@ -67,7 +68,10 @@ def track_job(job_id: str, method: str = "breath-vl",
     keep the progress in the job's meta.
 
     Before it starts, job folders past ``BREATHVL_JOB_TTL_S`` are removed
-    (:func:`remove_expired_jobs`).
+    (:func:`remove_expired_jobs`), the results of an earlier, abandoned run are
+    removed and the job is armed for one retry should its worker die
+    (:func:`~services.worker.recovery.arm_retries`); a job that fails by itself is
+    not retried.
 
     Args:
         data_dir: default ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`).
@@ -84,6 +88,8 @@ def track_job(job_id: str, method: str = "breath-vl",
     job = get_current_job()
     if job is not None:
         remove_expired_jobs(root, job.connection, settings.job_ttl_s)
+        arm_retries(job)
+    shutil.rmtree(paths.results, ignore_errors=True)  # an abandoned run's partial files
     progress = ProgressRecorder(job)
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -102,6 +108,7 @@ def track_job(job_id: str, method: str = "breath-vl",
         message = _strip(str(e), paths.root) if isinstance(e, BreathVLError) else (
             f"{type(e).__name__}: {_strip(str(e), paths.root)}")
         if job is not None:
+            disarm_retries(job)
             job.meta["error"] = message
             job.save_meta()
         log.warning("job failed", extra={"job_id": job_id, "error": type(e).__name__})

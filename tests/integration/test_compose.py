@@ -1,14 +1,15 @@
 """docker-compose.yml and deploy/Dockerfile: the compose file validates with
 Debian's docker-compose (v1, offline: `config -q`) and has the structure the stack
 needs (health checks, depends_on conditions, the internal network, one image with a
-command per service, a gpu profile, a vlm-gpu profile serving the VLM with vLLM); the
-Dockerfile is multi-stage and runs as a
-non-root user. No Docker engine is needed."""
+command per service, a gpu profile, a vlm-gpu profile serving the VLM with vLLM, Redis
+behind a password from a secret that every service sends); the Dockerfile is
+multi-stage and runs as a non-root user. No Docker engine is needed."""
 
 from __future__ import annotations
 
 import os
 import re
+import shlex
 import shutil
 import subprocess
 from pathlib import Path
@@ -62,7 +63,11 @@ def test_python_services_share_one_image_with_a_command_each(config: dict[str, A
 
 def test_every_service_has_a_health_check(config: dict[str, Any]) -> None:
     svc = config["services"]
-    assert svc["redis"]["healthcheck"]["test"] == ["CMD", "redis-cli", "ping"]
+    test = svc["redis"]["healthcheck"]["test"]
+    assert test[0] == "CMD-SHELL" and "redis-cli ping" in test[1]
+    # authenticated: an unauthenticated PING answers NOAUTH, so it must look for PONG
+    assert "REDISCLI_AUTH=" in test[1] and "/run/secrets/redis_password" in test[1]
+    assert "grep -q PONG" in test[1]
     for n, port in PORTS.items():
         assert svc[n]["healthcheck"]["test"] == [
             "CMD", "python", "-m", "services.common.healthcheck", str(port)]
@@ -98,7 +103,7 @@ def test_internal_services_are_reachable_only_through_the_gateway(
 def test_gateway_token_is_a_secret_and_targets_are_service_names(
         config: dict[str, Any]) -> None:
     gw = config["services"]["gateway"]
-    assert [s["source"] for s in gw["secrets"]] == ["api_token"]
+    assert [s["source"] for s in gw["secrets"]] == ["api_token", "redis_password"]
     env = gw["environment"]
     assert env["BREATHVL_API_TOKEN_FILE"] == "/run/secrets/api_token"
     assert "BREATHVL_API_TOKEN" not in env
@@ -111,7 +116,7 @@ def test_gateway_token_is_a_secret_and_targets_are_service_names(
 def test_redis_persists_with_aof_on_a_named_volume(config: dict[str, Any]) -> None:
     r = config["services"]["redis"]
     assert r["image"].startswith("redis:7")
-    cmd = r["command"]
+    cmd = _redis_command(r)
     assert cmd[cmd.index("--appendonly") + 1] == "yes"
     mounts = r["volumes"]
     assert any((m["source"] if isinstance(m, dict) else str(m).split(":")[0]) == "redis-data"
@@ -150,6 +155,71 @@ def test_dockerfile_is_multi_stage_and_runs_as_non_root() -> None:
 def test_build_context_leaves_out_the_venv_and_outputs() -> None:
     ignored = (REPO / ".dockerignore").read_text().split()
     assert {".venv", "out", ".git"} <= set(ignored)
+
+
+def _redis_command(redis: dict[str, Any]) -> list[str]:
+    """redis-server's arguments: the command is ``sh -c 'exec docker-entrypoint.sh
+    redis-server ...'`` (the password is read from the secret by the shell)."""
+    cmd = [str(c) for c in redis["command"]]
+    assert cmd[:2] == ["sh", "-c"], cmd
+    script = cmd[2].replace("$$", "$")
+    assert '[ -n "$pw" ] ||' in script  # an empty secret stops it (no requirepass "")
+    words = shlex.split(script.split("; exec ", 1)[1])
+    assert words[:2] == ["docker-entrypoint.sh", "redis-server"], words
+    return words[2:]
+
+
+def test_redis_requires_a_password_from_a_secret_and_every_service_sends_it(
+        config: dict[str, Any]) -> None:
+    svc = config["services"]
+    args = _redis_command(svc["redis"])
+    assert args[args.index("--requirepass") + 1] == "$pw"
+    assert 'pw="$(cat /run/secrets/redis_password)"' in svc["redis"]["command"][2] \
+        .replace("$$", "$")
+    assert args[args.index("--protected-mode") + 1] == "yes"  # the image's default is no
+    assert [s["source"] for s in svc["redis"]["secrets"]] == ["redis_password"]
+    assert "redis_password" in config["secrets"]
+    users = [n for n, s in svc.items() if "BREATHVL_REDIS_URL" in s.get("environment", {})]
+    assert set(SERVICES) <= set(users)
+    for n in users:
+        env = svc[n]["environment"]
+        assert env["BREATHVL_REDIS_PASSWORD_FILE"] == "/run/secrets/redis_password", n
+        assert "redis_password" in [s["source"] for s in svc[n]["secrets"]], n
+        assert "@" not in env["BREATHVL_REDIS_URL"], n  # no password in the environment
+
+
+def test_services_put_the_password_file_into_the_redis_url(tmp_path: Path) -> None:
+    """What BREATHVL_REDIS_PASSWORD_FILE does in the containers: the URL every
+    service connects with carries the password (URL-quoted)."""
+    import redis
+
+    from services.common.settings import CommonSettings
+
+    secret = tmp_path / "redis_password"
+    secret.write_text("p@ss/w:rd\n")
+    s = CommonSettings(redis_url="redis://redis:6379/0", redis_password_file=secret)
+    assert s.redis_url == "redis://:p%40ss%2Fw%3Ard@redis:6379/0"
+    kw = redis.Redis.from_url(s.redis_url).connection_pool.connection_kwargs
+    assert (kw["password"], kw["host"], kw["port"]) == ("p@ss/w:rd", "redis", 6379)
+
+
+def test_stack_token_writes_the_redis_password_secret_once(tmp_path: Path) -> None:
+    import stat
+    import sys
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import stack
+    finally:
+        sys.path.remove(str(REPO / "scripts"))
+    secret = tmp_path / "secrets" / "redis-password"
+    stack.ensure_compose_password(secret)
+    first = secret.read_text()
+    assert len(first.strip()) >= 32
+    assert stat.S_IMODE(secret.parent.stat().st_mode) == 0o700
+    assert stat.S_IMODE(secret.stat().st_mode) == 0o644  # the containers' users read it
+    stack.ensure_compose_password(secret)
+    assert secret.read_text() == first  # kept: the running Redis uses it
 
 
 def _option(command: list[str], flag: str) -> str:

@@ -336,8 +336,10 @@ def test_readyz_names_each_dependency_and_turns_ready_when_all_answer(
         with TestClient(create_app(settings)) as c:
             r = c.get("/readyz")
             assert r.status_code == 200, r.text
-            assert r.json() == {"status": "ready", "checks": {
+            doc = r.json()
+            assert {k: doc[k] for k in ("status", "checks")} == {"status": "ready", "checks": {
                 "redis": "ok", "perception": "ok", "registration": "ok", "vlm": "ok"}}
+            assert doc["jobs"].startswith("unavailable: no live worker")  # none runs here
             server.set_serving(False)
             r = c.get("/readyz")
             assert r.status_code == 503 and r.json()["checks"]["vlm"] == "not serving (NOT_SERVING)"
@@ -379,6 +381,7 @@ def test_a_job_runs_on_the_worker_and_equals_breathvl_track(
     assert status["status"] == "finished", (status, worker.log.read_text()[-3000:])
     assert {s["status"] for s in seen} <= {"queued", "started", "finished"}
     assert status["progress"] == {"frames_done": FRAMES, "frames_total": FRAMES}
+    assert status["retries"] == 0, "its worker never died"
     done = [s["progress"]["frames_done"] for s in seen]
     assert done == sorted(done) and all(0 <= d <= FRAMES for d in done)
     assert status["error"] is None and status["notes"] == []
@@ -502,3 +505,25 @@ def test_an_oversize_video_is_413(redis_url: str, data_dir: Path, pid: str) -> N
             "video": ("video.mp4", b"\0" * (2 * MB)), "camera": ("camera.json", b"{}")})
         assert r.status_code == 413 and "limited to 1 MB" in r.json()["detail"]
         assert job_folders(data_dir) == before
+
+
+def test_a_camera_matrix_that_is_not_3x3_finite_is_422_not_500(
+        client: TestClient, pid: str, y_files: tuple[Path, Path], data_dir: Path) -> None:
+    # found by tests/integration/test_rest_fuzz.py: K = [[1]] was an IndexError (500)
+    assert upload(client, pid, *y_files).status_code == 201
+    before = job_folders(data_dir)
+    good_row = [100.0, 0.0, 16.0]
+    for K in ([[1.0]], [good_row, [0.0, 100.0]], [good_row, [0.0, 100.0, 12.0]],  # noqa: N806
+              [good_row, [0.0, 100.0, 12.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]):
+        camera = json.dumps({"K": K, "width": 32, "height": 24, "fps": 10}).encode()
+        r = client.post("/v1/jobs", headers=AUTH, data={"patient_id": pid}, files={
+            "video": ("video.mp4", b"not read: the camera is checked first"),
+            "camera": ("camera.json", camera)})
+        assert r.status_code == 422, (K, r.text)
+        assert "camera.json: invalid camera description" in r.json()["detail"]
+        assert "K" in r.json()["detail"]
+    camera = b'{"K": [[1e999, 0, 16], [0, 100, 12], [0, 0, 1]], "width": 32, "height": 24, "fps": 10}'
+    r = client.post("/v1/jobs", headers=AUTH, data={"patient_id": pid}, files={
+        "video": ("video.mp4", b"x"), "camera": ("camera.json", camera)})
+    assert r.status_code == 422 and "finite" in r.json()["detail"], r.text
+    assert job_folders(data_dir) == before

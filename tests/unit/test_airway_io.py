@@ -5,7 +5,9 @@ from __future__ import annotations
 import base64
 import os
 import struct
+import zipfile
 import zlib
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +98,30 @@ def test_corrupt_blob_raises_invalid_map(small_map):
         io.map_from_blob(blob[: len(blob) // 2])
     with pytest.raises(InvalidAirwayMap, match="bad magic"):
         io.map_from_blob(b"PK\x03\x04 not a map")
+
+
+def test_a_blob_that_unpacks_to_more_than_the_limit_is_refused_before_unpacking(small_map):
+    blob = io.map_to_blob(small_map)
+    with pytest.raises(InvalidAirwayMap, match="unpacks to .* more than the 1000 allowed"):
+        io.map_from_blob(blob, max_unpacked=1000)
+
+
+def test_a_zip_bomb_blob_is_refused(small_map):
+    # 64 MiB of zeros compress to ~64 KiB: claims 64x its default budget at a 64 KiB cost
+    buf = BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name in ("vertices.npy", "faces.npy", "tree.npy", "meta.npy"):
+            zf.writestr(name, bytes(16 << 20))
+    with pytest.raises(InvalidAirwayMap, match="unpacks to 67108864 bytes"):
+        io.map_from_blob(io.BLOB_MAGIC + buf.getvalue(), max_unpacked=1 << 20)
+
+
+def test_a_blob_with_foreign_members_is_refused(small_map):
+    buf = BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("../../etc/passwd.npy", b"x")
+    with pytest.raises(InvalidAirwayMap, match="members"):
+        io.map_from_blob(io.BLOB_MAGIC + buf.getvalue())
 
 
 def test_missing_and_garbage_files_raise_invalid_map(tmp_path):

@@ -144,3 +144,114 @@ def test_finite_or_none() -> None:
     assert wire.finite_or_none(1.5) == 1.5
     assert wire.finite_or_none(float("nan")) is None
     assert wire.finite_or_none(float("-inf")) is None
+
+
+# -- what the Track fuzz found (issue 18): checks on what comes off the wire -------------
+def _camera(**fields: object) -> common_pb2.CameraIntrinsics:
+    msg = wire.intrinsics_to_proto(Intrinsics.default_bronchoscope())  # 200x200, fx 127
+    for name, value in fields.items():
+        if name == "distortion":
+            del msg.distortion[:]
+            msg.distortion.extend(value)  # type: ignore[call-overload]
+        else:
+            setattr(msg, name, value)
+    return msg
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"fx": float("nan")}, "fx=nan"),
+    ({"cy": float("inf")}, "cy=inf"),
+    ({"fx": 0.9, "fy": 0.9, "cx": 0.5, "cy": 0.5}, "fx=0.9 px is outside \\[10, 10000\\] px"),
+    ({"fy": 1e300}, "fy=1e\\+300"),
+    ({"cx": -1e6}, "cx=-1e\\+06 px is outside the 200x200 image"),
+    ({"cy": 201.0}, "cy=201 px is outside"),
+    ({"width": 1, "height": 1}, "1x1 is too small"),
+    ({"width": 4097, "height": 4096}, "too large"),
+    ({"distortion": [1e30, 0.0, 0.0, 0.0, 0.0]}, "distortion coefficients must be within"),
+    ({"distortion": [0.0, 0.0, float("nan"), 0.0, 0.0]}, "finite"),
+])
+def test_intrinsics_from_proto_refuses_absurd_cameras_naming_the_field(
+        fields: dict[str, object], words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        wire.intrinsics_from_proto(_camera(**fields))
+
+
+def test_intrinsics_from_proto_keeps_cameras_at_the_edges_of_the_checks() -> None:
+    # principal point on the border, fields of view of about 1 and 170 degrees, 8 px
+    for fields in ({"cx": 0.0, "cy": 200.0}, {"fx": 10.0, "fy": 10000.0},
+                   {"width": 8, "height": 8, "cx": 4.0, "cy": 4.0, "fx": 6.0, "fy": 6.0},
+                   {"distortion": [-100.0, 100.0, 0.0, 0.0, 100.0]}):
+        wire.intrinsics_from_proto(_camera(**fields))
+
+
+def _png_header(width: int, height: int) -> bytes:
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr
+            + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr)))
+
+
+@pytest.mark.parametrize("fmt, params", [("jpeg", []), ("png", [])])
+def test_encoded_size_reads_the_header(fmt: str, params: list[int]) -> None:
+    frame = np.zeros((30, 40, 3), np.uint8)
+    assert wire.encoded_size(wire.encode_image(frame, fmt).encoded) == (40, 30)
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    assert wire.encoded_size(buf.tobytes()) == (40, 30)
+    assert wire.encoded_size(_png_header(100_000, 7)) == (100_000, 7)
+
+
+def test_a_huge_png_header_is_refused_before_anything_is_decoded(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 30000x30000 px PNG of a few hundred bytes (a decompression bomb: OpenCV
+    allocated 2.7 GB for it) and a 100000x100000 one (OpenCV raised cv2.error, not
+    BadFrame, which ended the stream)."""
+    import cv2
+
+    def never(*args: object) -> None:
+        raise AssertionError("decoded")
+
+    monkeypatch.setattr(cv2, "imdecode", never)
+    for w, h in ((30_000, 30_000), (100_000, 100_000), (0, 10)):
+        with pytest.raises(BadFrame, match=f"invalid size {w}x{h}"):
+            wire.decode_image(common_pb2.Image(encoded=_png_header(w, h)))
+    png = wire.encode_image(np.zeros((48, 64, 3), np.uint8), "png")
+    with pytest.raises(BadFrame, match="frame is 64x48 px but the camera is 200x200 px"):
+        wire.decode_image(png, 200, 200)
+    with pytest.raises(BadFrame, match="frame is 64x48 px but the camera is 200x200 px"):
+        wire.decode_image(wire.encode_image(np.zeros((48, 64, 3), np.uint8)), 200, 200)
+
+
+def test_decode_image_says_bad_frame_for_an_opencv_error_and_other_formats(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import cv2
+
+    ok, bmp = cv2.imencode(".bmp", np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(BadFrame, match="neither a JPEG nor a PNG"):
+        wire.decode_image(common_pb2.Image(encoded=bmp.tobytes()))
+    png = wire.encode_image(np.zeros((8, 8, 3), np.uint8), "png")
+
+    def fails(*args: object) -> None:
+        raise cv2.error("validateInputImageSize")
+
+    monkeypatch.setattr(cv2, "imdecode", fails)
+    with pytest.raises(BadFrame, match="decodable"):
+        wire.decode_image(png)
+
+
+def test_frame_from_proto_refuses_an_index_beyond_int64_and_non_finite_timestamps() -> None:
+    from breathvl.v1 import tracking_pb2
+
+    image = wire.encode_image(np.zeros((4, 6, 3), np.uint8))
+    frame, index, timestamp = wire.frame_from_proto(
+        tracking_pb2.Frame(image=image, index=2**63 - 1, timestamp=-1.5), 6, 4)
+    assert (frame.shape, index, timestamp) == ((4, 6, 3), 2**63 - 1, -1.5)
+    for index in (2**63, 2**64 - 1):
+        with pytest.raises(BadFrame, match="too large"):
+            wire.frame_from_proto(tracking_pb2.Frame(image=image, index=index))
+    for t in (float("nan"), float("inf"), float("-inf")):
+        with pytest.raises(BadFrame, match="timestamp must be a finite number"):
+            wire.frame_from_proto(tracking_pb2.Frame(image=image, index=1, timestamp=t))

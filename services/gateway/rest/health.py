@@ -23,9 +23,13 @@ class Alive(BaseModel):
 
 
 class Ready(BaseModel):
-    status: str = Field(description="ready or not ready")
+    status: str = Field(description="ready or not ready (redis, perception, registration "
+                        "and vlm: what the Track stream and the map routes need)")
     checks: dict[str, str] = Field(description="redis, perception, registration, vlm: "
                                    "ok or the reason")
+    jobs: str = Field(description="ok when a live worker can run QA jobs, else "
+                      "'unavailable: <why>' (jobs are accepted and wait); does not "
+                      "change status")
 
 
 @router.get("/healthz", response_model=Alive, summary="The process answers")
@@ -33,12 +37,14 @@ async def healthz() -> Alive:
     return Alive()
 
 
-@router.get("/readyz", response_model=Ready, summary="Redis and every internal service answer",
+@router.get("/readyz", response_model=Ready,
+            summary="Redis and every internal service answer; whether QA jobs can run",
             responses={503: {"model": Ready, "description": "a dependency does not answer"}})
 def readyz(state: State) -> JSONResponse:
-    checks = check_ready(state.settings)
+    checks = check_ready(state.settings, jobs=True)
+    jobs = checks.pop("jobs")
     ready = is_ready(checks)
-    body = Ready(status="ready" if ready else "not ready", checks=checks)
+    body = Ready(status="ready" if ready else "not ready", checks=checks, jobs=jobs)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 

@@ -39,13 +39,20 @@ from services.gateway.rest.deps import (
     require_token,
     save_upload,
 )
+from services.gateway.rest.errors import (
+    BAD_MULTIPART,
+    STORE_DOWN,
+    TOO_LARGE,
+    problem,
+    rejected,
+)
 
 log = logging.getLogger("breathvl.gateway.rest")
 
 JOBS_SUBMITTED = Counter("breathvl_jobs_submitted_total", "QA jobs accepted (202)", ["service"])
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"],
-                   responses={401: {"description": AUTH_DETAIL}},
+                   responses={401: problem(AUTH_DETAIL), 503: STORE_DOWN},
                    dependencies=[Depends(require_token)])
 
 BAD_JOB_ID = "invalid job id: it must be 32 lowercase hex digits (as returned by POST /v1/jobs)"
@@ -90,6 +97,8 @@ class JobOut(BaseModel):
     ended_at: float | None = Field(description="Unix time, s")
     progress: Progress
     error: str | None = Field(description="one line, when failed")
+    retries: int = Field(default=0, description="times the job was enqueued again because "
+                         "its worker died while running it (at most 1)")
     notes: list[str] = Field(description="what was not produced and why (e.g. no ground "
                              "truth: no metrics.json, no report.html)")
     results: list[str] = Field(description="files for GET /v1/jobs/{job_id}/results/{name} "
@@ -137,9 +146,9 @@ def _case_error(e: InvalidCase, paths: JobPaths) -> HTTPException:
 
 @router.post("", status_code=202, response_model=JobAccepted,
              summary="Submit a recorded video for tracking (QA)",
-             responses={404: {"description": "no map for this patient (or this version)"},
-                        413: {"description": "upload larger than BREATHVL_MAX_UPLOAD_MB"},
-                        422: {"description": "invalid input; detail says which"}})
+             responses={404: problem("no map for this patient (or this version)"),
+                        400: BAD_MULTIPART, 413: TOO_LARGE,
+                        422: rejected("invalid input; detail says which")})
 def submit_job(
     state: State,
     patient_id: Annotated[str, Form(description="whose airway map to track against")],
@@ -244,7 +253,7 @@ def _metrics(path: Path) -> dict[str, Any] | None:
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="A job's status, progress and results",
-            responses={404: {"description": UNKNOWN_JOB}, 422: {"description": BAD_JOB_ID}})
+            responses={404: problem(UNKNOWN_JOB), 422: rejected(BAD_JOB_ID)})
 def get_job(job_id: str, state: State) -> JobOut:
     job = _fetch(job_id, state)
     rq_status = job.get_status()
@@ -263,6 +272,7 @@ def get_job(job_id: str, state: State) -> JobOut:
                   ended_at=_unix(job.ended_at),
                   progress=Progress(frames_done=done, frames_total=total),
                   error=_error(job, rq_status) if rq_status is not None else None,
+                  retries=int(meta.get("retries", 0) or 0),
                   notes=[str(n) for n in meta.get("notes", [])], results=results,
                   metrics=metrics)
 
@@ -270,8 +280,9 @@ def get_job(job_id: str, state: State) -> JobOut:
 @router.get("/{job_id}/results/{name}", response_class=FileResponse,
             summary="One result file of a finished job",
             responses={200: {"content": {t: {} for t in sorted(set(MEDIA_TYPES.values()))}},
-                       404: {"description": "unknown job, unknown file name, the job has "
-                             "not finished, or it did not produce this file"}})
+                       404: problem("unknown job, unknown file name, the job has "
+                                    "not finished, or it did not produce this file"),
+                       422: rejected(BAD_JOB_ID)})
 def get_result(job_id: str, name: str, state: State) -> FileResponse:
     if name not in RESULT_FILES:
         raise HTTPException(status_code=404, detail=f"unknown result file; results are "

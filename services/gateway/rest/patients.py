@@ -28,14 +28,22 @@ from services.gateway.rest.deps import (
     require_token,
     save_upload,
 )
+from services.gateway.rest.errors import (
+    BAD_MULTIPART,
+    STORE_DOWN,
+    TOO_LARGE,
+    problem,
+    rejected,
+)
 
 log = logging.getLogger("breathvl.gateway.rest")
 
 router = APIRouter(prefix="/v1/patients", tags=["patients"],
-                   responses={401: {"description": AUTH_DETAIL}},
+                   responses={401: problem(AUTH_DETAIL), 503: STORE_DOWN},
                    dependencies=[Depends(require_token)])
 
 NO_MAP = "no airway map is stored for this patient id"
+BAD_ID = rejected("invalid patient id (or parameter)")
 
 
 class MapInfoOut(BaseModel):
@@ -120,9 +128,9 @@ def map_from_blob_upload(blob: UploadFile, state: State, folder: Path) -> Airway
 
 @router.post("/{patient_id}/map", status_code=201, response_model=MapInfoOut,
              summary="Upload an airway map (mesh + centerline.json, or a map blob)",
-             responses={422: {"description": "invalid patient id, or the map failed "
-                              "validation: detail = {message, problems}; nothing stored"},
-                        413: {"description": "upload larger than BREATHVL_MAX_UPLOAD_MB"}})
+             responses={422: rejected("invalid patient id, or the map failed "
+                                      "validation: detail = {message, problems}; nothing stored"),
+                        400: BAD_MULTIPART, 413: TOO_LARGE})
 def upload_map(
     patient_id: str, response: Response, state: State,
     mesh: Annotated[UploadFile | None, File(
@@ -175,7 +183,7 @@ def list_patients(state: State) -> PatientList:
 
 @router.get("/{patient_id}", response_model=PatientMaps,
             summary="Every stored map version of a patient",
-            responses={404: {"description": NO_MAP}})
+            responses={404: problem(NO_MAP), 422: BAD_ID})
 def get_patient(patient_id: str, state: State) -> PatientMaps:
     versions = state.store.versions(check_patient_id(patient_id))
     if not versions:
@@ -188,7 +196,7 @@ def get_patient(patient_id: str, state: State) -> PatientMaps:
             summary="Download a map blob (application/octet-stream)",
             responses={200: {"content": {"application/octet-stream": {}},
                              "description": "the blob; headers X-Map-Version, X-Map-Sha256"},
-                       404: {"description": "no such patient or version"}})
+                       404: problem("no such patient or version"), 422: BAD_ID})
 def download_map(patient_id: str, state: State,
                  version: Annotated[int, Query(ge=0, description="0 = latest")] = 0) -> Response:
     blob, v = state.store.blob(check_patient_id(patient_id), version)
@@ -199,7 +207,7 @@ def download_map(patient_id: str, state: State,
 
 @router.delete("/{patient_id}", status_code=204, response_class=Response,
                summary="Delete every map version of a patient",
-               responses={404: {"description": NO_MAP}})
+               responses={404: problem(NO_MAP), 422: BAD_ID})
 def delete_patient(patient_id: str, state: State) -> Response:
     removed = state.store.delete(check_patient_id(patient_id))
     log.info("patient deleted", extra={"patient": patient_tag(patient_id), "versions": removed})
