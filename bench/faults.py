@@ -34,7 +34,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -59,7 +58,7 @@ from breathvl.io.video import read_frames  # noqa: E402
 from breathvl.tracking.status import FrameStatus  # noqa: E402
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
 from services.common.maps import MapStore  # noqa: E402
-from tests.stack.processes import free_port, redis_binary  # noqa: E402
+from tests.stack.processes import RedisServer, free_port  # noqa: E402
 from tests.stack.services import TOKEN, Stack  # noqa: E402
 
 PATIENT = "fault-11"
@@ -68,46 +67,6 @@ ORDER = ("perception", "registration", "vlm", "gateway", "worker", "redis-server
 
 
 # ---- the stack ---------------------------------------------------------------------
-class AofRedis:
-    """redis-server on a fixed loopback port with AOF (as ``make up``), restartable on
-    the same port and data folder."""
-
-    def __init__(self, workdir: Path) -> None:
-        self.workdir = workdir
-        self.port = free_port()
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    @property
-    def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
-
-    def start(self) -> AofRedis:
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            [redis_binary(), "--bind", "127.0.0.1", "--port", str(self.port),
-             "--dir", str(self.workdir), "--save", "", "--appendonly", "yes",
-             "--protected-mode", "yes"],
-            stdout=(self.workdir / "redis.log").open("ab"), stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                if redis.Redis(port=self.port, socket_timeout=0.5).ping():
-                    return self
-            except redis.RedisError:
-                time.sleep(0.05)
-        raise RuntimeError(f"redis-server did not start on port {self.port}")
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=10)
-
-
 class FaultStack(Stack):
     """tests/stack's Stack with the gateway's production stage deadline (5 s)."""
 
@@ -116,9 +75,9 @@ class FaultStack(Stack):
 
 
 def start_fault_stack(workdir: Path) -> FaultStack:
-    aof = AofRedis(workdir / "redis").start()
+    aof = RedisServer(workdir / "redis", aof=True).start()
     ports = {n: free_port() for n in ("perception", "registration", "vlm", "grpc", "rest")}
-    stack = FaultStack(workdir, aof, ports)  # type: ignore[arg-type]
+    stack = FaultStack(workdir, aof, ports)
     try:
         stack.start("perception", "registration", "vlm", "gateway", "worker")
     except BaseException:
@@ -144,7 +103,7 @@ def kill_worker(stack: Stack) -> None:
 
 def kill_and_restart(stack: Stack, name: str) -> None:
     if name == "redis-server":
-        assert isinstance(stack.redis, AofRedis)
+        assert isinstance(stack.redis, RedisServer) and stack.redis.aof
         stack.redis.kill()
         stack.redis.start()
     elif name == "worker":

@@ -373,8 +373,10 @@ def test_hostile_names_inside_a_map_blob_write_nothing_outside_the_data_folder(
             before = watched(stack)
             r = c.post(f"/v1/patients/blob-{i}/map", headers=AUTH,
                        files={"blob": ("map.bvlmap", blob)})
-            # beside the real members: read as the map they hold; instead: rejected
-            assert r.status_code == (201 if i % 2 == 0 else 422), (i, r.text)
+            # beside the real members or instead of them: a blob holds exactly the
+            # members map_to_blob writes, anything else is refused, naming them
+            assert r.status_code == 422, (i, r.text)
+            assert "members" in r.text and "expected" in r.text, (i, r.text)
             assert_nothing_escaped(stack, before, marker, f"blob {i}")
 
 

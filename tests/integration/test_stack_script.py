@@ -163,7 +163,7 @@ def test_up_names_the_service_that_failed_shows_its_log_and_stops_the_rest(
     res = run(stack_env, "up", "--out", str(tmp_path), "--timeout", "120")
     assert res.returncode == 1
     assert "stack: error: registration exited with code" in res.stderr
-    assert "map_cache_size" in res.stderr  # the tail of registration.log
+    assert "BREATHVL_MAP_CACHE_SIZE" in res.stderr  # the tail of registration.log: one line
     assert "Traceback (most recent call last)" not in res.stderr.split("last lines of")[0]
     assert not list((tmp_path / "stack" / "pids").glob("*.pid"))
     for var in ("BREATHVL_STACK_REDIS_PORT", "BREATHVL_PERCEPTION_PORT", "BREATHVL_VLM_PORT"):

@@ -39,11 +39,14 @@ def redis_binary() -> str:
 
 
 class RedisServer:
-    """A throw-away redis-server on 127.0.0.1 with its data in ``workdir``."""
+    """A throw-away redis-server on 127.0.0.1 with its data in ``workdir``; with
+    ``aof`` it keeps an append-only file there (as ``make up``), so that it can be
+    killed and started again on the same port with its data."""
 
-    def __init__(self, workdir: Path, port: int | None = None) -> None:
+    def __init__(self, workdir: Path, port: int | None = None, aof: bool = False) -> None:
         self.port = port or free_port()
         self.workdir = workdir
+        self.aof = aof
         self.proc: subprocess.Popen[bytes] | None = None
 
     @property
@@ -54,9 +57,9 @@ class RedisServer:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
             [redis_binary(), "--bind", "127.0.0.1", "--port", str(self.port),
-             "--dir", str(self.workdir), "--save", "", "--appendonly", "no",
-             "--protected-mode", "yes"],
-            stdout=(self.workdir / "redis.log").open("wb"), stderr=subprocess.STDOUT)
+             "--dir", str(self.workdir), "--save", "",
+             "--appendonly", "yes" if self.aof else "no", "--protected-mode", "yes"],
+            stdout=(self.workdir / "redis.log").open("ab"), stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             try:
@@ -67,6 +70,12 @@ class RedisServer:
             except OSError:
                 time.sleep(0.05)
         raise RuntimeError(f"redis-server did not start on port {self.port}")
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash would."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
