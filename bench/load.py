@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -59,6 +60,7 @@ from tracking import cached_case  # noqa: E402
 from breathvl import wire  # noqa: E402
 from breathvl.io.case import read_camera  # noqa: E402
 from breathvl.io.video import read_frames  # noqa: E402
+from breathvl.metrics.summary import summarize_values  # noqa: E402
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
 from tests.stack.services import TOKEN, Stack, start_stack  # noqa: E402
 
@@ -155,8 +157,9 @@ class Session:
             self.channel.close()
 
 
-def pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
+def median(values: list[float]) -> float:
+    """The p50 of ``values`` (nan when there are none)."""
+    return summarize_values(values, ("p50",), empty=math.nan)["p50"]
 
 
 def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any], n: int,
@@ -181,10 +184,9 @@ def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any
         "sessions": n, "frames_sent": sent, "poses": poses, "dropped": dropped,
         "dropped_pct": 100.0 * measured_dropped / measured_sent if measured_sent else float("nan"),
         "other_frame_errors": other, "held": sent - poses - dropped - other,
-        "latency_ms": {"p50": pct(lat, 50), "p95": pct(lat, 95), "p99": pct(lat, 99),
-                       "max": max(lat, default=float("nan"))},
-        "gateway_ms_p50": pct(gw, 50),
-        "stage_ms_p50": {st: pct([x for r in rs for x in r.stage_ms.get(st, [])], 50)
+        "latency_ms": summarize_values(lat, ("p50", "p95", "p99", "max"), empty=math.nan),
+        "gateway_ms_p50": median(gw),
+        "stage_ms_p50": {st: median([x for r in rs for x in r.stage_ms.get(st, [])])
                          for st in sorted({st for r in rs for st in r.stage_ms})},
         # the stack's rate while frames were in flight: first sent -> last answered
         "stack_fps": poses / (max(r.last_answer for r in rs) - min(r.first_sent for r in rs)),

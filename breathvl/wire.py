@@ -113,8 +113,8 @@ def intrinsics_from_proto(msg: pb.CameraIntrinsics) -> Intrinsics:
     if any(abs(v) > MAX_DISTORTION for v in dist):
         raise ValueError(f"camera distortion coefficients must be within "
                          f"+-{MAX_DISTORTION:g}, got {dist}")
-    return Intrinsics(fx=msg.fx, fy=msg.fy, cx=msg.cx, cy=msg.cy, width=int(msg.width),
-                      height=int(msg.height), distortion=tuple(dist))  # type: ignore[arg-type]
+    return Intrinsics(fx=msg.fx, fy=msg.fy, cx=msg.cx, cy=msg.cy, width=w, height=h,
+                      distortion=tuple(dist))  # type: ignore[arg-type]
 
 
 # -- images and depth ----------------------------------------------------------------
@@ -317,13 +317,9 @@ def landmark_dicts(landmarks: Any) -> list[dict[str, Any]]:
 
 
 def proposal_to_dict(msg: pb.SemanticProposal) -> dict[str, Any]:
-    """The proposal as ``SemanticProposal.to_dict()`` of the library writes it in
-    ``frames.jsonl`` (``branch`` and ``rejected`` are null when empty)."""
-    return {"branch": msg.branch or None, "insertion_depth": float(msg.insertion_depth),
-            "landmarks": landmark_dicts(msg.landmarks), "description": msg.description,
-            "confidence": float(msg.confidence), "frame": int(msg.frame),
-            "latency_ms": float(msg.latency_ms), "backend": msg.backend,
-            "rejected": msg.rejected or None}
+    """The proposal as the library writes it in ``frames.jsonl``
+    (``SemanticProposal.to_dict()``; ``branch`` and ``rejected`` are null when empty)."""
+    return proposal_from_proto(msg).to_dict()
 
 
 def finite_or_none(v: float) -> float | None:

@@ -69,10 +69,9 @@ def check_rq_worker(redis_url: str) -> tuple[bool, str]:
     import redis
     from rq import Worker
 
-    url = redis_url
     host = socket.gethostname()
     try:
-        conn = redis.Redis.from_url(url, socket_timeout=3, socket_connect_timeout=3)
+        conn = redis.Redis.from_url(redis_url, socket_timeout=3, socket_connect_timeout=3)
         workers = Worker.all(connection=conn)
     except redis.RedisError as e:
         return False, f"redis: {e}"

@@ -139,6 +139,19 @@ def held(stack: Stack, reqs: list[tracking_pb2.TrackRequest], gate: threading.Ev
         time.sleep(0.2)
 
 
+def assert_every_slot_comes_back(stack: Stack, requests: list[tracking_pb2.TrackRequest],
+                                 deadline_s: float = 60.0) -> None:
+    """LIMIT sessions at once are accepted (each retried while refused, up to
+    ``deadline_s``) and each gets its poses: every slot is free again."""
+    go = threading.Event()
+    again = [held(stack, requests[:4], go, deadline_s) for _ in range(LIMIT)]
+    go.set()
+    for s in again:
+        s.join()
+        assert s.error is None, s.error
+        assert [p.frame for p in s.kinds("pose")] == [0, 1, 2]
+
+
 def assert_owed_every_pose(s: Stream, frames: int) -> None:
     assert s.error is None, s.error
     assert s.kinds("error") == [], "no frame error, no drop"
@@ -201,14 +214,7 @@ def test_a_client_that_goes_away_gives_its_slot_back(
             s.call.cancel()  # the client disconnects abruptly
             s.join()
             assert s.error is not None and s.error.code() == grpc.StatusCode.CANCELLED
-        # both slots come back: two sessions at once are accepted again
-        go = threading.Event()
-        again = [held(stack, requests[:4], go) for _ in range(LIMIT)]
-        go.set()
-        for s in again:
-            s.join()
-            assert s.error is None, s.error
-            assert [p.frame for p in s.kinds("pose")] == [0, 1, 2]
+        assert_every_slot_comes_back(stack, requests)
     finally:
         never.set()
         for s in streams:
@@ -242,12 +248,7 @@ def test_a_client_that_goes_away_before_opening_gives_its_slot_back(
         for s in streams:
             s.call.cancel()
             s.join()
-        go = threading.Event()
-        again = [held(stack, requests[:4], go) for _ in range(LIMIT)]
-        go.set()
-        for s in again:
-            s.join()
-            assert [p.frame for p in s.kinds("pose")] == [0, 1, 2]
+        assert_every_slot_comes_back(stack, requests)
     finally:
         never.set()
         for s in streams:
@@ -270,12 +271,7 @@ def test_streams_that_never_open_are_cancelled_and_free_their_slots(
             s.thread.join(OPEN_TIMEOUT_S + 30)
             assert not s.thread.is_alive(), "an idle stream was not cancelled"
             assert s.error is not None and s.error.code() == grpc.StatusCode.CANCELLED, s.error
-        go = threading.Event()
-        again = [held(stack, requests[:4], go, deadline_s=10) for _ in range(LIMIT)]
-        go.set()
-        for s in again:
-            s.join()
-            assert [p.frame for p in s.kinds("pose")] == [0, 1, 2]
+        assert_every_slot_comes_back(stack, requests, deadline_s=10)
     finally:
         never.set()
         for s in streams:

@@ -42,6 +42,7 @@ from breathvl.v1 import common_pb2, tracking_pb2
 from services.common.grpc_server import MAX_MESSAGE_BYTES
 from services.common.maps import MapStore
 from tests.conftest import y_mesh, y_tree
+from tests.protos import camera_proto
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow
@@ -71,15 +72,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
 
 # -- requests ---------------------------------------------------------------------------
 def camera(**fields: object) -> common_pb2.CameraIntrinsics:
-    """The default bronchoscope with ``fields`` replaced (``distortion`` a list)."""
-    msg = wire.intrinsics_to_proto(K)
-    for name, value in fields.items():
-        if name == "distortion":
-            del msg.distortion[:]
-            msg.distortion.extend(value)  # type: ignore[call-overload]
-        else:
-            setattr(msg, name, value)
-    return msg
+    """The case's camera with ``fields`` replaced (``distortion`` a list)."""
+    return camera_proto(K, **fields)
 
 
 def open_request(cam: common_pb2.CameraIntrinsics | None = None, fps: float = 15.0,

@@ -16,6 +16,7 @@ from breathvl.registration.cost import CostWeights
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.v1 import common_pb2
+from tests.protos import camera_proto
 
 
 def test_pose_goes_as_position_and_scalar_first_quaternion() -> None:
@@ -147,17 +148,6 @@ def test_finite_or_none() -> None:
 
 
 # -- what the Track fuzz found (issue 18): checks on what comes off the wire -------------
-def _camera(**fields: object) -> common_pb2.CameraIntrinsics:
-    msg = wire.intrinsics_to_proto(Intrinsics.default_bronchoscope())  # 200x200, fx 127
-    for name, value in fields.items():
-        if name == "distortion":
-            del msg.distortion[:]
-            msg.distortion.extend(value)  # type: ignore[call-overload]
-        else:
-            setattr(msg, name, value)
-    return msg
-
-
 @pytest.mark.parametrize("fields, words", [
     ({"fx": float("nan")}, "fx=nan"),
     ({"cy": float("inf")}, "cy=inf"),
@@ -173,7 +163,7 @@ def _camera(**fields: object) -> common_pb2.CameraIntrinsics:
 def test_intrinsics_from_proto_refuses_absurd_cameras_naming_the_field(
         fields: dict[str, object], words: str) -> None:
     with pytest.raises(ValueError, match=words):
-        wire.intrinsics_from_proto(_camera(**fields))
+        wire.intrinsics_from_proto(camera_proto(**fields))
 
 
 def test_intrinsics_from_proto_keeps_cameras_at_the_edges_of_the_checks() -> None:
@@ -181,7 +171,7 @@ def test_intrinsics_from_proto_keeps_cameras_at_the_edges_of_the_checks() -> Non
     for fields in ({"cx": 0.0, "cy": 200.0}, {"fx": 10.0, "fy": 10000.0},
                    {"width": 8, "height": 8, "cx": 4.0, "cy": 4.0, "fx": 6.0, "fy": 6.0},
                    {"distortion": [-100.0, 100.0, 0.0, 0.0, 100.0]}):
-        wire.intrinsics_from_proto(_camera(**fields))
+        wire.intrinsics_from_proto(camera_proto(**fields))
 
 
 def _png_header(width: int, height: int) -> bytes:
