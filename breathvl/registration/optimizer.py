@@ -192,6 +192,71 @@ class BatchedPatternSearch:
         return _result(cost, observation, initial, x, f0, evaluations, t0)
 
 
+def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pose],
+                max_evaluations: int, space: SearchSpace | None = None,
+                min_step_fraction: float = 0.06) -> list[RegistrationResult]:
+    """The compass search of :class:`BatchedPatternSearch` run from several initial
+    poses in lockstep: every iteration costs the 12 axis moves (and the momentum
+    move) of *every* start in one render call. Each start has ``max_evaluations``
+    of its own; a start whose steps have shrunk below ``min_step_fraction`` of the
+    initial steps stops. Returns one result per initial pose, in order."""
+    t0 = time.perf_counter()
+    space = space or SearchSpace()
+    k = len(initials)
+    if k == 0:
+        return []
+    bound = space.bounds()
+    steps = np.tile(space.steps(), (k, 1))
+    x = np.zeros((k, 6))
+    momentum = np.zeros((k, 6))
+    rot = np.stack([p.rotation for p in initials])
+    pos = np.stack([p.position for p in initials])
+    fx = cost.evaluate(rot, pos, observation).total.astype(np.float64)
+    f0 = fx.copy()
+    evaluations = np.ones(k, dtype=np.int64)
+    active = np.ones(k, dtype=bool)
+    axes = np.vstack([np.eye(6), -np.eye(6)])
+    while active.any():
+        owners, cands = [], []
+        for i in np.flatnonzero(active):
+            c = x[i] + axes * steps[i]
+            if np.any(momentum[i]):
+                c = np.vstack([c, x[i] + 2.0 * momentum[i]])
+            c = np.clip(c, -bound, bound)[: max_evaluations - int(evaluations[i])]
+            owners.append(np.full(len(c), i))
+            cands.append(c)
+        own = np.concatenate(owners)
+        cand = np.concatenate(cands)
+        r_all = np.empty((len(cand), 3, 3))
+        p_all = np.empty((len(cand), 3))
+        for i in np.unique(own):
+            sel = own == i
+            r_all[sel], p_all[sel] = poses_from_params(initials[i], cand[sel])
+        values = cost.evaluate(r_all, p_all, observation).total
+        for i in np.unique(own):
+            sel = np.flatnonzero(own == i)
+            evaluations[i] += len(sel)
+            j = sel[int(np.argmin(values[sel]))]
+            if values[j] < fx[i] - 1e-9:
+                momentum[i] = cand[j] - x[i]
+                x[i], fx[i] = cand[j], float(values[j])
+            else:
+                momentum[i] = 0.0
+                steps[i] *= 0.5
+                if np.all(steps[i] < min_step_fraction * space.steps()):
+                    active[i] = False
+            if evaluations[i] >= max_evaluations:
+                active[i] = False
+    elapsed = (time.perf_counter() - t0) * 1000.0
+    out = []
+    for j, initial in enumerate(initials):
+        r, p = poses_from_params(initial, x[j])
+        out.append(RegistrationResult(pose=Pose(r[0], p[0]), cost=float(fx[j]),
+                                      initial_cost=float(f0[j]), terms={},
+                                      evaluations=int(evaluations[j]), elapsed_ms=elapsed))
+    return out
+
+
 OPTIMIZERS = {"powell": PowellOptimizer, "batched": BatchedPatternSearch}
 
 

@@ -20,7 +20,7 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import FamCost, FrameObservation
-from breathvl.registration.optimizer import Optimizer, optimizer_for
+from breathvl.registration.optimizer import Optimizer, optimizer_for, refine_many
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 
 
@@ -42,6 +42,22 @@ class Registered:
     landmarks: tuple[LandmarkDetection, ...]
 
 
+@dataclass(frozen=True)
+class ScoredHypotheses:
+    """One frame's cost at many pose hypotheses, and the best few refined.
+
+    Attributes:
+        costs: (N,) weighted FAM cost at each given pose, in order.
+        refined_index: indices (into the given poses) of the refined ones, best
+            ``costs + prior_cost`` first.
+        refined: the registration from each of them, same order.
+    """
+
+    costs: NDArray[np.float64]
+    refined_index: tuple[int, ...]
+    refined: tuple[Registered, ...]
+
+
 class Registrar(Protocol):
     @property
     def reach(self) -> float:
@@ -54,6 +70,18 @@ class Registrar(Protocol):
         """Register one frame's (H, W) relative depth (``response`` says what it
         measures) and landmarks (frame pixels) from ``start``. With ``reorient`` the
         start's roll is first re-chosen by the cost (:func:`reorient_start`)."""
+        ...
+
+    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
+                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
+                            prior_cost: NDArray[np.floating] | None, refine: int,
+                            max_evaluations: int) -> ScoredHypotheses:
+        """Cost one frame at every pose of ``poses`` (one render call), then refine
+        the ``refine`` poses of lowest ``cost + prior_cost`` (``prior_cost``: (N,)
+        extra cost the caller puts on each pose, e.g. its branch belief; None = 0)
+        with the lockstep compass search (:func:`refine_many`), ``max_evaluations``
+        each, one render call per iteration for all of them. The centerline term
+        searches the whole tree (the hypotheses may lie anywhere)."""
         ...
 
 
@@ -140,3 +168,32 @@ class LocalRegistrar:
                           evaluations=evaluations + result.evaluations,
                           landmarks=observation.landmarks)
 
+
+    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
+                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
+                            prior_cost: NDArray[np.floating] | None, refine: int,
+                            max_evaluations: int) -> ScoredHypotheses:
+        k = self.intrinsics
+        if depth.shape != (k.height, k.width):
+            raise ValueError(f"depth map is {depth.shape[1]}x{depth.shape[0]}, "
+                             f"the camera is {k.width}x{k.height}")
+        if not poses:
+            raise ValueError("register_hypotheses needs at least one pose")
+        n = len(poses)
+        prior = np.zeros(n) if prior_cost is None else np.asarray(prior_cost, dtype=np.float64)
+        if prior.shape != (n,):
+            raise ValueError(f"prior_cost has shape {prior.shape}, expected ({n},)")
+        cost = self.cost(response)
+        observation = cost.observe(depth, landmarks)
+        rot = np.stack([p.rotation for p in poses])
+        pos = np.stack([p.position for p in poses])
+        costs = np.asarray(cost.evaluate(rot, pos, observation).total, dtype=np.float64)
+        order = np.argsort(costs + prior, kind="stable")[: max(0, int(refine))]
+        space = getattr(self.optimizer, "space", None)
+        results = refine_many(cost, observation, [poses[i] for i in order], max_evaluations,
+                              space=space)
+        refined = tuple(Registered(pose=r.pose, cost=r.cost, initial_cost=r.initial_cost,
+                                   evaluations=r.evaluations, landmarks=observation.landmarks)
+                        for r in results)
+        return ScoredHypotheses(costs=costs, refined_index=tuple(int(i) for i in order),
+                                refined=refined)

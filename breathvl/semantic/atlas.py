@@ -62,7 +62,7 @@ from breathvl.perception.base import (
 )
 from breathvl.semantic.atlas_views import angular_spectrum, describe, polar_grid, view_poses
 from breathvl.semantic.context import MotionContext
-from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
+from breathvl.semantic.proposal import POSTERIOR_FLOOR, ProposedLandmark, SemanticProposal
 
 FloatArray = NDArray[np.float64]
 NAME = "atlas"
@@ -383,7 +383,9 @@ class AtlasBackend:
         return SemanticProposal(
             branch=name, insertion_depth=p, landmarks=tuple(landmarks),
             description=description, confidence=float(m.posterior[bi]), frame=frame_index,
-            latency_ms=(time.perf_counter() - t0) * 1e3, backend=NAME)
+            latency_ms=(time.perf_counter() - t0) * 1e3, backend=NAME,
+            branch_posterior={self.tree.names[i]: float(m.posterior[i])
+                              for i in np.flatnonzero(m.posterior >= POSTERIOR_FLOOR)})
 
     def _landmarks(self, branch: str, pose: Pose) -> list[ProposedLandmark]:
         """Branches visible from ``pose`` other than ``branch`` and its ancestors whose

@@ -2,13 +2,16 @@
 
 Names are the same everywhere (dataclass, JSON, wire): ``branch``,
 ``insertion_depth``, ``landmarks``, ``description``, ``confidence``, ``frame``,
-``latency_ms``, ``backend``, ``rejected``.
+``latency_ms``, ``backend``, ``rejected``, ``branch_posterior``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
+
+POSTERIOR_FLOOR = 1e-4
+"""Branches whose posterior is below this are left out of ``branch_posterior``."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,11 @@ class SemanticProposal:
         latency_ms: wall time the backend took, ms.
         backend: the backend's name (``atlas``, ``openai``, ...).
         rejected: why the backend could not answer, else ``None``.
+        branch_posterior: the backend's whole belief over branches given the frame
+            and the motion context it was sent (branch name -> probability), when it
+            has one (the atlas does; the ``openai`` backend gives only ``branch`` and
+            ``confidence``: ``None``). Branches below :data:`POSTERIOR_FLOOR` are
+            left out, so the values may sum to slightly less than 1.
     """
 
     branch: str | None
@@ -59,15 +67,20 @@ class SemanticProposal:
     latency_ms: float
     backend: str
     rejected: str | None = None
+    branch_posterior: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "landmarks", tuple(self.landmarks))
         object.__setattr__(self, "insertion_depth",
                            min(1.0, max(0.0, float(self.insertion_depth))))
         object.__setattr__(self, "confidence", min(1.0, max(0.0, float(self.confidence))))
+        if self.branch_posterior is not None:
+            object.__setattr__(self, "branch_posterior", {
+                str(k): min(1.0, max(0.0, float(v))) for k, v in self.branch_posterior.items()})
         if self.rejected is not None:
             object.__setattr__(self, "branch", None)
             object.__setattr__(self, "confidence", 0.0)
+            object.__setattr__(self, "branch_posterior", None)
 
     @staticmethod
     def rejection(reason: str, frame: int, latency_ms: float, backend: str,
@@ -83,7 +96,9 @@ class SemanticProposal:
                 "landmarks": [lm.to_dict() for lm in self.landmarks],
                 "description": self.description, "confidence": float(self.confidence),
                 "frame": int(self.frame), "latency_ms": float(self.latency_ms),
-                "backend": self.backend, "rejected": self.rejected}
+                "backend": self.backend, "rejected": self.rejected,
+                "branch_posterior": None if self.branch_posterior is None
+                else dict(self.branch_posterior)}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> SemanticProposal:
@@ -93,4 +108,4 @@ class SemanticProposal:
             description=str(d.get("description", "")),
             confidence=float(d.get("confidence", 0.0)), frame=int(d["frame"]),
             latency_ms=float(d.get("latency_ms", 0.0)), backend=str(d.get("backend", "")),
-            rejected=d.get("rejected"))
+            rejected=d.get("rejected"), branch_posterior=d.get("branch_posterior"))

@@ -67,7 +67,9 @@ from breathvl.semantic.consistency import (
 from breathvl.semantic.context import MotionContext, MotionHistory
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.methods import Method
+from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.schedule import SemanticSchedule
+from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import NO_STRUCTURE, OK, SEMANTIC_ONLY, FrameStatus
 
 
@@ -140,6 +142,8 @@ class FrameUpdate:
         status: registered (``ok``), held (``held:<why>``) or ``semantic-only``.
         landmarks: the landmarks used by ``L_lmk`` (frame pixels).
         proposal: the proposal that arrived for this frame, if any.
+        quality: tracking state, confidence and hypothesis spread, from methods
+            that estimate them (:mod:`breathvl.tracking.quality`); None otherwise.
     """
 
     frame: int
@@ -153,6 +157,7 @@ class FrameUpdate:
     status: FrameStatus
     landmarks: tuple[LandmarkDetection, ...] = ()
     proposal: SemanticProposal | None = None
+    quality: TrackingQuality | None = None
 
 
 @dataclass
@@ -174,12 +179,17 @@ class Tracker:
         perception: frame -> depth, lumens, landmarks.
         registrar: the FAM registration (required by methods that register).
         schedule: the semantic loop (required by methods with ``semantic``).
+        start: where the session starts when the navigation UI knows it
+            (:class:`~breathvl.tracking.start.StartHint`); None = the method's own
+            start (:func:`initial_pose` for the paper's methods). UnknownBranch for
+            a branch the map lacks.
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                  perception: Perception, registrar: Registrar | None = None,
                  schedule: SemanticSchedule | None = None,
-                 settings: TrackerSettings | None = None) -> None:
+                 settings: TrackerSettings | None = None,
+                 start: StartHint | None = None) -> None:
         if method.semantic and schedule is None:
             raise ValueError(f"method {method.name} needs a semantic schedule")
         if method.registers and registrar is None:
@@ -193,7 +203,11 @@ class Tracker:
         self.registrar = registrar
         self.schedule = schedule
         self.lumens = LumenDetector()
-        self.state = _State(pose=initial_pose(self.tree))
+        if start is not None:
+            start.check(self.tree)
+        self.start = start
+        self.state = _State(pose=initial_pose(self.tree) if start is None
+                            else start.start_pose(self.tree))
 
     # -- helpers -----------------------------------------------------------------
     def _where(self, pose: Pose) -> tuple[str, float]:
@@ -362,7 +376,8 @@ class Tracker:
 def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                   depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
                   landmark_detector: LandmarkDetector | None = None,
-                  settings: TrackerSettings | None = None) -> Tracker:
+                  settings: TrackerSettings | None = None,
+                  start: StartHint | None = None) -> Tracker:
     """A tracker whose perception and registration run in this process; the
     registration as ``settings.registration`` says."""
     settings = settings or TrackerSettings()
@@ -371,4 +386,4 @@ def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
         assert method.weights is not None, f"method {method.name} registers without weights"
         registrar = LocalRegistrar(amap, intrinsics, method.weights, settings.registration)
     return Tracker(amap, intrinsics, method, LocalPerception(depth_estimator, landmark_detector),
-                   registrar=registrar, schedule=schedule, settings=settings)
+                   registrar=registrar, schedule=schedule, settings=settings, start=start)
