@@ -26,6 +26,8 @@ from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
+from breathvl.tracking.quality import TrackingQuality, TrackingState
+from breathvl.tracking.start import StartHint
 from breathvl.v1 import common_pb2 as pb
 from breathvl.v1 import tracking_pb2
 
@@ -253,11 +255,14 @@ def response_from_proto(msg: pb.DepthResponse) -> DepthResponse:
 
 
 def weights_to_proto(w: CostWeights) -> pb.CostWeights:
-    return pb.CostWeights(depth=w.depth, landmarks=w.landmarks, centerline=w.centerline)
+    return pb.CostWeights(depth=w.depth, landmarks=w.landmarks, centerline=w.centerline,
+                          barrier=w.barrier)
 
 
 def weights_from_proto(msg: pb.CostWeights) -> CostWeights:
-    return CostWeights(depth=msg.depth, landmarks=msg.landmarks, centerline=msg.centerline)
+    """The weights (``barrier`` 0 = off when a client does not send it)."""
+    return CostWeights(depth=msg.depth, landmarks=msg.landmarks, centerline=msg.centerline,
+                       barrier=msg.barrier)
 
 
 # -- landmarks, lumens, proposals ----------------------------------------------------
@@ -294,20 +299,85 @@ def context_from_proto(msg: pb.MotionContext) -> MotionContext:
 
 
 def proposal_to_proto(p: SemanticProposal) -> pb.SemanticProposal:
-    """A proposal; a missing branch or rejection reason goes as the empty string."""
+    """A proposal; a missing branch or rejection reason goes as the empty string, a
+    missing ``branch_posterior`` as ``has_branch_posterior`` false."""
+    posterior = p.branch_posterior
     return pb.SemanticProposal(
         branch=p.branch or "", insertion_depth=p.insertion_depth,
         landmarks=[pb.ProposedLandmark(name=lm.name, x=lm.x, y=lm.y) for lm in p.landmarks],
         description=p.description, confidence=p.confidence, frame=p.frame,
-        latency_ms=p.latency_ms, backend=p.backend, rejected=p.rejected or "")
+        latency_ms=p.latency_ms, backend=p.backend, rejected=p.rejected or "",
+        branch_posterior=posterior or {}, has_branch_posterior=posterior is not None)
 
 
 def proposal_from_proto(msg: pb.SemanticProposal) -> SemanticProposal:
+    """The proposal; ``branch_posterior`` is None unless ``has_branch_posterior``."""
     return SemanticProposal(
         branch=msg.branch or None, insertion_depth=msg.insertion_depth,
         landmarks=tuple(ProposedLandmark(lm.name, lm.x, lm.y) for lm in msg.landmarks),
         description=msg.description, confidence=msg.confidence, frame=int(msg.frame),
-        latency_ms=msg.latency_ms, backend=msg.backend, rejected=msg.rejected or None)
+        latency_ms=msg.latency_ms, backend=msg.backend, rejected=msg.rejected or None,
+        branch_posterior=dict(msg.branch_posterior) if msg.has_branch_posterior else None)
+
+
+# -- tracking quality and the session's start ---------------------------------------
+def quality_fields(q: TrackingQuality | None) -> dict[str, Any]:
+    """The ``PoseUpdate`` fields of a frame's quality (``tracking_state``,
+    ``confidence``, ``position_spread_mm``): none for None (the state then reads
+    ``""`` and the two numbers are absent, ``HasField`` false)."""
+    return {} if q is None else q.to_dict()
+
+
+def quality_from_proto(msg: tracking_pb2.PoseUpdate) -> TrackingQuality | None:
+    """The quality a ``PoseUpdate`` carries; None when ``tracking_state`` is empty.
+
+    Raises ValueError for an unknown state, or a state without its confidence or
+    spread.
+    """
+    if not msg.tracking_state:
+        return None
+    states = [s.value for s in TrackingState]
+    if msg.tracking_state not in states:
+        raise ValueError(f"tracking_state must be one of {', '.join(states)}, "
+                         f"got {msg.tracking_state!r}")
+    missing = [f for f in ("confidence", "position_spread_mm") if not msg.HasField(f)]
+    if missing:
+        raise ValueError(f"tracking_state {msg.tracking_state!r} without "
+                         f"{' and '.join(missing)}")
+    if not (math.isfinite(msg.confidence) and math.isfinite(msg.position_spread_mm)):
+        raise ValueError("confidence and position_spread_mm must be finite numbers")
+    return TrackingQuality(TrackingState(msg.tracking_state), msg.confidence,
+                           msg.position_spread_mm)
+
+
+def start_to_proto(start: StartHint) -> tracking_pb2.TrackStart:
+    """A start hint: ``branch`` (with its insertion depth) or ``pose``."""
+    if start.pose is not None:
+        return tracking_pb2.TrackStart(pose=pose_to_proto(start.pose))
+    return tracking_pb2.TrackStart(branch=tracking_pb2.BranchStart(
+        branch=start.branch or "", insertion_depth=float(start.insertion_depth)))
+
+
+def start_from_proto(msg: tracking_pb2.TrackStart) -> StartHint:
+    """The start hint of a ``TrackStart``. Raises ValueError naming the field: neither
+    ``branch`` nor ``pose`` set, an empty branch name, an insertion depth outside
+    [0, 1], a pose that :func:`pose_from_proto` refuses. Whether the branch is in
+    the map is :meth:`StartHint.check`'s."""
+    kind = msg.WhichOneof("start")
+    if kind == "pose":
+        try:
+            return StartHint(pose=pose_from_proto(msg.pose))
+        except ValueError as e:
+            raise ValueError(f"start.pose: {e}") from None
+    if kind == "branch":
+        b = msg.branch
+        if not b.branch:
+            raise ValueError("start.branch: the branch name is empty")
+        depth = float(b.insertion_depth)
+        if not (math.isfinite(depth) and 0.0 <= depth <= 1.0):
+            raise ValueError(f"start.branch: insertion_depth must be in [0, 1], got {depth}")
+        return StartHint(branch=b.branch, insertion_depth=depth)
+    raise ValueError("start: set branch (with insertion_depth) or pose")
 
 
 # -- the client's frames.jsonl records -----------------------------------------------

@@ -10,6 +10,7 @@ from breathvl.errors import BreathVLError
 
 if TYPE_CHECKING:
     from breathvl.tracking.run import TrackOptions
+    from breathvl.tracking.start import StartHint
 
 
 def _add_track_options(p: argparse.ArgumentParser) -> None:
@@ -60,6 +61,7 @@ def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
         raise BreathVLError("--base-url and --model are options of --backend openai")
     return TrackOptions(
         method=method, live=args.live, every=args.every, delay=args.delay,
+        start=_start(args),
         backend=args.backend, backend_options=vlm,
         depth_backend=args.depth_backend, depth_model=args.depth_model,
         landmark_model=args.landmark_model,
@@ -70,6 +72,21 @@ def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
                                              max_evaluations=args.max_evaluations,
                                              render_width=args.render_width)),
         frames=args.frames)
+
+
+def _start(args: argparse.Namespace) -> StartHint | None:
+    """``--start-branch`` / ``--start-depth`` (track only) as a start hint."""
+    from breathvl.tracking.start import StartHint
+
+    branch, depth = getattr(args, "start_branch", None), getattr(args, "start_depth", None)
+    if branch is None:
+        if depth is not None:
+            raise BreathVLError("--start-depth needs --start-branch")
+        return None
+    try:
+        return StartHint(branch=branch, insertion_depth=0.0 if depth is None else depth)
+    except ValueError as e:
+        raise BreathVLError(f"--start-depth: {e}") from None
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -90,6 +107,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                          "http://127.0.0.1:8000/v1 (default BREATHVL_VLM_BASE_URL)")
     tr.add_argument("--model", default=None,
                     help="--backend openai: the served model name (default BREATHVL_VLM_MODEL)")
+    tr.add_argument("--start-branch", metavar="NAME", default=None,
+                    help="where the scope is at the first frame, when known: a branch of "
+                         "the map (default: the method finds it; the paper's methods start "
+                         "at insertion depth 0.05 of the root branch)")
+    tr.add_argument("--start-depth", metavar="P", type=float, default=None,
+                    help="with --start-branch: the insertion depth along it, in [0, 1] "
+                         "(default 0)")
     tr.set_defaults(func=_cmd_track)
 
     be = sub.add_parser(

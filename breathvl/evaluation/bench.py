@@ -8,7 +8,11 @@
                                    "semantic": {...}, "frame": {...}},
                      "fps": float}}}
 
-METRICS has the keys of ``metrics.json``. ``fps`` is frames tracked per second of
+METRICS has the keys of ``metrics.json``. For a method that estimates its tracking
+state, each case's METRICS also has ``by_tracking_state`` (as in ``metrics.json``)
+and the method has ``"by_tracking_state": {STATE: {"frames": total over cases,
+"fraction", "trans_mean_mm", "trans_median_mm": means over the cases (those with
+frames in that state for the errors)}}``. ``fps`` is frames tracked per second of
 wall time over all cases (the semantic backend included, since replay runs it
 in line). The variant ``semantic-only/no-context`` is ``semantic-only`` with the
 motion context switched off (the ablation of the paper's Table 4).
@@ -26,6 +30,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from breathvl.io.case import TRACKING_STATES
 from breathvl.metrics.evaluate import METRIC_KEYS, aggregate_metrics
 from breathvl.metrics.summary import summarize_values
 from breathvl.tracking.run import TrackOptions, track_case
@@ -82,6 +87,8 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             summary = track_case(case, res_dir, opts, progress=progress)
             m = summary.metrics or {}
             per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
+            if m.get("by_tracking_state") is not None:
+                per_case[name]["by_tracking_state"] = m["by_tracking_state"]
             for k, v in _stage_values(res_dir).items():
                 stages[k].extend(v)
             frames += summary.frames
@@ -94,10 +101,31 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             "timing_ms": {s: summarize_values(v) for s, v in stages.items()},
             "fps": frames / wall if wall > 0 else None,
         }
+        by_state = tracking_state_summary(list(per_case.values()))
+        if by_state is not None:
+            report["methods"][run]["by_tracking_state"] = by_state
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     (out / "bench.md").write_text(format_bench(report))
     return report
+
+
+def tracking_state_summary(per_case: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """Over cases, per tracking state: the frames in it (summed) and the means of the
+    cases' fraction of frames and mean / median translation error (a case without
+    frames in a state is left out of that state's errors); None when no case has
+    ``by_tracking_state``."""
+    cases = [m["by_tracking_state"] for m in per_case if m.get("by_tracking_state")]
+    if not cases:
+        return None
+    out: dict[str, Any] = {}
+    for state in TRACKING_STATES:
+        rows = [c[state] for c in cases if state in c]
+        agg = aggregate_metrics(rows)
+        out[state] = {"frames": int(sum(r.get("frames") or 0 for r in rows)),
+                      **{k: agg[k]["mean"] if k in agg else None
+                         for k in ("fraction", "trans_mean_mm", "trans_median_mm")}}
+    return out
 
 
 _COLUMNS = (("ate_trans_mm", "ATE trans (mm)", 1.0, 2), ("ate_rot_deg", "ATE rot (deg)", 1.0, 1),
@@ -131,6 +159,21 @@ def format_bench(report: dict[str, Any]) -> str:
         t = r["timing_ms"]
         cells = [f"{_fmt(t[s]['p50'], 1, 1)} / {_fmt(t[s]['p95'], 1, 1)}" for s in STAGES]
         lines.append(f"| {run} | " + " | ".join(cells) + f" | {_fmt(r['fps'], 1, 1)} |")
+    with_states = {run: r["by_tracking_state"] for run, r in report["methods"].items()
+                   if r.get("by_tracking_state")}
+    if with_states:
+        lines += ["", "## Error per tracking state (methods that estimate it)", "",
+                  "Fraction of frames in each state and their mean translation error (mm), "
+                  "means over cases.", "",
+                  "| method | " + " | ".join(f"{s} (% frames) | {s} error (mm)"
+                                             for s in TRACKING_STATES) + " |",
+                  "|" + "---|" * (2 * len(TRACKING_STATES) + 1)]
+        for run, by_state in with_states.items():
+            cells = []
+            for state in TRACKING_STATES:
+                v = by_state.get(state, {})
+                cells += [_fmt(v.get("fraction"), 100.0, 1), _fmt(v.get("trans_mean_mm"), 1.0, 2)]
+            lines.append(f"| {run} | " + " | ".join(cells) + " |")
     lines += ["", "## Per case", ""]
     for run, r in report["methods"].items():
         lines += [f"### {run}", "", "| case | " + " | ".join(c[1] for c in _COLUMNS) + " |",

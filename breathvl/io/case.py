@@ -23,7 +23,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,6 +64,12 @@ class FrameLabel(BaseModel):
     degradations: list[str] = Field(default_factory=list)
 
 
+TrackingStateName = Literal["tracking", "uncertain", "lost"]
+TRACKING_STATES: tuple[str, ...] = get_args(TrackingStateName)
+"""The values of ``FrameEstimate.tracking_state``, in this order everywhere
+(:class:`breathvl.tracking.quality.TrackingState`)."""
+
+
 class FrameEstimate(BaseModel):
     """What a tracker estimated for one frame (a line of ``frames.jsonl``).
 
@@ -72,6 +78,10 @@ class FrameEstimate(BaseModel):
     ``status`` is ``ok``, ``held:<why>`` or ``semantic-only``, ``cost`` the FAM cost
     at the estimate, ``timing_ms`` wall time per stage, ``proposal`` the semantic
     proposal that arrived for this frame (SemanticProposal.to_dict()).
+    ``tracking_state`` (``tracking``, ``uncertain``, ``lost``), ``confidence`` (in
+    [0, 1]) and ``position_spread_mm`` (mm, >= 0) say how far the pose can be
+    trusted (:mod:`breathvl.tracking.quality`); null for methods that do not
+    estimate it.
     """
 
     model_config = ConfigDict(extra="allow")
@@ -85,6 +95,17 @@ class FrameEstimate(BaseModel):
     cost: float | None = None
     timing_ms: dict[str, float] = Field(default_factory=dict)
     proposal: dict[str, Any] | None = None
+    tracking_state: TrackingStateName | None = None
+    confidence: float | None = Field(default=None, ge=0.0, le=1.0)
+    position_spread_mm: float | None = Field(default=None, ge=0.0)
+
+
+def count_tracking_states(records: Sequence[FrameEstimate]) -> dict[str, int] | None:
+    """Frames per tracking state (every state, in :data:`TRACKING_STATES` order, 0
+    included), or None when no record has one (a method that does not estimate it)."""
+    if all(r.tracking_state is None for r in records):
+        return None
+    return {s: sum(r.tracking_state == s for r in records) for s in TRACKING_STATES}
 
 
 class CameraModel(BaseModel):

@@ -27,10 +27,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Pose
-from breathvl.io.case import Case, FrameEstimate, FrameLabel, Result, read_case, read_result
+from breathvl.io.case import (
+    TRACKING_STATES,
+    Case,
+    FrameEstimate,
+    FrameLabel,
+    Result,
+    read_case,
+    read_result,
+)
 from breathvl.metrics.branch_metrics import branch_metrics, depth_errors
 from breathvl.metrics.landmark_metrics import (
     Landmark,
@@ -105,6 +114,39 @@ def trajectory_errors(case: Case, result: Result) -> tuple[list[int], Trajectory
     return idx, trajectory_metrics([case.poses_gt[i] for i in idx], [poses[i] for i in idx])
 
 
+def errors_by_tracking_state(states: Sequence[str | None],
+                             trans_errors_mm: NDArray[np.float64]) -> dict[str, Any] | None:
+    """The translation error per tracking state.
+
+    Args:
+        states: per evaluated frame, the tracker's ``tracking_state`` (None where
+            the frame has no record or the record none).
+        trans_errors_mm: (N,) float64, mm, the same frames' errors (NaN where the
+            frame has no pose).
+    Returns:
+        None when no frame has a state; else, for every state of
+        :data:`TRACKING_STATES` (in that order), ``{"frames", "fraction",
+        "trans_mean_mm", "trans_median_mm"}``: the frames in that state, their
+        fraction of the frames that have a state, the mean and median translation
+        error over those of them with a pose (None when there is none).
+    """
+    if len(states) != len(trans_errors_mm):
+        raise ValueError(f"{len(states)} tracking states for {len(trans_errors_mm)} errors")
+    with_state = sum(s is not None for s in states)
+    if with_state == 0:
+        return None
+    errors = np.asarray(trans_errors_mm, dtype=np.float64)
+    out: dict[str, Any] = {}
+    for state in TRACKING_STATES:
+        mask = np.array([s == state for s in states], dtype=bool)
+        e = errors[mask]
+        e = e[np.isfinite(e)]
+        out[state] = {"frames": int(mask.sum()), "fraction": float(mask.sum() / with_state),
+                      "trans_mean_mm": float(np.mean(e)) if len(e) else None,
+                      "trans_median_mm": float(np.median(e)) if len(e) else None}
+    return out
+
+
 def evaluate(case: Case, result: Result) -> dict[str, Any]:
     """Every metric of SPEC.md for one sequence (conventions in the module docstring).
 
@@ -117,7 +159,9 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
         frame whose branch is null is left out of the branch and depth metrics),
         ``depth_frames`` (frames entering depth MAE/RMSE), ``lmk_counts_0.1`` and
         ``lmk_counts_1`` ({tp, fp, fn}), ``branch_per_class`` ({name: {tp, fp, fn,
-        support, precision, recall, f1}}).
+        support, precision, recall, f1}}); and ``by_tracking_state`` (the
+        translation error per tracking state, :func:`errors_by_tracking_state`) when
+        the result's ``frames.jsonl`` has a ``tracking_state``.
     """
     poses, records = match_frames(case, result)
     idx = evaluated_frames(case)
@@ -140,6 +184,9 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
     w, h = case.intrinsics.width, case.intrinsics.height
     f1_01, c01 = landmark_f1(pairs, landmark_threshold_px(0.1, w, h))
     f1_1, c1 = landmark_f1(pairs, landmark_threshold_px(1.0, w, h))
+
+    by_state = errors_by_tracking_state(
+        [r.tracking_state if r is not None else None for r in recs], traj.trans_errors_mm)
 
     return {
         "ate_trans_mm": _clean(traj.ate_trans_mm),
@@ -166,6 +213,7 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
             name: {"tp": c.tp, "fp": c.fp, "fn": c.fn, "support": c.support,
                    "precision": c.precision, "recall": c.recall, "f1": c.f1}
             for name, c in br.per_class.items()},
+        **({} if by_state is None else {"by_tracking_state": by_state}),
     }
 
 
@@ -250,6 +298,13 @@ def metric_rows(metrics: Mapping[str, Any]) -> list[tuple[str, str]]:
                  (("frames_total", "total"), ("frames_missing", "without pose"))
                  if metrics.get(k) is not None]
         rows.append(("frames evaluated", f"{fe}" + (f" ({', '.join(extra)})" if extra else "")))
+    by_state = metrics.get("by_tracking_state")
+    if isinstance(by_state, Mapping):
+        for state, v in by_state.items():
+            rows.append((f"state {state}",
+                         f"{fmt(v.get('fraction'), '%')} of frames, error mean "
+                         f"{fmt(v.get('trans_mean_mm'), 'mm')}, median "
+                         f"{fmt(v.get('trans_median_mm'), 'mm')}"))
     return rows
 
 

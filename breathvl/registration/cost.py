@@ -36,11 +36,13 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the FAM terms (SPEC.md: 0.5, 0.1, 1.0)."""
+    """Weights of the FAM terms (SPEC.md: 0.5, 0.1, 1.0), and of the lumen barrier
+    (:func:`barrier_term`; not in the paper: 0 = off)."""
 
     depth: float = 0.5
     landmarks: float = 0.1
     centerline: float = 1.0
+    barrier: float = 0.0
 
     @staticmethod
     def depth_only() -> CostWeights:
@@ -124,3 +126,20 @@ def centerline_term(rotations: FloatArray, positions: FloatArray, tree: Centerli
     cos_phi = np.clip(np.einsum("ni,ni->n", forward, c.tangent), -1.0, 1.0)
     phi = np.arccos(cos_phi)
     return np.asarray(c.distance ** 2 / (2 * sigma_d ** 2) + phi ** 2 / (2 * sigma_angle ** 2))
+
+
+def barrier_term(positions: FloatArray, tree: CenterlineTree, margin: float = 0.85,
+                 segments: NDArray[np.bool_] | None = None) -> FloatArray:
+    """A barrier against leaving the airway: ``max(0, d / r − margin)²`` for N camera
+    positions, d the distance to the nearest centerline and r the lumen radius there
+    (0 well inside the lumen, growing fast beyond ``margin`` radii: at the wall and
+    outside it). Unlike ``L_ctr`` it does not pull a camera that is inside the lumen
+    towards the centerline.
+
+    Returns:
+        (N,) dimensionless.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    c = tree.closest(pos, segments)
+    excess = np.maximum(c.distance / np.maximum(c.radius, 1e-3) - margin, 0.0)
+    return np.asarray(excess ** 2)

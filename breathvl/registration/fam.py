@@ -19,6 +19,7 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
 from breathvl.registration.cost import (
     CostWeights,
+    barrier_term,
     centerline_term,
     depth_term,
     landmark_term,
@@ -55,6 +56,7 @@ class CostBreakdown:
     depth: FloatArray
     landmarks: FloatArray
     centerline: FloatArray
+    barrier: FloatArray
 
 
 class FamCost:
@@ -121,4 +123,9 @@ class FamCost:
         if w.centerline != 0:
             l_ctr = centerline_term(rot, pos, self.amap.tree, segments=observation.segments)
         total = w.depth * l_depth + w.landmarks * l_lmk + w.centerline * l_ctr
-        return CostBreakdown(total=total, depth=l_depth, landmarks=l_lmk, centerline=l_ctr)
+        l_bar = zeros
+        if w.barrier != 0:
+            l_bar = barrier_term(pos, self.amap.tree, segments=observation.segments)
+            total = total + w.barrier * l_bar
+        return CostBreakdown(total=total, depth=l_depth, landmarks=l_lmk, centerline=l_ctr,
+                             barrier=l_bar)

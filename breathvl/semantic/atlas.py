@@ -384,8 +384,15 @@ class AtlasBackend:
             branch=name, insertion_depth=p, landmarks=tuple(landmarks),
             description=description, confidence=float(m.posterior[bi]), frame=frame_index,
             latency_ms=(time.perf_counter() - t0) * 1e3, backend=NAME,
-            branch_posterior={self.tree.names[i]: float(m.posterior[i])
-                              for i in np.flatnonzero(m.posterior >= POSTERIOR_FLOOR)})
+            branch_posterior=self._frame_posterior(m))
+
+    def _frame_posterior(self, m: AtlasMatch) -> dict[str, float]:
+        """The posterior over branches given the frame alone (uniform prior: the
+        normalized branch likelihood), branches at or above ``POSTERIOR_FLOOR``."""
+        lik = np.bincount(self._branch, weights=m.likelihood, minlength=len(self.tree))
+        total = float(lik.sum())
+        post = lik / total if total > 0 else np.full(len(lik), 1.0 / len(lik))
+        return {self.tree.names[i]: float(post[i]) for i in np.flatnonzero(post >= POSTERIOR_FLOOR)}
 
     def _landmarks(self, branch: str, pose: Pose) -> list[ProposedLandmark]:
         """Branches visible from ``pose`` other than ``branch`` and its ancestors whose

@@ -52,10 +52,13 @@ class SemanticProposal:
         backend: the backend's name (``atlas``, ``openai``, ...).
         rejected: why the backend could not answer, else ``None``.
         branch_posterior: the backend's whole belief over branches given the frame
-            and the motion context it was sent (branch name -> probability), when it
-            has one (the atlas does; the ``openai`` backend gives only ``branch`` and
-            ``confidence``: ``None``). Branches below :data:`POSTERIOR_FLOOR` are
-            left out, so the values may sum to slightly less than 1.
+            alone, before any motion-context prior (branch name -> probability),
+            when it has one (the atlas does; the ``openai`` backend gives only
+            ``branch`` and ``confidence``: ``None``). A tracker that filters over
+            time applies its own prior; ``branch`` and ``confidence`` are the
+            answer with the context's prior. Branches below
+            :data:`POSTERIOR_FLOOR` are left out, so the values may sum to slightly
+            less than 1.
     """
 
     branch: str | None

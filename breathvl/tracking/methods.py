@@ -7,6 +7,10 @@
 | ``breath-vl`` | full FAM cost | semantic pose when a fresh proposal passes the consistency check, else previous |
 | ``breath-vl-depth`` | depth term only | as ``breath-vl`` |
 | ``semantic-only`` | none (no registration) | the semantic pose of the latest valid proposal |
+| ``navigator`` | depth term, weak centerline prior, lumen barrier | several hypotheses weighted by a place belief (:mod:`breathvl.tracking.navigator`) |
+
+The first five are the paper's (``breath-vl`` is its method, kept as the paper
+describes it); ``navigator`` is the tracker we ship.
 """
 
 from __future__ import annotations
@@ -17,15 +21,28 @@ from typing import Any
 
 from breathvl.errors import BreathVLError
 from breathvl.registration.cost import CostWeights
+from breathvl.tracking.schedule import PAPER_SEMANTIC_LATENCY_S
 
 
 @dataclass(frozen=True)
 class Method:
-    """What a tracking method does on each frame."""
+    """What a tracking method does on each frame.
+
+    ``semantic_interval_s`` is how often the method asks the semantic loop (live:
+    the schedule's minimum interval; replay: every ``ceil(interval · fps)`` frames)
+    and ``semantic_latency_s`` the answer's lag in replay (``ceil(latency · fps)``
+    frames). The paper's methods use the paper's 240 ms for both: a proposal
+    re-initializes their registration, and more often made them worse. The
+    ``navigator`` treats a proposal as evidence, so it asks as often as the
+    embedded atlas answers (it takes 10–30 ms on 2 cores): every 120 ms, one frame
+    of lag at 15 fps."""
 
     name: str
     weights: CostWeights | None  # None = no registration
     semantic: bool
+    navigates: bool = False  # the multi-hypothesis navigator (breathvl.tracking.navigator)
+    semantic_interval_s: float = PAPER_SEMANTIC_LATENCY_S
+    semantic_latency_s: float = PAPER_SEMANTIC_LATENCY_S
 
     @property
     def registers(self) -> bool:
@@ -44,7 +61,14 @@ METHODS: dict[str, Method] = {
     "breath-vl": Method("breath-vl", CostWeights(), semantic=True),
     "breath-vl-depth": Method("breath-vl-depth", CostWeights.depth_only(), semantic=True),
     "semantic-only": Method("semantic-only", None, semantic=True),
+    "navigator": Method("navigator", CostWeights(depth=0.5, landmarks=0.0, centerline=0.05,
+                                                 barrier=2.0), semantic=True, navigates=True,
+                        semantic_interval_s=0.120, semantic_latency_s=0.060),
 }
+
+DEFAULT_METHOD = "navigator"
+"""The method a session, ``breathvl track``, a QA job and ``make demo`` use when
+none is named: the tracker we ship. ``breath-vl`` stays the paper's method."""
 
 
 def get_method(name: str) -> Method:

@@ -17,7 +17,13 @@ from typing import Any
 
 from breathvl.airway.io import load_map
 from breathvl.errors import InvalidCase
-from breathvl.io.case import FrameEstimate, LandmarkModel, read_camera, write_result
+from breathvl.io.case import (
+    FrameEstimate,
+    LandmarkModel,
+    count_tracking_states,
+    read_camera,
+    write_result,
+)
 from breathvl.io.video import count_frames, read_frames
 from breathvl.metrics.summary import summarize_values
 from breathvl.perception.base import DepthEstimator, LandmarkDetector
@@ -25,7 +31,13 @@ from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.semantic.backend import SemanticBackend
 from breathvl.tracking.methods import Method, get_method, semantic_backend_options
-from breathvl.tracking.schedule import LiveSchedule, ReplaySchedule, SemanticSchedule, paper_frames
+from breathvl.tracking.schedule import (
+    LiveSchedule,
+    ReplaySchedule,
+    SemanticSchedule,
+    frames_spanned,
+)
+from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import SEMANTIC_ONLY
 from breathvl.tracking.tracker import FrameUpdate, Tracker, TrackerSettings, local_tracker
 
@@ -51,6 +63,9 @@ class TrackOptions:
         settings: tracker settings, the registration's (optimizer, budget, grid,
             rolls: ``settings.registration``) among them.
         frames: track only the first N frames (None = all).
+        start: where the scope is at the first frame, when known
+            (:class:`~breathvl.tracking.start.StartHint`); None = the method's own
+            start. UnknownBranch for a branch the case's map lacks.
     """
 
     method: str = "breath-vl"
@@ -65,11 +80,17 @@ class TrackOptions:
     providers: list[str] | None = None
     settings: TrackerSettings = field(default_factory=TrackerSettings)
     frames: int | None = None
+    start: StartHint | None = None
 
 
 @dataclass(frozen=True)
 class TrackSummary:
-    """What ``track_case`` did: counts and per-stage timing (ms) percentiles."""
+    """What ``track_case`` did: counts and per-stage timing (ms) percentiles.
+
+    ``tracking_states`` counts the frames per tracking state (every state of
+    :data:`~breathvl.io.case.TRACKING_STATES`, 0 included), None when the method
+    does not estimate it.
+    """
 
     method: str
     frames: int
@@ -80,14 +101,19 @@ class TrackSummary:
     fps: float
     wall_s: float
     metrics: dict[str, Any] | None
+    tracking_states: dict[str, int] | None = None
 
     def describe(self) -> list[str]:
         """What ``breathvl track`` prints before the metrics table: the counts and
-        the throughput, then each stage's timing p50/p95 (ms)."""
+        the throughput, the frames per tracking state (when the method says it),
+        then each stage's timing p50/p95 (ms)."""
         stages = ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in self.timing_ms.items())
-        return [f"{self.method}: {self.frames} frames at {self.fps:.1f} frames/s; semantic init "
-                f"on {self.semantic_valid} of {self.proposals} proposals; {self.held} held",
-                f"timing ms p50/p95: {stages}"]
+        lines = [f"{self.method}: {self.frames} frames at {self.fps:.1f} frames/s; semantic "
+                 f"init on {self.semantic_valid} of {self.proposals} proposals; {self.held} held"]
+        if self.tracking_states is not None:
+            lines.append("frames per tracking state: " + ", ".join(
+                f"{k} {v}" for k, v in self.tracking_states.items()))
+        return [*lines, f"timing ms p50/p95: {stages}"]
 
 
 TIMING_STATS = ("p50", "p95", "mean")
@@ -96,14 +122,15 @@ TIMING_STATS = ("p50", "p95", "mean")
 
 def semantic_schedule(backend: SemanticBackend, method: Method, fps: float, live: bool,
                       every: int | None = None, delay: int | None = None) -> SemanticSchedule:
-    """The semantic loop of a session: live (a worker thread, latest frame wins) or
-    replay every ``every`` frames with ``delay`` frames of lag; None = the paper's
-    240 ms at ``fps`` (``semantic-only``: every frame, no lag, so that every frame
-    gets its own proposal)."""
+    """The semantic loop of a session: live (a worker thread, latest frame wins, at
+    most one request per the method's ``semantic_interval_s``) or replay every
+    ``every`` frames with ``delay`` frames of lag; None = the method's interval and
+    latency at ``fps`` (the paper's 240 ms for its methods; ``semantic-only``: every
+    frame, no lag, so that every frame gets its own proposal)."""
     if live:
-        return LiveSchedule(backend)
-    default_every = 1 if not method.registers else paper_frames(fps)
-    default_delay = 0 if not method.registers else paper_frames(fps)
+        return LiveSchedule(backend, min_interval_s=method.semantic_interval_s)
+    default_every = 1 if not method.registers else frames_spanned(method.semantic_interval_s, fps)
+    default_delay = 0 if not method.registers else frames_spanned(method.semantic_latency_s, fps)
     return ReplaySchedule(backend, every=every if every is not None else default_every,
                           delay=delay if delay is not None else default_delay)
 
@@ -131,13 +158,16 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
         schedule = semantic_schedule(backend, method, fps, options.live, options.every,
                                      options.delay)
     tracker = local_tracker(amap, intrinsics, method, depth, schedule=schedule,
-                            landmark_detector=landmarks, settings=options.settings)
+                            landmark_detector=landmarks, settings=options.settings,
+                            start=options.start)
     return tracker, fps
 
 
 def frame_estimate(u: FrameUpdate) -> FrameEstimate:
-    """The ``frames.jsonl`` record of one tracked frame."""
+    """The ``frames.jsonl`` record of one tracked frame (``tracking_state``,
+    ``confidence``, ``position_spread_mm`` null when ``u.quality`` is None)."""
     proposal = u.proposal
+    quality: dict[str, Any] = {} if u.quality is None else u.quality.to_dict()
     if u.status == SEMANTIC_ONLY:
         lms = [] if proposal is None else [
             LandmarkModel(name=lm.name, x=lm.x, y=lm.y) for lm in proposal.landmarks]
@@ -147,7 +177,8 @@ def frame_estimate(u: FrameUpdate) -> FrameEstimate:
         t=u.timestamp, frame=u.frame, branch=u.branch, insertion_depth=u.insertion_depth,
         landmarks=lms, semantic_valid=u.semantic_valid, status=str(u.status),
         cost=u.cost, timing_ms={k: round(v, 3) for k, v in u.timing_ms.items()},
-        proposal=None if proposal is None else proposal.to_dict())
+        proposal=None if proposal is None else proposal.to_dict(),
+        **quality)
 
 
 def track_case(case_dir: str | Path, out_dir: str | Path,
@@ -193,8 +224,8 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
     if not updates:
         raise InvalidCase(f"{case / 'video.mp4'} has no frames")
     out = Path(out_dir)
-    write_result(out, [u.timestamp for u in updates], [u.pose for u in updates],
-                 [frame_estimate(u) for u in updates])
+    records = [frame_estimate(u) for u in updates]
+    write_result(out, [u.timestamp for u in updates], [u.pose for u in updates], records)
     stages: dict[str, list[float]] = {}
     for u in updates:
         for k, v in u.timing_ms.items():
@@ -214,7 +245,8 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
         held=sum(u.status.held for u in updates),
         timing_ms={k: summarize_values(v, TIMING_STATS, empty=float("nan"))
                    for k, v in stages.items()},
-        fps=len(updates) / wall, wall_s=wall, metrics=metrics)
+        fps=len(updates) / wall, wall_s=wall, metrics=metrics,
+        tracking_states=count_tracking_states(records))
     (out / "track.json").write_text(json.dumps(
         {k: v for k, v in asdict(summary).items() if k != "metrics"}, indent=2) + "\n")
     return summary

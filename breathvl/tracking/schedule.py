@@ -38,9 +38,14 @@ from breathvl.semantic.proposal import SemanticProposal
 PAPER_SEMANTIC_LATENCY_S = 0.240
 
 
+def frames_spanned(seconds: float, fps: float) -> int:
+    """Frames ``seconds`` span at ``fps`` (at least 1)."""
+    return max(1, math.ceil(seconds * fps - 1e-9))
+
+
 def paper_frames(fps: float) -> int:
     """Frames the paper's semantic latency spans at ``fps`` (at least 1)."""
-    return max(1, math.ceil(PAPER_SEMANTIC_LATENCY_S * fps - 1e-9))
+    return frames_spanned(PAPER_SEMANTIC_LATENCY_S, fps)
 
 
 class SemanticSchedule(Protocol):

@@ -67,6 +67,7 @@ from breathvl.semantic.consistency import (
 from breathvl.semantic.context import MotionContext, MotionHistory
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.methods import Method
+from breathvl.tracking.navigator import Navigator, NavigatorSettings
 from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.schedule import SemanticSchedule
 from breathvl.tracking.start import StartHint
@@ -114,6 +115,8 @@ class TrackerSettings:
         registration: the optimizer, its budget, the depth grid's width and the
             reorientation's rolls (on frames that start from a semantic pose, and
             the first frame; ``reorient_rolls`` 0 = off).
+        navigator: the ``navigator`` method's hypotheses, belief and ablation
+            switches (unused by the paper's methods).
     """
 
     min_confidence: float = 0.5
@@ -125,6 +128,7 @@ class TrackerSettings:
     use_motion_context: bool = True
     relocalize_after: int = 2
     registration: RegistrationOptions = DEFAULT_REGISTRATION
+    navigator: NavigatorSettings = field(default_factory=NavigatorSettings)
 
 
 @dataclass(frozen=True)
@@ -208,6 +212,12 @@ class Tracker:
         self.start = start
         self.state = _State(pose=initial_pose(self.tree) if start is None
                             else start.start_pose(self.tree))
+        self.navigator: Navigator | None = None
+        if method.navigates:
+            if registrar is None:
+                raise ValueError(f"method {method.name} needs a registrar")
+            self.navigator = Navigator(self.tree, self.state.pose, self.settings.navigator,
+                                       known_start=start is not None)
 
     # -- helpers -----------------------------------------------------------------
     def _where(self, pose: Pose) -> tuple[str, float]:
@@ -267,6 +277,10 @@ class Tracker:
         if offer_first:
             self._offer(frame, index, timing)
         proposal = self.schedule.poll(index) if self.schedule is not None else None
+        if self.navigator is not None:
+            if proposal is not None:
+                state.last_proposal = proposal
+            return self._navigate(frame, index, timestamp, proposal, timing, t_frame)
         semantic_valid = False
         start = state.pose
         context = state.history.context()
@@ -277,7 +291,6 @@ class Tracker:
             if verdict.valid or self._relocalize(proposal, verdict.reason):
                 start = semantic_initial_pose(self.tree, proposal, state.pose)
                 semantic_valid = True
-
         if not self.method.registers:
             update = self._semantic_only(index, timestamp, start, semantic_valid, proposal,
                                          timing, t_frame)
@@ -290,6 +303,51 @@ class Tracker:
         if not offer_first:
             self._offer(frame, index, timing)
         return replace(update, timing_ms=timing)
+
+    def _navigate(self, frame: NDArray[np.uint8], index: int, timestamp: float,
+                  proposal: SemanticProposal | None, timing: dict[str, float],
+                  t_frame: float) -> FrameUpdate:
+        """One frame of the ``navigator`` method (:mod:`breathvl.tracking.navigator`):
+        the proposal re-weights the place belief, the hypotheses are costed and
+        refined, the motion context comes from the belief."""
+        nav = self.navigator
+        assert nav is not None and self.registrar is not None
+        state = self.state
+        t0 = time.perf_counter()
+        used = proposal if proposal is not None and proposal.branch is not None else None
+        status = OK
+        try:
+            percept = self.perception.perceive(frame)
+        except StageUnavailable as e:
+            percept = None
+            status = FrameStatus.stage_unavailable(e.stage)
+        if percept is not None:
+            self.lumens.track(percept.lumens, frame.shape[:2])
+        timing["perception"] = (time.perf_counter() - t0) * 1000.0
+        t1 = time.perf_counter()
+        cost: float | None = None
+        if percept is not None and not self._has_structure(percept.depth):
+            status = NO_STRUCTURE
+        if status == OK:
+            assert percept is not None
+            try:
+                step = nav.step(self.registrar, percept.depth, percept.response, (), used)
+                pose, cost, quality = step.pose, step.cost, step.quality
+            except StageUnavailable as e:
+                status = FrameStatus.stage_unavailable(e.stage)
+        if status != OK:
+            if used is not None and nav.settings.use_belief:
+                nav.belief.observe_proposal(used)
+            quality = nav.hold()
+            pose = state.pose
+        timing["registration"] = (time.perf_counter() - t1) * 1000.0
+        state.pose = pose
+        state.history.update(nav.branch())
+        self._offer(frame, index, timing)
+        branch, p = self._where(pose)
+        timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
+        return FrameUpdate(index, timestamp, pose, branch, p, used is not None, cost,
+                           timing, status, (), proposal, quality)
 
     def _offer(self, frame: NDArray[np.uint8], index: int, timing: dict[str, float]) -> None:
         """Offer the frame to the semantic loop; ``timing["semantic"]`` is set only

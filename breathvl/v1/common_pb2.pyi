@@ -141,7 +141,14 @@ class ProposedLandmark(_message.Message):
     def __init__(self, name: _Optional[str] = ..., x: _Optional[float] = ..., y: _Optional[float] = ...) -> None: ...
 
 class SemanticProposal(_message.Message):
-    __slots__ = ("branch", "insertion_depth", "landmarks", "description", "confidence", "frame", "latency_ms", "backend", "rejected")
+    __slots__ = ("branch", "insertion_depth", "landmarks", "description", "confidence", "frame", "latency_ms", "backend", "rejected", "branch_posterior", "has_branch_posterior")
+    class BranchPosteriorEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     INSERTION_DEPTH_FIELD_NUMBER: _ClassVar[int]
     LANDMARKS_FIELD_NUMBER: _ClassVar[int]
@@ -151,6 +158,8 @@ class SemanticProposal(_message.Message):
     LATENCY_MS_FIELD_NUMBER: _ClassVar[int]
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
+    BRANCH_POSTERIOR_FIELD_NUMBER: _ClassVar[int]
+    HAS_BRANCH_POSTERIOR_FIELD_NUMBER: _ClassVar[int]
     branch: str
     insertion_depth: float
     landmarks: _containers.RepeatedCompositeFieldContainer[ProposedLandmark]
@@ -160,17 +169,21 @@ class SemanticProposal(_message.Message):
     latency_ms: float
     backend: str
     rejected: str
-    def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., landmarks: _Optional[_Iterable[_Union[ProposedLandmark, _Mapping]]] = ..., description: _Optional[str] = ..., confidence: _Optional[float] = ..., frame: _Optional[int] = ..., latency_ms: _Optional[float] = ..., backend: _Optional[str] = ..., rejected: _Optional[str] = ...) -> None: ...
+    branch_posterior: _containers.ScalarMap[str, float]
+    has_branch_posterior: bool
+    def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., landmarks: _Optional[_Iterable[_Union[ProposedLandmark, _Mapping]]] = ..., description: _Optional[str] = ..., confidence: _Optional[float] = ..., frame: _Optional[int] = ..., latency_ms: _Optional[float] = ..., backend: _Optional[str] = ..., rejected: _Optional[str] = ..., branch_posterior: _Optional[_Mapping[str, float]] = ..., has_branch_posterior: _Optional[bool] = ...) -> None: ...
 
 class CostWeights(_message.Message):
-    __slots__ = ("depth", "landmarks", "centerline")
+    __slots__ = ("depth", "landmarks", "centerline", "barrier")
     DEPTH_FIELD_NUMBER: _ClassVar[int]
     LANDMARKS_FIELD_NUMBER: _ClassVar[int]
     CENTERLINE_FIELD_NUMBER: _ClassVar[int]
+    BARRIER_FIELD_NUMBER: _ClassVar[int]
     depth: float
     landmarks: float
     centerline: float
-    def __init__(self, depth: _Optional[float] = ..., landmarks: _Optional[float] = ..., centerline: _Optional[float] = ...) -> None: ...
+    barrier: float
+    def __init__(self, depth: _Optional[float] = ..., landmarks: _Optional[float] = ..., centerline: _Optional[float] = ..., barrier: _Optional[float] = ...) -> None: ...
 
 class MapRef(_message.Message):
     __slots__ = ("patient_id", "version")

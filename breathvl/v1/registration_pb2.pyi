@@ -60,3 +60,57 @@ class RegisterResponse(_message.Message):
     map_version: int
     landmarks: _containers.RepeatedCompositeFieldContainer[_common_pb2.Landmark]
     def __init__(self, pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., cost: _Optional[float] = ..., initial_cost: _Optional[float] = ..., evaluations: _Optional[int] = ..., latency_ms: _Optional[float] = ..., map_version: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ...) -> None: ...
+
+class RegisterHypothesesRequest(_message.Message):
+    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "poses", "prior_cost", "refine", "max_evaluations", "weights", "render_width")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_RESPONSE_FIELD_NUMBER: _ClassVar[int]
+    LANDMARKS_FIELD_NUMBER: _ClassVar[int]
+    POSES_FIELD_NUMBER: _ClassVar[int]
+    PRIOR_COST_FIELD_NUMBER: _ClassVar[int]
+    REFINE_FIELD_NUMBER: _ClassVar[int]
+    MAX_EVALUATIONS_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    RENDER_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    map: _common_pb2.MapRef
+    camera: _common_pb2.CameraIntrinsics
+    depth: _common_pb2.DepthMap
+    depth_response: _common_pb2.DepthResponse
+    landmarks: _containers.RepeatedCompositeFieldContainer[_common_pb2.Landmark]
+    poses: _containers.RepeatedCompositeFieldContainer[_common_pb2.Pose]
+    prior_cost: _containers.RepeatedScalarFieldContainer[float]
+    refine: int
+    max_evaluations: int
+    weights: _common_pb2.CostWeights
+    render_width: int
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., poses: _Optional[_Iterable[_Union[_common_pb2.Pose, _Mapping]]] = ..., prior_cost: _Optional[_Iterable[float]] = ..., refine: _Optional[int] = ..., max_evaluations: _Optional[int] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ...) -> None: ...
+
+class RegisteredPose(_message.Message):
+    __slots__ = ("pose", "cost", "initial_cost", "evaluations")
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    COST_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_COST_FIELD_NUMBER: _ClassVar[int]
+    EVALUATIONS_FIELD_NUMBER: _ClassVar[int]
+    pose: _common_pb2.Pose
+    cost: float
+    initial_cost: float
+    evaluations: int
+    def __init__(self, pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., cost: _Optional[float] = ..., initial_cost: _Optional[float] = ..., evaluations: _Optional[int] = ...) -> None: ...
+
+class RegisterHypothesesResponse(_message.Message):
+    __slots__ = ("costs", "refined_index", "refined", "latency_ms", "map_version", "landmarks")
+    COSTS_FIELD_NUMBER: _ClassVar[int]
+    REFINED_INDEX_FIELD_NUMBER: _ClassVar[int]
+    REFINED_FIELD_NUMBER: _ClassVar[int]
+    LATENCY_MS_FIELD_NUMBER: _ClassVar[int]
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    LANDMARKS_FIELD_NUMBER: _ClassVar[int]
+    costs: _containers.RepeatedScalarFieldContainer[float]
+    refined_index: _containers.RepeatedScalarFieldContainer[int]
+    refined: _containers.RepeatedCompositeFieldContainer[RegisteredPose]
+    latency_ms: float
+    map_version: int
+    landmarks: _containers.RepeatedCompositeFieldContainer[_common_pb2.Landmark]
+    def __init__(self, costs: _Optional[_Iterable[float]] = ..., refined_index: _Optional[_Iterable[int]] = ..., refined: _Optional[_Iterable[_Union[RegisteredPose, _Mapping]]] = ..., latency_ms: _Optional[float] = ..., map_version: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ...) -> None: ...

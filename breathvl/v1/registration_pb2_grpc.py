@@ -45,6 +45,11 @@ class RegistrationStub:
                 request_serializer=breathvl_dot_v1_dot_common__pb2.MapRef.SerializeToString,
                 response_deserializer=breathvl_dot_v1_dot_registration__pb2.PrepareMapResponse.FromString,
                 _registered_method=True)
+        self.RegisterHypotheses = channel.unary_unary(
+                '/breathvl.v1.Registration/RegisterHypotheses',
+                request_serializer=breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesRequest.SerializeToString,
+                response_deserializer=breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesResponse.FromString,
+                _registered_method=True)
 
 
 class RegistrationServicer:
@@ -65,6 +70,17 @@ class RegistrationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def RegisterHypotheses(self, request, context):
+        """One frame's FAM cost at many pose hypotheses (one render call), then the
+        `refine` of lowest cost + prior_cost refined by the lockstep compass search.
+        The centerline term searches the whole tree. Same errors as Register, and
+        INVALID_ARGUMENT for no pose, more than 4096 poses, a prior_cost whose length
+        is not the poses' or max_evaluations above 1000.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RegistrationServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -77,6 +93,11 @@ def add_RegistrationServicer_to_server(servicer, server):
                     servicer.Prepare,
                     request_deserializer=breathvl_dot_v1_dot_common__pb2.MapRef.FromString,
                     response_serializer=breathvl_dot_v1_dot_registration__pb2.PrepareMapResponse.SerializeToString,
+            ),
+            'RegisterHypotheses': grpc.unary_unary_rpc_method_handler(
+                    servicer.RegisterHypotheses,
+                    request_deserializer=breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesRequest.FromString,
+                    response_serializer=breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -133,6 +154,33 @@ class Registration:
             '/breathvl.v1.Registration/Prepare',
             breathvl_dot_v1_dot_common__pb2.MapRef.SerializeToString,
             breathvl_dot_v1_dot_registration__pb2.PrepareMapResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def RegisterHypotheses(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/breathvl.v1.Registration/RegisterHypotheses',
+            breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesRequest.SerializeToString,
+            breathvl_dot_v1_dot_registration__pb2.RegisterHypothesesResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -16,20 +16,38 @@ class TrackRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenSession, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class OpenSession(_message.Message):
-    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options")
+    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options", "start")
     PATIENT_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     FPS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    START_FIELD_NUMBER: _ClassVar[int]
     patient_id: str
     map_version: int
     camera: _common_pb2.CameraIntrinsics
     fps: float
     method: str
     options: SessionOptions
-    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ...) -> None: ...
+    start: TrackStart
+    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., start: _Optional[_Union[TrackStart, _Mapping]] = ...) -> None: ...
+
+class TrackStart(_message.Message):
+    __slots__ = ("branch", "pose")
+    BRANCH_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    branch: BranchStart
+    pose: _common_pb2.Pose
+    def __init__(self, branch: _Optional[_Union[BranchStart, _Mapping]] = ..., pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ...) -> None: ...
+
+class BranchStart(_message.Message):
+    __slots__ = ("branch", "insertion_depth")
+    BRANCH_FIELD_NUMBER: _ClassVar[int]
+    INSERTION_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    branch: str
+    insertion_depth: float
+    def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ...) -> None: ...
 
 class SessionOptions(_message.Message):
     __slots__ = ("semantic_schedule", "semantic_every", "semantic_delay", "optimizer", "max_evaluations", "max_pending_frames", "no_motion_context", "backpressure")
@@ -74,7 +92,7 @@ class TrackResponse(_message.Message):
     def __init__(self, pose: _Optional[_Union[PoseUpdate, _Mapping]] = ..., proposal: _Optional[_Union[_common_pb2.SemanticProposal, _Mapping]] = ..., status: _Optional[_Union[SessionStatus, _Mapping]] = ..., error: _Optional[_Union[FrameError, _Mapping]] = ...) -> None: ...
 
 class PoseUpdate(_message.Message):
-    __slots__ = ("frame", "timestamp", "pose", "branch", "insertion_depth", "semantic_valid", "cost", "latency_ms", "status", "landmarks")
+    __slots__ = ("frame", "timestamp", "pose", "branch", "insertion_depth", "semantic_valid", "cost", "latency_ms", "status", "landmarks", "tracking_state", "confidence", "position_spread_mm")
     class LatencyMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +110,9 @@ class PoseUpdate(_message.Message):
     LATENCY_MS_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     LANDMARKS_FIELD_NUMBER: _ClassVar[int]
+    TRACKING_STATE_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    POSITION_SPREAD_MM_FIELD_NUMBER: _ClassVar[int]
     frame: int
     timestamp: float
     pose: _common_pb2.Pose
@@ -102,7 +123,10 @@ class PoseUpdate(_message.Message):
     latency_ms: _containers.ScalarMap[str, float]
     status: str
     landmarks: _containers.RepeatedCompositeFieldContainer[_common_pb2.Landmark]
-    def __init__(self, frame: _Optional[int] = ..., timestamp: _Optional[float] = ..., pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., semantic_valid: _Optional[bool] = ..., cost: _Optional[float] = ..., latency_ms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ...) -> None: ...
+    tracking_state: str
+    confidence: float
+    position_spread_mm: float
+    def __init__(self, frame: _Optional[int] = ..., timestamp: _Optional[float] = ..., pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., semantic_valid: _Optional[bool] = ..., cost: _Optional[float] = ..., latency_ms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., tracking_state: _Optional[str] = ..., confidence: _Optional[float] = ..., position_spread_mm: _Optional[float] = ...) -> None: ...
 
 class SessionStatus(_message.Message):
     __slots__ = ("session_id", "state", "semantic_available", "message", "frames_tracked", "frames_dropped", "frames_rejected", "proposals", "map_version", "method")

@@ -7,7 +7,10 @@ gateway and the workers, :class:`~services.common.settings.JobSettings`)::
     case/       video.mp4, camera.json, airway.ply, centerline.json,
                 and with ground truth poses_gt.tum, labels.jsonl (written by the gateway)
     results/    poses.tum, frames.jsonl, track.json, and with ground truth
-                metrics.json and report.html (written by the worker)
+                metrics.json and report.html (written by the worker); with a method
+                that estimates its tracking state, frames.jsonl carries it per frame,
+                track.json counts ``tracking_states`` and metrics.json has
+                ``by_tracking_state`` (the error per state)
 
 The gateway puts :data:`JOB_FUNCTION` on the RQ queue :data:`QUEUE_NAME` with the
 arguments ``(job_id, method)``. The RQ job id is the folder name

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from breathvl import wire
 from breathvl.airway.map import AirwayMap
-from breathvl.errors import BreathVLError
+from breathvl.errors import BreathVLError, UnknownBranch
 from breathvl.geometry import Intrinsics
 from breathvl.registration.options import (
     DEFAULT_REGISTRATION,
@@ -189,8 +189,19 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
     if not (math.isfinite(msg.fps) and 0.0 < msg.fps <= MAX_FPS):
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
     options = session_options(msg, settings)
+    start = None
+    if msg.HasField("start"):
+        try:
+            start = wire.start_from_proto(msg.start)
+        except ValueError as e:
+            raise InvalidSession(str(e)) from None
     version = downstream.store.resolve(patient_id, msg.map_version)
     amap = downstream.map(patient_id, version)
+    if start is not None:
+        try:
+            start.check(amap.tree)
+        except UnknownBranch as e:
+            raise InvalidSession(f"start.branch: {e} (version {version})") from None
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
     camera = wire.intrinsics_to_proto(k)
@@ -211,7 +222,7 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
                        semantic=method.semantic, self_context=method.self_context)
     perception = RemotePerception(downstream.perception, camera, settings.stage_timeout_s)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
-                      settings=options.tracker)
+                      settings=options.tracker, start=start)
     return Session(id=uuid.uuid4().hex, patient_id=patient_id, version=version, method=method,
                    intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from typing import Any
 
 import grpc
 import numpy as np
@@ -32,7 +33,7 @@ from breathvl.perception.stage import Percept
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.optimizer import optimizer_for
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
-from breathvl.registration.stage import Registered, optimizer_reach
+from breathvl.registration.stage import Registered, ScoredHypotheses, optimizer_reach
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.v1 import (
@@ -111,6 +112,18 @@ class RemoteRegistrar:
     def reach(self) -> float:
         return self._reach
 
+    def _call(self, rpc: Any, request: Any) -> Any:
+        """``rpc(request)``, waiting up to ``timeout`` s for the service. Any failure
+        is StageUnavailable: a depth map or option the service refuses
+        (INVALID_ARGUMENT) is ours, not the frame's."""
+        try:
+            return rpc(request, timeout=self.timeout, wait_for_ready=True)
+        except grpc.RpcError as e:
+            err = _stage_error("registration", e)
+            if isinstance(err, BadFrame):
+                raise StageUnavailable("registration", str(err)) from None
+            raise err from None
+
     def register(self, depth: NDArray[np.floating], response: DepthResponse,
                  landmarks: Sequence[LandmarkDetection], start: Pose,
                  reorient: bool) -> Registered:
@@ -121,16 +134,34 @@ class RemoteRegistrar:
             initial=wire.pose_to_proto(start), reorient=reorient, weights=self.weights,
             render_width=self.render_width, optimizer=self.optimizer,
             max_evaluations=self.max_evaluations, reorient_rolls=self.reorient_rolls)
-        try:
-            res = self.stub.Register(request, timeout=self.timeout, wait_for_ready=True)
-        except grpc.RpcError as e:
-            err = _stage_error("registration", e)
-            if isinstance(err, BadFrame):  # a refused depth map is ours, not the frame's
-                raise StageUnavailable("registration", str(err)) from None
-            raise err from None
+        res = self._call(self.stub.Register, request)
         return Registered(pose=wire.pose_from_proto(res.pose), cost=res.cost,
                           initial_cost=res.initial_cost, evaluations=res.evaluations,
                           landmarks=tuple(wire.landmark_from_proto(m) for m in res.landmarks))
+
+    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
+                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
+                            prior_cost: NDArray[np.floating] | None, refine: int,
+                            max_evaluations: int) -> ScoredHypotheses:
+        """The service's ``RegisterHypotheses`` (same results as
+        :meth:`LocalRegistrar.register_hypotheses` on the same map and camera);
+        StageUnavailable when it does not answer or refuses the call."""
+        request = registration_pb2.RegisterHypothesesRequest(
+            map=self.map_ref, camera=self.camera, depth=wire.depth_to_proto(depth),
+            depth_response=wire.response_to_proto(response),
+            landmarks=[wire.landmark_to_proto(d) for d in landmarks],
+            poses=[wire.pose_to_proto(p) for p in poses],
+            prior_cost=[] if prior_cost is None else [float(c) for c in prior_cost],
+            refine=max(0, int(refine)), max_evaluations=max(0, int(max_evaluations)),
+            weights=self.weights, render_width=self.render_width)
+        res = self._call(self.stub.RegisterHypotheses, request)
+        used = tuple(wire.landmark_from_proto(m) for m in res.landmarks)
+        refined = tuple(Registered(pose=wire.pose_from_proto(r.pose), cost=r.cost,
+                                   initial_cost=r.initial_cost, evaluations=r.evaluations,
+                                   landmarks=used) for r in res.refined)
+        return ScoredHypotheses(costs=np.asarray(res.costs, dtype=np.float64),
+                                refined_index=tuple(int(i) for i in res.refined_index),
+                                refined=refined)
 
 
 class RemoteSemanticBackend:

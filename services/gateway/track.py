@@ -82,7 +82,8 @@ def _error(frame: int, code: str, message: str) -> tracking_pb2.TrackResponse:
 
 
 def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
-    """The wire form of one tracked frame (cost NaN when it was not registered)."""
+    """The wire form of one tracked frame (cost NaN when it was not registered; no
+    tracking state, confidence or spread when the method does not estimate them)."""
     latency = dict(u.timing_ms)
     latency["gateway"] = gateway_ms
     return tracking_pb2.PoseUpdate(
@@ -90,7 +91,8 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
         branch=u.branch or "", insertion_depth=u.insertion_depth or 0.0,
         semantic_valid=u.semantic_valid, cost=math.nan if u.cost is None else u.cost,
         latency_ms=latency, status=str(u.status),
-        landmarks=[wire.landmark_to_proto(d) for d in u.landmarks])
+        landmarks=[wire.landmark_to_proto(d) for d in u.landmarks],
+        **wire.quality_fields(u.quality))
 
 
 class TrackerServicer(tracking_pb2_grpc.TrackerServicer):

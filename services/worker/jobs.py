@@ -76,7 +76,9 @@ def track_job(job_id: str, method: str = "breath-vl",
     Args:
         data_dir: default ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`).
     Returns:
-        ``{"frames", "fps", "results"}`` (RQ keeps it as the job's result).
+        ``{"frames", "fps", "results", "tracking_states"}`` (RQ keeps it as the job's
+        result; ``tracking_states``: frames per state, None when the method does not
+        estimate it).
     Raises:
         Whatever tracking raised; its one-line message is saved as ``meta["error"]``.
     """
@@ -121,7 +123,8 @@ def track_job(job_id: str, method: str = "breath-vl",
     log.info("job done", extra={"job_id": job_id, "method": method, "frames": summary.frames,
                                 "fps": round(summary.fps, 2),
                                 "wall_s": round(time.perf_counter() - t0, 2)})
-    return {"frames": summary.frames, "fps": summary.fps, "results": results}
+    return {"frames": summary.frames, "fps": summary.fps, "results": results,
+            "tracking_states": summary.tracking_states}
 
 
 def _write_report(paths: JobPaths) -> None:

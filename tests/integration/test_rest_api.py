@@ -391,6 +391,8 @@ def test_a_job_runs_on_the_worker_and_equals_breathvl_track(
     assert status["metrics"]["frames_evaluated"] == FRAMES
     assert direct.metrics is not None
     assert status["metrics"]["ate_trans_mm"] == pytest.approx(direct.metrics["ate_trans_mm"])
+    # breath-vl does not estimate its tracking state: nothing counted, no error per state
+    assert status["tracking_states"] is None and "by_tracking_state" not in status["metrics"]
 
     r = client.get(f"/v1/jobs/{job_id}/results/poses.tum", headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")

@@ -4,6 +4,7 @@ configuration, TLS."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -160,6 +161,135 @@ def test_registration_unknown_patient_is_not_found(store: MapStore, small_map: A
         ch.close()
 
 
+@contextmanager
+def _registration(store: MapStore) -> Iterator[grpc.Channel]:
+    """A registration server on a free loopback port, and a channel to it."""
+    servicer = RegistrationServicer(RegistrationSettings(), store)
+    server, ch = _serve(
+        lambda s: registration_pb2_grpc.add_RegistrationServicer_to_server(servicer, s),
+        "breathvl.v1.Registration")
+    try:
+        yield ch
+    finally:
+        server.stop()  # type: ignore[attr-defined]
+        ch.close()
+
+
+def _tube_depth() -> np.ndarray:
+    """(64, 64) float32 relative depth of a tube seen along its axis: far in the centre."""
+    yy, xx = np.mgrid[0:64, 0:64] + 0.5
+    r2 = ((xx - 32.0) ** 2 + (yy - 32.0) ** 2) / 32.0**2
+    return (5.0 + 25.0 * np.exp(-3.0 * r2)).astype(np.float32)
+
+
+def _hypotheses() -> list[Pose]:
+    """Six poses in the Y airway (trachea along -z, RMB towards +x, LMB towards -x;
+    the fourth 3 mm outside the trachea's wall), as the wire carries them
+    (quaternions), so that both sides start from the same rotations."""
+    down = np.array([0.0, 0.0, -1.0])
+    rmb = np.array([0.6, 0.0, -0.8])
+    poses = [Pose.look_at(np.array([0.0, 0.0, z]), down, np.array([0.0, -1.0, 0.0]))
+             for z in (30.0, 20.0, 10.0)]
+    poses += [Pose.look_at(np.array([8.0, 0.5, 25.0]), down, np.array([1.0, 0.0, 0.0])),
+              Pose.look_at(np.array([6.0, 0.0, -8.0]), rmb, np.array([0.0, -1.0, 0.0])),
+              Pose.look_at(np.array([-6.0, 0.0, -8.0]), rmb * [-1, 1, 1], np.array([0.0, 1.0, 0.0]))]
+    return [wire.pose_from_proto(wire.pose_to_proto(p)) for p in poses]
+
+
+def test_remote_hypotheses_equal_the_local_registrars(store: MapStore,
+                                                      small_map: AirwayMap) -> None:
+    from breathvl.perception.base import DepthResponse, LandmarkDetection
+    from breathvl.registration.cost import CostWeights
+    from breathvl.registration.stage import LocalRegistrar
+    from services.gateway.stages import RemoteRegistrar
+
+    store.put("P5", small_map, "blob")
+    amap, _ = store.get("P5")  # the map the service loads
+    weights = CostWeights(depth=0.5, landmarks=0.1, centerline=1.0, barrier=2.0)
+    depth, response = _tube_depth(), DepthResponse(1.0, 0.0, 0.0)
+    landmarks = [LandmarkDetection("RMB", 40.0, 30.0, 0.9, "lumen")]
+    poses = _hypotheses()
+    prior = np.array([0.0, 0.1, 0.2, 0.0, 0.5, 1.0])
+    local = LocalRegistrar(amap, K, weights).register_hypotheses(
+        depth, response, landmarks, poses, prior, refine=3, max_evaluations=30)
+    with _registration(store) as ch:
+        remote_registrar = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P5"),
+                                           wire.intrinsics_to_proto(K), weights, timeout=30)
+        remote = remote_registrar.register_hypotheses(depth, response, landmarks, poses, prior,
+                                                      refine=3, max_evaluations=30)
+        no_prior = remote_registrar.register_hypotheses(depth, response, landmarks, poses,
+                                                        None, refine=0, max_evaluations=30)
+    np.testing.assert_allclose(remote.costs, local.costs, rtol=1e-12, atol=0)
+    assert remote.refined_index == local.refined_index and len(remote.refined) == 3
+    for r, l_ in zip(remote.refined, local.refined, strict=True):
+        np.testing.assert_allclose(r.pose.matrix, l_.pose.matrix, atol=1e-9)
+        assert (r.cost, r.initial_cost, r.evaluations) == pytest.approx(
+            (l_.cost, l_.initial_cost, l_.evaluations), rel=1e-12)
+        assert r.landmarks == l_.landmarks
+    # the refined ones are the lowest cost + prior, and refining never costs more
+    order = np.argsort(local.costs + prior, kind="stable")[:3]
+    assert list(remote.refined_index) == [int(i) for i in order]
+    assert all(r.cost <= r.initial_cost for r in remote.refined)
+    np.testing.assert_allclose(no_prior.costs, local.costs, rtol=1e-12, atol=0)
+    assert no_prior.refined_index == () and no_prior.refined == ()
+    # an infinite prior (a branch the belief rules out) is not refused: refined last
+    # (here not at all: 5 of 6)
+    with _registration(store) as ch:
+        ruled_out = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P5"),
+                                    wire.intrinsics_to_proto(K), weights, timeout=30
+                                    ).register_hypotheses(depth, response, landmarks, poses,
+                                                          np.array([np.inf] + [0.0] * 5),
+                                                          refine=5, max_evaluations=5)
+    assert len(ruled_out.refined_index) == 5 and 0 not in ruled_out.refined_index
+
+
+def test_register_hypotheses_refusals_and_an_unreachable_service(
+        store: MapStore, small_map: AirwayMap) -> None:
+    from breathvl.errors import StageUnavailable
+    from breathvl.perception.base import DepthResponse
+    from breathvl.registration.cost import CostWeights
+    from services.gateway.stages import RemoteRegistrar
+
+    store.put("P6", small_map, "blob")
+    poses = [wire.pose_to_proto(p) for p in _hypotheses()]
+    req = registration_pb2.RegisterHypothesesRequest(
+        map=common_pb2.MapRef(patient_id="nobody"), camera=wire.intrinsics_to_proto(K),
+        depth=wire.depth_to_proto(_tube_depth()), poses=poses, refine=1)
+    with _registration(store) as ch:
+        stub = registration_pb2_grpc.RegistrationStub(ch)
+        with pytest.raises(grpc.RpcError) as err:
+            stub.RegisterHypotheses(req, timeout=10)
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND
+        req.map.patient_id = "P6"
+        for change, words in (
+                (lambda r: r.depth.CopyFrom(wire.depth_to_proto(np.ones((10, 10), np.float32))),
+                 "10x10"),
+                (lambda r: r.prior_cost.extend([0.0, 1.0]), "prior_cost has 2 values for 6 poses"),
+                (lambda r: r.prior_cost.extend([math.nan] * 6), "got NaN"),
+                (lambda r: r.ClearField("poses"), "between 1 and 4096 hypotheses, got 0"),
+                (lambda r: setattr(r, "max_evaluations", 5000), "at most 1000")):
+            bad = registration_pb2.RegisterHypothesesRequest()
+            bad.CopyFrom(req)
+            change(bad)
+            with pytest.raises(grpc.RpcError) as err:
+                stub.RegisterHypotheses(bad, timeout=10)
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert words in (err.value.details() or ""), err.value.details()
+        # through the gateway's registrar a refusal holds the frame, as for Register
+        remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P6"),
+                                 wire.intrinsics_to_proto(K), CostWeights(), timeout=10)
+        with pytest.raises(StageUnavailable) as unavailable:
+            remote.register_hypotheses(_tube_depth(), DepthResponse(1.0, 0.0, 0.0), [],
+                                       _hypotheses(), np.zeros(2), refine=1, max_evaluations=10)
+        assert unavailable.value.stage == "registration"
+    with channel("127.0.0.1:1") as dead:  # nothing listens: the wait runs out
+        remote = RemoteRegistrar(dead, common_pb2.MapRef(patient_id="P6"),
+                                 wire.intrinsics_to_proto(K), CostWeights(), timeout=0.3)
+        with pytest.raises(StageUnavailable, match="registration unavailable: DEADLINE_EXCEEDED"):
+            remote.register_hypotheses(_tube_depth(), DepthResponse(1.0, 0.0, 0.0), [],
+                                       _hypotheses(), None, refine=1, max_evaluations=10)
+
+
 class _Constant:
     """A test backend that always proposes the same branch."""
 
@@ -171,7 +301,8 @@ class _Constant:
     def propose(self, frame: np.ndarray, frame_index: int,
                 context: MotionContext | None) -> SemanticProposal:
         return SemanticProposal(self.branch, 0.5, (), f"context {context}", 0.9, frame_index,
-                                0.1, self.name)
+                                0.1, self.name,
+                                branch_posterior={self.branch: 0.9, "Trachea": 0.1})
 
 
 def test_the_vlm_service_uses_the_configured_backend(store: MapStore,
@@ -199,6 +330,9 @@ def test_the_vlm_service_uses_the_configured_backend(store: MapStore,
                 res = stub.Propose(req, timeout=10)
                 assert (res.backend, res.branch, res.frame) == (expect, "RMB", 7)
                 assert "Trachea" in res.description
+                # the backend's whole posterior is forwarded, marked as present
+                assert res.has_branch_posterior
+                assert dict(res.branch_posterior) == {"RMB": 0.9, "Trachea": 0.1}
         finally:
             server.stop()  # type: ignore[attr-defined]
             ch.close()

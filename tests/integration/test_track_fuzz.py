@@ -90,6 +90,13 @@ def waiting_open() -> tracking_pb2.TrackRequest:
     return open_request(semantic_schedule="replay", backpressure="wait")
 
 
+def with_start(**start: object) -> tracking_pb2.TrackRequest:
+    """``waiting_open()`` with ``OpenSession.start`` set to ``TrackStart(**start)``."""
+    req = waiting_open()
+    req.open.start.CopyFrom(tracking_pb2.TrackStart(**start))  # type: ignore[arg-type]
+    return req
+
+
 def frame_request(index: int, image: common_pb2.Image | None = None,
                   timestamp: float | None = None) -> tracking_pb2.TrackRequest:
     return tracking_pb2.TrackRequest(frame=tracking_pb2.Frame(
@@ -412,6 +419,19 @@ BAD_OPENS: list[tuple[str, list[Request], str]] = [
     ("max_pending_frames absurd", [open_request(max_pending_frames=2**32 - 1)],
      "max_pending_frames"),
     ("max_evaluations absurd", [open_request(max_evaluations=2**32 - 1)], "max_evaluations"),
+    ("start branch unknown", [with_start(branch=tracking_pb2.BranchStart(branch="RB1"))],
+     "start.branch: start branch 'RB1' is not in the map"),
+    ("start branch empty", [with_start(branch=tracking_pb2.BranchStart(insertion_depth=0.5))],
+     "start.branch: the branch name is empty"),
+    ("start depth NaN", [with_start(branch=tracking_pb2.BranchStart(
+        branch="RMB", insertion_depth=math.nan))], "start.branch: insertion_depth"),
+    ("start depth beyond 1", [with_start(branch=tracking_pb2.BranchStart(
+        branch="RMB", insertion_depth=1.0001))], "start.branch: insertion_depth"),
+    ("start pose zero quaternion", [with_start(pose=common_pb2.Pose())], "start.pose"),
+    ("start pose infinite", [with_start(pose=common_pb2.Pose(
+        position=common_pb2.Vec3(x=math.inf), orientation=common_pb2.Quaternion(w=1.0)))],
+     "start.pose"),
+    ("start with neither", [with_start()], "start: set branch"),
     ("frames before the open", [frame_request(0), waiting_open()], "must be OpenSession"),
     ("an empty first request", [tracking_pb2.TrackRequest(), waiting_open()],
      "must be OpenSession"),

@@ -23,6 +23,7 @@ from breathvl.io.case import read_camera
 from breathvl.io.tum import read_tum
 from breathvl.io.video import read_frames
 from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import FrameState, FrameStatus
 from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
 from services.common.maps import MapStore
@@ -100,8 +101,16 @@ def test_replay_stream_tracks_as_accurately_as_the_library(
     statuses = kinds(responses, "status")
     assert statuses[0].state == "ready" and statuses[-1].state == "closed"
     assert statuses[-1].frames_tracked == FRAMES and statuses[-1].frames_dropped == 0
-    assert kinds(responses, "proposal"), "the semantic loop answered"
+    proposals = kinds(responses, "proposal")
+    assert proposals, "the semantic loop answered"
+    # the atlas's whole posterior crosses the vlm service and the gateway
+    answered = [p for p in proposals if not p.rejected]
+    assert answered and all(p.has_branch_posterior and p.branch_posterior for p in answered)
+    assert all(p.branch_posterior[p.branch] > 0 for p in answered if p.branch in p.branch_posterior)
     assert sum(p.semantic_valid for p in poses) >= 3
+    # breath-vl does not estimate its reliability: no state, the numbers absent
+    assert all(p.tracking_state == "" and not p.HasField("confidence")
+               and not p.HasField("position_spread_mm") for p in poses)
     track_case(case_dir, tmp_path / "lib", TrackOptions(method="breath-vl"))
     _, expected = read_tum(tmp_path / "lib" / "poses.tum")
     _, gt = read_tum(case_dir / "poses_gt.tum")
@@ -170,6 +179,36 @@ def test_unknown_or_invalid_patient_ends_the_stream_with_a_status(
         track(stack, [open_request(case_dir, patient=patient)])
     assert err.value.code() == code
     assert "patient" in (err.value.details() or "")
+
+
+def test_the_start_of_the_open_request_is_where_the_tracker_starts(
+        stack: Stack, case_dir: Path, frames: list[np.ndarray], tmp_path: Path) -> None:
+    start = StartHint(branch="RMB", insertion_depth=0.5)
+    opened = open_request(case_dir, semantic_schedule="replay", backpressure="wait")
+    opened.open.method = "fam"
+    opened.open.start.CopyFrom(wire.start_to_proto(start))
+    poses = kinds(track(stack, [opened, frame_request(frames[0], 0, "png")]), "pose")
+    assert [p.frame for p in poses] == [0] and poses[0].branch == "RMB"
+    track_case(case_dir, tmp_path / "lib", TrackOptions(method="fam", frames=1, start=start))
+    _, expected = read_tum(tmp_path / "lib" / "poses.tum")
+    # the same start, the same registration as breathvl track --start-branch
+    np.testing.assert_allclose(wire.pose_from_proto(poses[0].pose).position,
+                               expected[0].position, atol=1e-3)
+
+
+@pytest.mark.parametrize("branch, depth, words", [
+    ("RB99", 0.5, "start.branch: start branch 'RB99' is not in the map"),
+    ("RMB", 1.5, r"start.branch: insertion_depth must be in [0, 1], got 1.5"),
+])
+def test_a_bad_start_ends_the_stream_naming_it(stack: Stack, case_dir: Path, branch: str,
+                                               depth: float, words: str) -> None:
+    opened = open_request(case_dir)
+    opened.open.start.branch.CopyFrom(tracking_pb2.BranchStart(branch=branch,
+                                                               insertion_depth=depth))
+    with pytest.raises(grpc.RpcError) as err:
+        track(stack, [opened])
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert words in (err.value.details() or "")
 
 
 def test_the_stream_needs_the_api_token(stack: Stack, case_dir: Path) -> None:

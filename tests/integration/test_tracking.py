@@ -57,6 +57,12 @@ def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path)
     for key in ("t", "frame", "branch", "insertion_depth", "landmarks", "semantic_valid",
                 "timing_ms", "status", "cost"):
         assert key in rec, key
+    # the paper's method does not estimate its reliability: null, never made up
+    assert (rec["tracking_state"], rec["confidence"], rec["position_spread_mm"]) == (
+        None, None, None)
+    track_json = json.loads((tmp_path / "r" / "track.json").read_text())
+    assert track_json["tracking_states"] is None and summary.tracking_states is None
+    assert "by_tracking_state" not in json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert {"perception", "registration", "frame"} <= set(rec["timing_ms"])
     # replay at 15 fps: a proposal every 4 frames, arriving 4 frames late
     arrivals = [f.frame for f in result.frames if f.proposal is not None]
@@ -82,6 +88,28 @@ def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path:
     sem = read_result(tmp_path / "semantic-only")
     assert sem.frames[0].proposal is not None and sem.frames[0].proposal["frame"] == 0
     assert sem.frames[0].branch == sem.frames[0].proposal["branch"]
+
+
+def test_track_starts_where_start_branch_and_depth_say(
+        case_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from breathvl.cli import main
+    from breathvl.tracking.start import StartHint
+
+    tree = load_case_map(read_case(case_dir)).tree
+    start = StartHint(branch="RMB", insertion_depth=0.5).start_pose(tree)
+    assert np.linalg.norm(start.position - initial_pose(tree).position) > 60.0
+    rc = main(["track", "--case", str(case_dir), "--method", "fam", "--frames", "1",
+               "--start-branch", "RMB", "--start-depth", "0.5", "--out", str(tmp_path / "s")])
+    assert rc == 0, capsys.readouterr().err
+    _, poses = read_tum(tmp_path / "s" / "poses.tum")
+    # the first registration starts there (the default start is > 60 mm away) and
+    # moves at most the optimizer's box: 25 mm per axis
+    assert np.linalg.norm(poses[0].position - start.position) < 25.0 * np.sqrt(3)
+    assert tree.locate(poses[0].position[None])[0] == ["RMB"]
+    rc = main(["track", "--case", str(case_dir), "--method", "fam", "--frames", "1",
+               "--start-branch", "RB99", "--out", str(tmp_path / "x")])
+    assert rc == 2
+    assert "start branch 'RB99' is not in the map" in capsys.readouterr().err
 
 
 def test_live_mode_tracks_every_frame_with_the_semantic_loop_in_a_thread(

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 from breathvl_client import cli
 from breathvl_client.grpc_track import TrackConfig, TrackStream
+from breathvl_client.results import TrackCollector
 from scipy.spatial.transform import Rotation
 
 from breathvl import wire
@@ -31,6 +32,7 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import FrameEstimate, read_jsonl, write_camera
 from breathvl.io.tum import read_tum
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
+from breathvl.tracking.quality import TrackingQuality, TrackingState
 from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
 
 TOKEN = "test-token-0123456789"
@@ -46,7 +48,15 @@ def proposal_for(index: int) -> SemanticProposal:
     return SemanticProposal(branch="RMB", insertion_depth=0.25,
                             landmarks=(ProposedLandmark("RUL", 10.5, 4.0),),
                             description="carina ahead", confidence=0.8, frame=index - 1,
-                            latency_ms=12.5, backend="atlas", rejected=None)
+                            latency_ms=12.5, backend="atlas", rejected=None,
+                            branch_posterior={"RMB": 0.8, "Trachea": 0.15, "RUL": 0.05})
+
+
+def quality_for(index: int) -> TrackingQuality:
+    """The fake's tracking quality: lost on frames 0 and 1, then tracking."""
+    if index < 2:
+        return TrackingQuality(TrackingState.LOST, 0.1, 30.0 - index)
+    return TrackingQuality(TrackingState.TRACKING, 0.9, 1.5)
 
 
 class EchoTracker(tracking_pb2_grpc.TrackerServicer):
@@ -59,13 +69,15 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
 
     def __init__(self, delay_s: float = 0.0, proposals_before: tuple[int, ...] = (),
                  error_frames: tuple[int, ...] = (), abort_open: grpc.StatusCode | None = None,
-                 abort_after: int | None = None, semantic_off_at: int | None = None) -> None:
+                 abort_after: int | None = None, semantic_off_at: int | None = None,
+                 with_quality: bool = False) -> None:
         self.delay_s = delay_s
         self.proposals_before = proposals_before
         self.error_frames = error_frames
         self.abort_open = abort_open
         self.abort_after = abort_after
         self.semantic_off_at = semantic_off_at
+        self.with_quality = with_quality
         self.open: tracking_pb2.OpenSession | None = None
         self.metadata: dict[str, Any] = {}
         self.frames: list[tuple[int, float, np.ndarray, float]] = []
@@ -125,7 +137,9 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
                                 "frame": 13.0, "gateway": 14.0},
                     status="ok",
                     landmarks=[common_pb2.Landmark(name="LMB", x=3.5, y=4.5, visibility=0.9,
-                                                   source="lumen")]))
+                                                   source="lumen")],
+                    **wire.quality_fields(quality_for(int(f.index)) if self.with_quality
+                                          else None)))
             n += 1
         yield tracking_pb2.TrackResponse(status=tracking_pb2.SessionStatus(
             session_id="s-1", state="closed", semantic_available=True,
@@ -305,6 +319,54 @@ def test_track_command_writes_poses_frames_and_track_json(
     assert server.open is not None and server.open.patient_id == "demo-phantom"
 
 
+def test_track_command_sends_the_start_and_writes_the_tracking_states(
+        tracker_server: Any, case_files: tuple[Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    server = EchoTracker(with_quality=True, error_frames=(3,))
+    out = tmp_path / "result"
+    rc = cli.main(track_args(tracker_server(server), *case_files, out, "--fast",
+                             "--start-branch", "RMB", "--start-depth", "0.25"))
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert server.open is not None and server.open.HasField("start")
+    assert server.open.start.WhichOneof("start") == "branch"
+    assert (server.open.start.branch.branch, server.open.start.branch.insertion_depth) == (
+        "RMB", 0.25)
+    recs: list[FrameEstimate] = read_jsonl(out / "frames.jsonl", FrameEstimate)
+    assert [r.tracking_state for r in recs] == ["lost", "lost", "tracking", None, "tracking",
+                                                "tracking"]  # frame 3: held by the client
+    assert (recs[1].confidence, recs[1].position_spread_mm) == (0.1, 29.0)
+    assert (recs[3].confidence, recs[3].position_spread_mm) == (None, None)
+    summary = json.loads((out / "track.json").read_text())
+    assert summary["tracking_states"] == {"tracking": 3, "uncertain": 0, "lost": 2}
+    assert "frames per tracking state: tracking 3, uncertain 0, lost 2" in captured.out
+
+
+def test_without_start_options_the_open_request_has_no_start(
+        tracker_server: Any, case_files: tuple[Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    server = EchoTracker()
+    out = tmp_path / "result"
+    assert cli.main(track_args(tracker_server(server), *case_files, out, "--fast")) == 0
+    assert server.open is not None and not server.open.HasField("start")
+    assert json.loads((out / "track.json").read_text())["tracking_states"] is None
+    recs: list[FrameEstimate] = read_jsonl(out / "frames.jsonl", FrameEstimate)
+    assert all(r.tracking_state is None and r.confidence is None for r in recs)
+    assert "tracking state" not in capsys.readouterr().out
+
+
+def test_bad_start_options_are_usage_errors(case_files: tuple[Path, Path], tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(track_args("127.0.0.1:1", *case_files, tmp_path / "r", "--start-depth", "0.5"))
+    assert rc == 2
+    assert "--start-depth needs --start-branch" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # argparse: exit code 2
+        cli.main(track_args("127.0.0.1:1", *case_files, tmp_path / "r", "--start-branch", "RMB",
+                            "--start-depth", "1.5"))
+    assert exit_.value.code == 2
+    assert "must be in [0, 1], got 1.5" in capsys.readouterr().err
+
+
 def test_frame_errors_are_warned_counted_and_the_stream_goes_on(
         tracker_server: Any, case_files: tuple[Path, Path], tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
@@ -429,3 +491,13 @@ def test_missing_token_is_a_usage_error(case_files: tuple[Path, Path], tmp_path:
     rc = cli.main(["track", "--patient", "P", "--video", str(video), "--camera", str(cam),
                    "--out", str(tmp_path / "r")])
     assert rc == 2 and "no API token" in capsys.readouterr().err
+
+
+def test_a_pose_with_an_unknown_tracking_state_is_a_bad_pose() -> None:
+    c = TrackCollector()
+    pose = wire.pose_to_proto(echo_pose(1))
+    kind = c.add(tracking_pb2.TrackResponse(pose=tracking_pb2.PoseUpdate(
+        frame=1, timestamp=0.1, pose=pose, tracking_state="found", confidence=0.5,
+        position_spread_mm=1.0)))
+    assert kind == "error" and not c.frames
+    assert c.errors[0].code == "BAD_POSE" and "tracking_state" in c.errors[0].message

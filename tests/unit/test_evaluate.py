@@ -30,6 +30,7 @@ from breathvl.io.tum import write_tum
 from breathvl.metrics.evaluate import (
     METRIC_KEYS,
     aggregate_metrics,
+    errors_by_tracking_state,
     evaluate,
     evaluate_folders,
     format_metrics_table,
@@ -165,6 +166,48 @@ def test_table_shows_units_percent_and_missing_values(tmp_path):
     assert "6.333 mm ± 0.000 mm" in agg
 
 
+def _with_states(frames: list[FrameEstimate], states: list[str | None]) -> list[FrameEstimate]:
+    return [f.model_copy(update={"tracking_state": s, "confidence": 0.5 if s else None,
+                                 "position_spread_mm": 1.0 if s else None})
+            for f, s in zip(frames, states, strict=True)]
+
+
+def test_error_per_tracking_state_hand_worked(tmp_path):
+    poses, frames = _estimates()
+    # errors 3, 4, (no GT), 12 mm; frame 2 is lost but has no ground truth: left out
+    frames = _with_states(frames, ["tracking", "uncertain", "lost", "tracking"])
+    m = evaluate(_case(tmp_path), Result(tmp_path, np.arange(4) / FPS, poses, frames))
+    assert m["by_tracking_state"] == {
+        "tracking": {"frames": 2, "fraction": pytest.approx(2 / 3),
+                     "trans_mean_mm": pytest.approx(7.5), "trans_median_mm": pytest.approx(7.5)},
+        "uncertain": {"frames": 1, "fraction": pytest.approx(1 / 3),
+                      "trans_mean_mm": pytest.approx(4.0), "trans_median_mm": pytest.approx(4.0)},
+        "lost": {"frames": 0, "fraction": 0.0, "trans_mean_mm": None, "trans_median_mm": None},
+    }
+    rows = {ln.split("  ")[0]: ln.split("  ")[-1].strip()
+            for ln in format_metrics_table(m).splitlines()}
+    assert rows["state tracking"] == "66.7 % of frames, error mean 7.500 mm, median 7.500 mm"
+    assert rows["state lost"] == "0.0 % of frames, error mean n/a, median n/a"
+
+
+def test_error_per_state_leaves_out_frames_without_a_pose_or_a_state():
+    errors = np.array([1.0, np.nan, 5.0, 2.0, 9.0, 4.0])
+    states = ["tracking", "lost", "lost", None, "tracking", "tracking"]
+    by_state = errors_by_tracking_state(states, errors)
+    assert by_state is not None
+    # 5 frames have a state; the lost frame without a pose counts but has no error
+    assert by_state["lost"] == {"frames": 2, "fraction": 0.4, "trans_mean_mm": 5.0,
+                                "trans_median_mm": 5.0}
+    assert by_state["tracking"]["trans_mean_mm"] == pytest.approx(14 / 3)
+    assert by_state["tracking"]["trans_median_mm"] == 4.0
+    assert by_state["uncertain"]["frames"] == 0
+    assert errors_by_tracking_state([None, None], errors[:2]) is None
+
+
+def test_results_without_tracking_states_have_no_section(tmp_path):
+    assert "by_tracking_state" not in evaluate(_case(tmp_path), _result(tmp_path))
+
+
 # ---- folders and the CLI (no mesh, no video needed) ------------------------------
 def _write_case_folder(d: Path) -> Path:
     d.mkdir(parents=True, exist_ok=True)
@@ -186,10 +229,25 @@ def test_evaluate_folders_writes_metrics_json_next_to_the_result(tmp_path):
     res_dir = _write_result_folder(tmp_path / "res")
     m = evaluate_folders(case_dir, res_dir)
     doc = json.loads((res_dir / "metrics.json").read_text())
+    assert "by_tracking_state" not in doc
     assert doc["ate_trans_mm"] == pytest.approx((3 + 4 + 12) / 3, abs=1e-6)
     assert doc["sr5"] == pytest.approx(2 / 3)
     assert doc["frames_evaluated"] == 3
     assert m["lmk_f1_1"] == doc["lmk_f1_1"]
+
+
+def test_metrics_json_has_the_error_per_state_of_frames_jsonl(tmp_path):
+    case_dir = _write_case_folder(tmp_path / "case")
+    poses, frames = _estimates()
+    res_dir = tmp_path / "res"
+    write_result(res_dir, np.arange(4) / FPS, poses,
+                 _with_states(frames, ["lost", "lost", None, "tracking"]))
+    evaluate_folders(case_dir, res_dir)
+    doc = json.loads((res_dir / "metrics.json").read_text())["by_tracking_state"]
+    assert doc["lost"]["frames"] == 2 and doc["lost"]["trans_mean_mm"] == pytest.approx(3.5)
+    assert doc["tracking"]["trans_median_mm"] == pytest.approx(12.0, abs=1e-6)
+    assert doc["uncertain"] == {"frames": 0, "fraction": 0.0, "trans_mean_mm": None,
+                                "trans_median_mm": None}
 
 
 def test_cli_eval_prints_the_table_and_writes_metrics(tmp_path, capsys):

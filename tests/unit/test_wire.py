@@ -15,7 +15,9 @@ from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
-from breathvl.v1 import common_pb2
+from breathvl.tracking.quality import TrackingQuality, TrackingState
+from breathvl.tracking.start import StartHint
+from breathvl.v1 import common_pb2, tracking_pb2
 from tests.protos import camera_proto
 
 
@@ -125,6 +127,8 @@ def test_encode_image_refuses_a_frame_that_is_not_rgb_and_an_unknown_format() ->
 def test_weights_and_motion_context_round_trip() -> None:
     w = CostWeights(depth=1.0, landmarks=0.5, centerline=0.25)
     assert wire.weights_from_proto(wire.weights_to_proto(w)) == w
+    barrier = CostWeights(depth=0.5, landmarks=0.0, centerline=0.05, barrier=2.0)
+    assert wire.weights_from_proto(wire.weights_to_proto(barrier)) == barrier
     c = MotionContext(("Trachea", "RMB"))
     assert wire.context_from_proto(wire.context_to_proto(c)) == c
 
@@ -233,8 +237,6 @@ def test_decode_image_says_bad_frame_for_an_opencv_error_and_other_formats(
 
 
 def test_frame_from_proto_refuses_an_index_beyond_int64_and_non_finite_timestamps() -> None:
-    from breathvl.v1 import tracking_pb2
-
     image = wire.encode_image(np.zeros((4, 6, 3), np.uint8))
     frame, index, timestamp = wire.frame_from_proto(
         tracking_pb2.Frame(image=image, index=2**63 - 1, timestamp=-1.5), 6, 4)
@@ -245,3 +247,79 @@ def test_frame_from_proto_refuses_an_index_beyond_int64_and_non_finite_timestamp
     for t in (float("nan"), float("inf"), float("-inf")):
         with pytest.raises(BadFrame, match="timestamp must be a finite number"):
             wire.frame_from_proto(tracking_pb2.Frame(image=image, index=1, timestamp=t))
+
+
+# -- issue 14: the branch posterior, the tracking quality and the session's start --------
+def test_branch_posterior_round_trips_and_none_differs_from_empty() -> None:
+    posterior = {"RMB": 0.75, "Trachea": 0.2, "LMB": 0.05}
+    p = SemanticProposal("RMB", 0.4, (), "", 0.75, 3, 1.0, "atlas", branch_posterior=posterior)
+    msg = wire.proposal_to_proto(p)
+    assert msg.has_branch_posterior and dict(msg.branch_posterior) == posterior
+    assert wire.proposal_from_proto(msg) == p
+    assert wire.proposal_to_dict(msg)["branch_posterior"] == posterior
+    given: dict[str, float] | None
+    for given in (None, {}):
+        q = SemanticProposal("RMB", 0.4, (), "", 0.75, 3, 1.0, "openai", branch_posterior=given)
+        msg = wire.proposal_to_proto(q)
+        assert msg.has_branch_posterior is (given is not None)
+        assert wire.proposal_from_proto(msg).branch_posterior == given
+    # a posterior sent without the flag is not one (the flag says whether there is one)
+    msg = common_pb2.SemanticProposal(branch="RMB", frame=1, branch_posterior={"RMB": 1.0})
+    assert wire.proposal_from_proto(msg).branch_posterior is None
+
+
+def test_tracking_quality_fields_round_trip_and_none_leaves_them_absent() -> None:
+    q = TrackingQuality(TrackingState.UNCERTAIN, 0.625, 7.5)
+    msg = tracking_pb2.PoseUpdate(frame=4, **wire.quality_fields(q))
+    assert (msg.tracking_state, msg.confidence, msg.position_spread_mm) == (
+        "uncertain", 0.625, 7.5)
+    assert wire.quality_from_proto(msg) == q
+    # a lost track at confidence 0 and spread 0: present, not "absent" (proto3 optional)
+    lost = TrackingQuality(TrackingState.LOST, 0.0, 0.0)
+    assert wire.quality_from_proto(tracking_pb2.PoseUpdate(**wire.quality_fields(lost))) == lost
+    none = tracking_pb2.PoseUpdate(frame=4, **wire.quality_fields(None))
+    assert none.tracking_state == ""
+    assert not none.HasField("confidence") and not none.HasField("position_spread_mm")
+    assert wire.quality_from_proto(none) is None
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"tracking_state": "found", "confidence": 0.5, "position_spread_mm": 1.0},
+     "tracking_state must be one of tracking, uncertain, lost, got 'found'"),
+    ({"tracking_state": "tracking", "confidence": 0.5},
+     "'tracking' without position_spread_mm"),
+    ({"tracking_state": "lost"}, "without confidence and position_spread_mm"),
+    ({"tracking_state": "lost", "confidence": float("nan"), "position_spread_mm": 1.0},
+     "finite"),
+])
+def test_quality_from_proto_refuses_what_no_tracker_sends(fields: dict[str, object],
+                                                          words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        wire.quality_from_proto(tracking_pb2.PoseUpdate(**fields))  # type: ignore[arg-type]
+
+
+def test_start_round_trips_as_a_branch_or_a_pose() -> None:
+    branch = StartHint(branch="RMB", insertion_depth=0.25)
+    msg = wire.start_to_proto(branch)
+    assert msg.WhichOneof("start") == "branch"
+    assert (msg.branch.branch, msg.branch.insertion_depth) == ("RMB", 0.25)
+    assert wire.start_from_proto(msg) == branch
+    rot = Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    pose = StartHint(pose=Pose(rot, np.array([1.0, -2.0, 30.0])))
+    back = wire.start_from_proto(wire.start_to_proto(pose))
+    assert back.branch is None and back.pose is not None
+    np.testing.assert_allclose(back.pose.rotation, rot, atol=1e-12)
+    np.testing.assert_allclose(back.pose.position, [1.0, -2.0, 30.0])
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({}, "start: set branch"),
+    ({"branch": {"branch": "", "insertion_depth": 0.5}}, "start.branch: the branch name is empty"),
+    ({"branch": {"branch": "RMB", "insertion_depth": 1.5}},
+     r"start.branch: insertion_depth must be in \[0, 1\], got 1.5"),
+    ({"branch": {"branch": "RMB", "insertion_depth": float("nan")}}, "got nan"),
+    ({"pose": {}}, "start.pose: pose needs a finite position and a non-zero quaternion"),
+])
+def test_start_from_proto_names_the_bad_field(kwargs: dict[str, object], words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        wire.start_from_proto(tracking_pb2.TrackStart(**kwargs))  # type: ignore[arg-type]

@@ -7,6 +7,7 @@
         patients list | show P | delete P
         track --patient P --video V --camera C --out DIR [--method M] [--fast]
               [--format jpeg|png|raw] [--schedule live|replay] [--frames N]
+              [--start-branch NAME [--start-depth P]]
         jobs submit --patient P --video V --camera C [--poses-gt F] [--labels F] [--method M]
         jobs status ID | wait ID | fetch ID --out DIR
 
@@ -56,6 +57,16 @@ def positive_int(value: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
     return n
+
+
+def unit_interval(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+    return v
 
 
 # -- parser ------------------------------------------------------------------------
@@ -142,6 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--max-pending", type=positive_int, default=4,
                     help="the session's back-pressure bound; with --fast also the frames "
                          "in flight (default 4)")
+    tr.add_argument("--start-branch", metavar="NAME", default=None,
+                    help="where the scope is at the first frame, when known: a branch of "
+                         "the patient's map (default: the method finds it)")
+    tr.add_argument("--start-depth", metavar="P", type=unit_interval, default=None,
+                    help="with --start-branch: the insertion depth along it, in [0, 1] "
+                         "(default 0)")
     tr.set_defaults(func=cmd_track)
 
     # jobs
@@ -278,6 +295,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     from breathvl_client.progress import TrackBar
     from breathvl_client.results import write_track_result
 
+    if args.start_depth is not None and args.start_branch is None:
+        raise UsageError("--start-depth needs --start-branch")
     intrinsics, fps = read_camera(args.camera)
     token = resolve_token(args.token)
     tls = _tls(args)
@@ -285,7 +304,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     cfg = TrackConfig(patient_id=args.patient, camera=intrinsics, fps=fps, method=args.method,
                       map_version=args.map_version, schedule=args.schedule,
                       image_format=args.image_format, fast=args.fast,
-                      max_pending_frames=args.max_pending)
+                      max_pending_frames=args.max_pending, start_branch=args.start_branch,
+                      start_depth=args.start_depth or 0.0)
     frames = _frames(args.video, intrinsics.width, intrinsics.height, args.frames)
     total = count_frames(args.video)
     if args.frames is not None:
@@ -319,6 +339,9 @@ def cmd_track(args: argparse.Namespace) -> int:
           f"frames tracked at {fps_txt} frames/s; {summary['frames_dropped']} dropped, "
           f"{summary['frames_rejected']} rejected; {summary['proposals']} proposals, "
           f"semantic init on {summary['semantic_valid']}")
+    states = summary["tracking_states"]
+    if states is not None:
+        print("frames per tracking state: " + ", ".join(f"{k} {v}" for k, v in states.items()))
     if stages:
         print(f"latency ms p50/p95: {stages}")
     print(f"result -> {args.out}")

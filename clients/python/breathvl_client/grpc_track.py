@@ -36,8 +36,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.geometry import Intrinsics
+from breathvl.tracking.start import StartHint
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from breathvl.wire import encode_image, intrinsics_to_proto
+from breathvl.wire import encode_image, intrinsics_to_proto, start_to_proto
 from breathvl_client.errors import ClientError, TrackStreamError
 from breathvl_client.results import TrackCollector
 
@@ -60,6 +61,9 @@ class TrackConfig:
         max_pending_frames: with ``fast``, frames in flight at most; also sent as the
             session's back-pressure bound.
         open_timeout_s: how long to wait for the session to become ready (s).
+        start_branch, start_depth: where the scope is at the first frame, when the
+            caller knows it: a branch of the map and the insertion depth along it
+            (in [0, 1]); None = the method finds it (``OpenSession.start`` unset).
     """
 
     patient_id: str
@@ -73,10 +77,17 @@ class TrackConfig:
     fast: bool = False
     max_pending_frames: int = 4
     open_timeout_s: float = 120.0
+    start_branch: str | None = None
+    start_depth: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.fps > 0:
             raise ClientError(f"the video's frame rate must be positive, got {self.fps}")
+        if self.start_branch is not None and not self.start_branch:
+            raise ClientError("the start branch name is empty")
+        if not 0.0 <= self.start_depth <= 1.0:
+            raise ClientError(f"the start insertion depth must be in [0, 1], "
+                              f"got {self.start_depth}")
         if self.schedule not in SCHEDULES:
             raise ClientError(f"unknown schedule {self.schedule!r}: live or replay")
         if self.max_pending_frames < 1:
@@ -102,13 +113,17 @@ class NoProgress:
 
 
 def open_request(cfg: TrackConfig) -> tracking_pb2.TrackRequest:
-    """The first request of the stream."""
+    """The first request of the stream (with ``start`` when the config names a
+    start branch)."""
+    start = None if cfg.start_branch is None else start_to_proto(
+        StartHint(branch=cfg.start_branch, insertion_depth=cfg.start_depth))
     return tracking_pb2.TrackRequest(open=tracking_pb2.OpenSession(
         patient_id=cfg.patient_id, map_version=cfg.map_version,
         camera=intrinsics_to_proto(cfg.camera), fps=cfg.fps, method=cfg.method,
         options=tracking_pb2.SessionOptions(semantic_schedule=cfg.schedule,
                                             max_pending_frames=cfg.max_pending_frames,
-                                            backpressure="wait" if cfg.fast else "drop")))
+                                            backpressure="wait" if cfg.fast else "drop"),
+        start=start))
 
 
 @dataclass

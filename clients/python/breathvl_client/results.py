@@ -7,20 +7,23 @@ keeps what ``breathvl track`` would have written for the same frames:
 * ``frames.jsonl``: one :class:`~breathvl.io.case.FrameEstimate` per tracked frame
   (``t``, ``frame``, ``branch``, ``insertion_depth``, ``landmarks``,
   ``semantic_valid``, ``status``, ``cost``, ``timing_ms`` = the PoseUpdate's
-  ``latency_ms`` per stage, and the ``proposal`` that arrived just before the pose,
-  as ``SemanticProposal.to_dict()``);
+  ``latency_ms`` per stage, the ``proposal`` that arrived just before the pose,
+  as ``SemanticProposal.to_dict()``, and ``tracking_state``, ``confidence``,
+  ``position_spread_mm``, null when the method does not estimate them);
 * ``track.json``: counts (frames tracked, sent, dropped, rejected, proposals),
   frames per second achieved (``fps``: from the first frame sent to the end;
-  ``fps_steady``: from the first pose to the last, without the session's warm-up), the frame errors, the last session status and the
-  per-stage latency percentiles (ms), plus ``roundtrip``: the client's time from
-  sending a frame to receiving its pose.
+  ``fps_steady``: from the first pose to the last, without the session's warm-up),
+  ``tracking_states`` (frames per tracking state; null when the method does not
+  estimate it), the frame errors, the last session status and the per-stage latency
+  percentiles (ms), plus ``roundtrip``: the client's time from sending a frame to
+  receiving its pose.
 
 A frame the gateway dropped or rejected (``FrameError``) has no pose of its own.
 As the navigation UI would, the result holds the previous frame's pose for it:
 its record has the status ``held:<code>`` (``held:frame-dropped``,
-``held:bad-frame``), the previous branch and depth, no landmarks, no cost and no
-timing, so that ``poses.tum`` keeps one line per frame, in frame order (what
-``breathvl eval`` expects). A frame before the first pose has nothing to hold and
+``held:bad-frame``), the previous branch and depth, no landmarks, no cost, no
+timing and no tracking state, so that ``poses.tum`` keeps one line per frame, in
+frame order (what ``breathvl eval`` expects). A frame before the first pose has nothing to hold and
 is left out. Records are written in frame order whatever order the answers came in
 (a drop is answered at once, before the poses of the frames waiting before it).
 """
@@ -33,11 +36,17 @@ from pathlib import Path
 from typing import Any
 
 from breathvl.geometry import Pose
-from breathvl.io.case import FrameEstimate, LandmarkModel, write_result
+from breathvl.io.case import FrameEstimate, LandmarkModel, count_tracking_states, write_result
 from breathvl.metrics.summary import summarize_values
 from breathvl.tracking.status import FrameState, FrameStatus, is_held
 from breathvl.v1 import tracking_pb2
-from breathvl.wire import finite_or_none, landmark_dicts, pose_from_proto, proposal_to_dict
+from breathvl.wire import (
+    finite_or_none,
+    landmark_dicts,
+    pose_from_proto,
+    proposal_to_dict,
+    quality_from_proto,
+)
 
 DROPPED = "FRAME_DROPPED"
 MAX_LISTED_ERRORS = 200
@@ -113,13 +122,16 @@ class TrackCollector:
         return kind
 
     def _add_pose(self, msg: tracking_pb2.PoseUpdate) -> bool:
-        """Keep a pose; False (and a BAD_POSE frame error) when it is unusable."""
+        """Keep a pose; False (and a BAD_POSE frame error) when it is unusable (its
+        pose or its tracking quality)."""
         try:
             pose = pose_from_proto(msg.pose)
+            q = quality_from_proto(msg)
         except ValueError as e:
             self.errors.append(FrameErrorRecord(int(msg.frame), "BAD_POSE", str(e),
                                                 float(msg.timestamp)))
             return False
+        quality: dict[str, Any] = {} if q is None else q.to_dict()
         proposal, self.pending_proposal = self.pending_proposal, None
         if msg.status == FrameState.SEMANTIC_ONLY and proposal is not None:
             # as breathvl track: semantic-only frames carry the proposal's landmarks
@@ -136,7 +148,8 @@ class TrackCollector:
             insertion_depth=finite_or_none(msg.insertion_depth), landmarks=lms,
             semantic_valid=bool(msg.semantic_valid), status=msg.status or None,
             cost=finite_or_none(msg.cost),
-            timing_ms={k: round(v, 3) for k, v in latency.items()}, proposal=proposal))
+            timing_ms={k: round(v, 3) for k, v in latency.items()}, proposal=proposal,
+            **quality))
         return True
 
     # -- the result folder -----------------------------------------------------------
@@ -224,6 +237,7 @@ class TrackCollector:
             "semantic_valid": sum(bool(f.semantic_valid) for f in self.frames),
             "held": sum(is_held(f.status) for f in self.frames),
             "held_by_client": len(self.records()[2]) - len(self.frames),
+            "tracking_states": count_tracking_states(self.frames),
             "fps": len(self.frames) / wall_s if wall_s > 0 else None,
             "fps_steady": self.steady_fps,
             "wall_s": wall_s,

@@ -105,6 +105,9 @@ class JobOut(BaseModel):
                                "(when finished)")
     metrics: dict[str, Any] | None = Field(description="metrics.json (when the case has "
                                            "ground truth)")
+    tracking_states: dict[str, int] | None = Field(
+        default=None, description="frames per tracking state (tracking, uncertain, lost) "
+        "from track.json, when finished and the method estimates it")
 
 
 def _rejected(message: str, status: int = 422) -> HTTPException:
@@ -252,6 +255,17 @@ def _metrics(path: Path) -> dict[str, Any] | None:
     return {k: v for k, v in doc.items() if k not in ("case", "result")}
 
 
+def _tracking_states(path: Path) -> dict[str, int] | None:
+    """track.json's ``tracking_states`` (None when absent or unreadable)."""
+    try:
+        states = json.loads(path.read_text()).get("tracking_states")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(states, dict):
+        return None
+    return {str(k): int(v) for k, v in states.items() if isinstance(v, int)}
+
+
 @router.get("/{job_id}", response_model=JobOut, summary="A job's status, progress and results",
             responses={404: problem(UNKNOWN_JOB), 422: rejected(BAD_JOB_ID)})
 def get_job(job_id: str, state: State) -> JobOut:
@@ -262,10 +276,12 @@ def get_job(job_id: str, state: State) -> JobOut:
     done, total = int(meta.get("frames_done", 0)), int(meta.get("frames_total", 0))
     results: list[str] = []
     metrics = None
+    tracking_states = None
     if status == "finished":
         res = JobPaths.of(state.settings.data_dir, job_id).results
         results = [n for n in RESULT_FILES if (res / n).is_file()]
         metrics = _metrics(res / "metrics.json")
+        tracking_states = _tracking_states(res / "track.json")
     return JobOut(job_id=job_id, status=status, patient_id=meta.get("patient_id"),
                   method=meta.get("method"), map_version=meta.get("map_version"),
                   enqueued_at=_unix(job.enqueued_at), started_at=_unix(job.started_at),
@@ -274,7 +290,7 @@ def get_job(job_id: str, state: State) -> JobOut:
                   error=_error(job, rq_status) if rq_status is not None else None,
                   retries=int(meta.get("retries", 0) or 0),
                   notes=[str(n) for n in meta.get("notes", [])], results=results,
-                  metrics=metrics)
+                  metrics=metrics, tracking_states=tracking_states)
 
 
 @router.get("/{job_id}/results/{name}", response_class=FileResponse,

@@ -1,0 +1,262 @@
+"""A belief over where the scope is in the airway tree, filtered through time.
+
+The state space is a set of *places*: points every ``spacing`` mm along every
+branch's centerline (both ends included). The belief is a probability over places,
+updated per frame by an HMM forward recursion:
+
+- **predict**: the scope moves along the tree, to a place on its own branch, its
+  parent or a child, by a distance that is Gaussian with standard deviation
+  ``motion_mm`` per frame (the hand's speed bound), plus a small uniform floor
+  (``relocalize``: a scope pulled back fast, or a tracker that was wrong);
+- **semantic evidence** (:meth:`PlaceBelief.observe_proposal`): the backend's
+  whole branch posterior when it gives one (the atlas), else its answer with its
+  confidence (the rest of the mass spread over the other branches); on the answered
+  branch, the insertion depth sharpens it along the branch;
+- **registration evidence** (:meth:`PlaceBelief.observe_costs`): the FAM cost
+  at poses costed this frame (the hypotheses, and poses at the belief's strongest
+  places), as a likelihood of the places near them; places that were not costed
+  are left neutral, so a hypothesis' absence is no evidence against a place.
+
+The motion context given to the semantic backend is read from the belief
+(:meth:`PlaceBelief.branch` through a :class:`~breathvl.semantic.context.MotionHistory`),
+so one wrong proposal re-weights the belief instead of writing itself into the next
+prompt.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+
+from breathvl.airway.tree import CenterlineTree
+from breathvl.semantic.proposal import SemanticProposal
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BeliefSettings:
+    """Parameters of the place belief.
+
+    Attributes:
+        spacing: distance between places along a centerline, mm.
+        motion_mm: standard deviation of the distance the scope moves per frame, mm.
+        relocalize: probability per frame of a jump anywhere (the uniform floor).
+        proposal_power: exponent on the backend's branch posterior (< 1 tempers an
+            over-confident backend).
+        proposal_floor: likelihood given to branches the backend gave (almost) no
+            mass, so that no single proposal rules a branch out.
+        depth_sigma_mm: how far along the answered branch its insertion depth is
+            trusted, mm.
+        position_sigma_mm: spread of a known position (a start), mm.
+        cost_radius_mm: a costed pose is evidence for the places this close to it.
+        cost_temperature: the registration cost as a likelihood,
+            ``exp(-Δcost / cost_temperature)``.
+    """
+
+    spacing: float = 2.0
+    motion_mm: float = 2.5
+    relocalize: float = 1e-3
+    proposal_power: float = 1.0
+    proposal_floor: float = 0.02
+    depth_sigma_mm: float = 6.0
+    position_sigma_mm: float = 4.0
+    cost_radius_mm: float = 3.0
+    cost_temperature: float = 0.01
+
+
+class PlaceBelief:
+    """The belief over places of one session.
+
+    Args:
+        tree: the patient's centerline tree.
+        settings: see :class:`BeliefSettings`.
+        start: initial belief: ``None`` = uniform over the root branch (the
+            trachea: the scope enters there, depth unknown).
+    """
+
+    def __init__(self, tree: CenterlineTree, settings: BeliefSettings | None = None) -> None:
+        self.tree = tree
+        self.settings = s = settings or BeliefSettings()
+        branch, arclength = [], []
+        for bi, name in enumerate(tree.names):
+            length = tree[name].length
+            n = max(2, int(np.ceil(length / s.spacing)) + 1)
+            branch.append(np.full(n, bi))
+            arclength.append(np.linspace(0.0, length, n))
+        self.branch_index: NDArray[np.int64] = np.concatenate(branch).astype(np.int64)
+        self.arclength: FloatArray = np.concatenate(arclength)
+        lengths = tree.lengths
+        self.depth: FloatArray = self.arclength / np.maximum(lengths[self.branch_index], 1e-9)
+        self.positions: FloatArray = np.concatenate([
+            np.atleast_2d(tree.point_at_depth(name, self.depth[self.branch_index == bi]))
+            for bi, name in enumerate(tree.names)])
+        self._transition = self._build_transition()
+        self.probability: FloatArray = np.zeros(len(self.branch_index))
+        self.reset()
+
+    @property
+    def size(self) -> int:
+        """Number of places."""
+        return len(self.branch_index)
+
+    def _build_transition(self) -> sparse.csr_matrix:
+        """(P, P) row-stochastic motion kernel between places of the same branch or of
+        a parent and a child, Gaussian in their distance (without the floor)."""
+        s = self.settings
+        tree = self.tree
+        names = tree.names
+        rows, cols, vals = [], [], []
+        reach = 4.0 * s.motion_mm + s.spacing
+        for bi, name in enumerate(names):
+            mine = np.flatnonzero(self.branch_index == bi)
+            near = [bi] + [tree.index(c) for c in tree.children(name)]
+            parent = tree.parent(name)
+            if parent is not None:
+                near.append(tree.index(parent))
+            other = np.flatnonzero(np.isin(self.branch_index, near))
+            d = np.linalg.norm(self.positions[mine][:, None, :]
+                               - self.positions[other][None, :, :], axis=2)
+            r, c = np.nonzero(d <= reach)
+            rows.append(mine[r])
+            cols.append(other[c])
+            vals.append(np.exp(-0.5 * (d[r, c] / s.motion_mm) ** 2))
+        m = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                       np.concatenate(cols))),
+                              shape=(self.size, self.size))
+        norm = np.asarray(m.sum(axis=1)).ravel()
+        return sparse.diags(1.0 / np.maximum(norm, 1e-12)) @ m
+
+    # -- state ---------------------------------------------------------------------
+    def reset(self, branch: str | None = None, insertion_depth: float | None = None) -> None:
+        """Spread the belief over ``branch`` (default the root), or concentrate it at
+        ``insertion_depth`` along it (within ``depth_sigma_mm``)."""
+        name = branch if branch is not None else self.tree.root
+        on = self.branch_index == self.tree.index(name)
+        p = on.astype(np.float64)
+        if insertion_depth is not None:
+            s0 = float(insertion_depth) * self.tree[name].length
+            p = p * np.exp(-0.5 * ((self.arclength - s0) / self.settings.depth_sigma_mm) ** 2)
+        self.probability = p / p.sum()
+
+    def concentrate(self, position: FloatArray) -> None:
+        """Put the belief on the places within a few spacings of ``position`` (mm)."""
+        d = np.linalg.norm(self.positions - np.asarray(position, dtype=np.float64)[None], axis=1)
+        p = np.exp(-0.5 * (d / max(self.settings.position_sigma_mm, 1e-6)) ** 2) + 1e-12
+        self.probability = p / p.sum()
+
+    def predict(self, frames: int = 1) -> None:
+        """Advance the belief by ``frames`` frame intervals of motion."""
+        p = self.probability
+        floor = self.settings.relocalize
+        for _ in range(max(0, frames)):
+            p = (1.0 - floor) * (self._transition.T @ p) + floor / self.size
+        self.probability = p / p.sum()
+
+    def _update(self, likelihood: FloatArray) -> None:
+        p = self.probability * likelihood
+        total = float(p.sum())
+        self.probability = p / total if total > 0 else np.full(self.size, 1.0 / self.size)
+
+    # -- evidence ------------------------------------------------------------------
+    def proposal_likelihood(self, proposal: SemanticProposal) -> FloatArray | None:
+        """(P,) likelihood of every place given a proposal; None when the proposal
+        carries no usable branch (rejected, or a branch the map lacks)."""
+        s = self.settings
+        tree = self.tree
+        if proposal.branch is None or proposal.branch not in tree:
+            return None
+        b = len(tree.names)
+        if proposal.branch_posterior:
+            post = np.zeros(b)
+            for name, v in proposal.branch_posterior.items():
+                if name in tree:
+                    post[tree.index(name)] = float(v)
+        else:
+            conf = float(proposal.confidence)
+            post = np.full(b, (1.0 - conf) / max(b - 1, 1))
+            post[tree.index(proposal.branch)] = conf
+        branch_lik = np.maximum(post, 0.0) ** s.proposal_power + s.proposal_floor
+        lik = branch_lik[self.branch_index]
+        bi = tree.index(proposal.branch)
+        on = self.branch_index == bi
+        s0 = float(proposal.insertion_depth) * tree[proposal.branch].length
+        along = np.exp(-0.5 * ((self.arclength[on] - s0) / s.depth_sigma_mm) ** 2)
+        lik[on] = lik[on] * (0.25 + along)
+        return np.asarray(lik / lik.max())
+
+    def observe_proposal(self, proposal: SemanticProposal) -> bool:
+        """Re-weight the belief by a proposal; False (nothing changed) when it has no
+        usable branch."""
+        lik = self.proposal_likelihood(proposal)
+        if lik is None:
+            return False
+        self._update(lik)
+        return True
+
+    def cost_likelihood(self, positions: FloatArray, costs: FloatArray) -> FloatArray:
+        """(P,) likelihood of every place given the registration cost at poses whose
+        positions (N, 3) mm lie near some places: ``exp(-(c - c_min) / temperature)``
+        with c the lowest cost within ``cost_radius_mm`` of the place; places with
+        no costed pose near them get the median of the costed places' likelihood
+        (no evidence either way). A cost that is flat along a tube (the trachea)
+        leaves the belief as it was; one that is sharp (a bifurcation) sharpens it."""
+        s = self.settings
+        pts = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        c = np.asarray(costs, dtype=np.float64).reshape(-1)
+        d2 = ((self.positions[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
+        near = d2 <= s.cost_radius_mm ** 2
+        covered = near.any(axis=1)
+        lik = np.ones(self.size)
+        if not covered.any():
+            return lik
+        best = np.where(near, c[None, :], np.inf).min(axis=1)
+        lik_cov = np.exp(-(best[covered] - float(c.min())) / max(s.cost_temperature, 1e-9))
+        lik[covered] = lik_cov
+        lik[~covered] = float(np.median(lik_cov))
+        return np.asarray(lik)
+
+    def observe_costs(self, positions: FloatArray, costs: FloatArray) -> None:
+        """Re-weight the belief by the registration cost at costed poses
+        (:meth:`cost_likelihood`)."""
+        self._update(self.cost_likelihood(positions, costs))
+
+    # -- reading it ----------------------------------------------------------------
+    def branch_probabilities(self) -> FloatArray:
+        """(B,) belief mass per branch (order of ``tree.names``)."""
+        return np.asarray(np.bincount(self.branch_index, weights=self.probability,
+                                      minlength=len(self.tree.names)), dtype=np.float64)
+
+    def branch(self) -> str:
+        """The branch of highest belief mass."""
+        return self.tree.names[int(np.argmax(self.branch_probabilities()))]
+
+    def mass_near(self, position: FloatArray, radius_mm: float) -> float:
+        """Belief mass of the places within ``radius_mm`` of ``position``."""
+        d = np.linalg.norm(self.positions - np.asarray(position, dtype=np.float64)[None], axis=1)
+        return float(self.probability[d <= radius_mm].sum())
+
+    def modes(self, count: int, separation_mm: float) -> list[int]:
+        """Indices of up to ``count`` places of highest belief, at least
+        ``separation_mm`` apart, best first."""
+        order = np.argsort(-self.probability)
+        chosen: list[int] = []
+        for i in order[: max(count * 50, 200)]:
+            if all(np.linalg.norm(self.positions[i] - self.positions[j]) >= separation_mm
+                   for j in chosen):
+                chosen.append(int(i))
+                if len(chosen) == count:
+                    break
+        return chosen
+
+    def place_log_prior(self, positions: FloatArray) -> FloatArray:
+        """(N,) log belief of the place nearest each of (N, 3) positions (mm)."""
+        pts = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        d2 = ((pts[:, None, :] - self.positions[None, :, :]) ** 2).sum(axis=2)
+        # a small neighbourhood, not the single nearest place: robust to the spacing
+        k = np.exp(-0.5 * d2 / self.settings.spacing ** 2)
+        mass = (k * self.probability[None, :]).sum(axis=1) / np.maximum(k.sum(axis=1), 1e-12)
+        return np.asarray(np.log(np.maximum(mass, 1e-300)))

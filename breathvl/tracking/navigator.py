@@ -1,0 +1,304 @@
+"""The tracker we ship (method ``navigator``): several pose hypotheses kept inside
+the lumen, weighted by the registration cost and by a belief over places that lives
+through time.
+
+Per frame:
+
+1. the place belief (:class:`~breathvl.tracking.belief.PlaceBelief`) is advanced by
+   one frame of motion; a semantic proposal, when one arrived, re-weights it (it
+   never moves the pose by itself);
+2. candidates: every hypothesis where it was and where its velocity takes it; on a
+   frame with a proposal, or while lost, hypotheses *re-injected* at the belief's
+   strongest places that no hypothesis covers (on the centerline, looking along
+   it, at several rolls);
+3. every candidate is costed in one call (:meth:`Registrar.register_hypotheses`),
+   with the belief as an extra cost (``-belief_weight · log belief``); the best
+   ``refine`` are refined by the lockstep compass search;
+4. the refined poses become the new hypotheses; the reported pose is the one of
+   lowest cost + belief cost; the belief is re-weighted by their positions;
+5. the tracking state and confidence (:mod:`breathvl.tracking.quality`) come from
+   the belief mass around the reported pose and the hypotheses' spread, with
+   hysteresis between ``lost`` and recovered.
+
+Each part has an ablation switch in :class:`NavigatorSettings`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from breathvl.airway.tree import CenterlineTree
+from breathvl.geometry import Pose
+from breathvl.perception.base import DepthResponse, LandmarkDetection
+from breathvl.registration.stage import Registrar
+from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.belief import BeliefSettings, PlaceBelief
+from breathvl.tracking.quality import TrackingQuality, TrackingState
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class NavigatorSettings:
+    """Parameters and ablation switches of the ``navigator`` method.
+
+    Attributes:
+        use_belief: part 1: the place belief (off: no belief cost, no re-injection
+            from it; proposals re-inject at their own branch and depth).
+        hypotheses: part 2: hypotheses kept from frame to frame (1 = a single one).
+        refine: candidates refined per frame.
+        max_evaluations: compass-search budget per refined candidate.
+        belief_weight: weight of ``-log belief`` in the candidates' cost.
+        inject_modes: belief places re-injected on a proposal frame (or while lost).
+        inject_rolls: rolls tried per re-injected place.
+        inject_separation_mm: a place within this distance of a hypothesis is not
+            re-injected.
+        belief_places: the belief's strongest places costed every frame (at the
+            reported roll), at least ``place_separation_mm`` apart: the
+            registration's evidence about the belief, and candidates.
+        belief_from_registration: the costs re-weight the belief (off: the belief
+            hears only the semantic loop).
+        rotation_weight: extra cost per rad² of rotation from the last reported
+            pose (the scope's roll is continuous; a round lumen does not show it).
+        velocity_gain: smoothing of each hypothesis' velocity (0 = no velocity).
+        cost_temperature: hypothesis weight ``exp(-Δcost / cost_temperature)``.
+        confident_radius_mm: the confidence is the belief mass within this radius of
+            the reported position.
+        lost_below, found_above: the confidence below which the track is declared
+            lost, and above which a lost track is declared found again.
+        uncertain_below: a found track with a confidence below this, or a spread
+            above ``uncertain_spread_mm``, is ``uncertain``.
+        belief: the place belief's settings.
+    """
+
+    use_belief: bool = True
+    hypotheses: int = 3
+    refine: int = 2
+    max_evaluations: int = 40
+    belief_weight: float = 0.02
+    inject_modes: int = 2
+    inject_rolls: int = 8
+    inject_separation_mm: float = 6.0
+    belief_places: int = 12
+    place_separation_mm: float = 4.0
+    belief_from_registration: bool = True
+    rotation_weight: float = 0.005
+    velocity_gain: float = 0.5
+    cost_temperature: float = 0.02
+    confident_radius_mm: float = 6.0
+    lost_below: float = 0.15
+    found_above: float = 0.35
+    uncertain_below: float = 0.5
+    uncertain_spread_mm: float = 5.0
+    belief: BeliefSettings = field(default_factory=BeliefSettings)
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One pose hypothesis: camera-to-CT pose (mm), velocity (mm per frame, CT
+    frame), weight, and the weighted FAM cost of its last registration."""
+
+    pose: Pose
+    velocity: FloatArray
+    weight: float
+    cost: float
+
+
+@dataclass(frozen=True)
+class NavigatorStep:
+    """What one frame of the navigator gave: the reported pose and its cost, the
+    quality, and the number of poses costed."""
+
+    pose: Pose
+    cost: float
+    quality: TrackingQuality
+    evaluations: int
+
+
+class Navigator:
+    """The multi-hypothesis state of one session.
+
+    Args:
+        tree: the patient's centerline tree.
+        start: the first hypothesis (the session's start pose).
+        settings: see :class:`NavigatorSettings`.
+        known_start: the start is known (a navigation UI passed it): the belief
+            starts concentrated there instead of spread over the root branch.
+    """
+
+    def __init__(self, tree: CenterlineTree, start: Pose,
+                 settings: NavigatorSettings | None = None, known_start: bool = False) -> None:
+        self.tree = tree
+        self.settings = s = settings or NavigatorSettings()
+        self.belief = PlaceBelief(tree, s.belief)
+        if known_start:
+            self.belief.concentrate(start.position)
+        self.hypotheses: list[Hypothesis] = [Hypothesis(start, np.zeros(3), 1.0, np.inf)]
+        self.lost = not known_start
+        self.frames = 0
+
+    # -- candidates ----------------------------------------------------------------
+    def _injected(self, places: Sequence[int], up: FloatArray, rolls: int) -> list[Pose]:
+        """Poses at belief places: on the centerline, looking distally, image-up as
+        close to ``up`` as the view allows, at ``rolls`` rolls (the first: no roll)."""
+        b = self.belief
+        out = []
+        angles = np.arange(rolls) * (2 * np.pi / max(1, rolls))
+        for i in places:
+            name = self.tree.names[int(b.branch_index[i])]
+            fwd = self.tree.tangent_at_depth(name, float(b.depth[i]))
+            base = Pose.look_at(b.positions[i], fwd, up)
+            for a in angles:
+                out.append(Pose(base.rotation @ Rotation.from_rotvec([0, 0, a]).as_matrix(),
+                                base.position))
+        return out
+
+    def _inject_places(self, proposal: SemanticProposal | None) -> list[int]:
+        s = self.settings
+        b = self.belief
+        if s.use_belief:
+            places = b.modes(s.inject_modes + len(self.hypotheses), s.inject_separation_mm)
+        elif proposal is not None and proposal.branch is not None and proposal.branch in self.tree:
+            bi = self.tree.index(proposal.branch)
+            on = np.flatnonzero(b.branch_index == bi)
+            places = [int(on[np.argmin(np.abs(b.depth[on] - proposal.insertion_depth))])]
+        else:
+            return []
+        held = np.stack([h.pose.position for h in self.hypotheses])
+        free = [i for i in places
+                if np.min(np.linalg.norm(held - b.positions[i][None], axis=1))
+                >= s.inject_separation_mm]
+        return free[: s.inject_modes]
+
+    # -- the step ------------------------------------------------------------------
+    def step(self, registrar: Registrar, depth: NDArray[np.floating], response: DepthResponse,
+             landmarks: Sequence[LandmarkDetection],
+             proposal: SemanticProposal | None) -> NavigatorStep:
+        """Track one frame whose depth estimate has structure."""
+        s = self.settings
+        b = self.belief
+        self.frames += 1
+        if s.use_belief:
+            b.predict(1)
+            if proposal is not None:
+                b.observe_proposal(proposal)
+        cands: list[Pose] = []
+        owner: list[int] = []
+        for k, h in enumerate(self.hypotheses):
+            cands.append(h.pose)
+            owner.append(k)
+            if np.any(h.velocity):
+                cands.append(Pose(h.pose.rotation, h.pose.position + h.velocity))
+                owner.append(k)
+        if s.use_belief and s.belief_places > 0:
+            # the belief's strongest places, at the reported pose's roll: their cost is
+            # the registration's evidence about the places, and they re-inject
+            up = -self.hypotheses[0].pose.rotation[:, 1]
+            extra = self._injected(b.modes(s.belief_places, s.place_separation_mm), up,
+                                   rolls=1)
+            cands.extend(extra)
+            owner.extend([-1] * len(extra))
+        if proposal is not None or self.lost:
+            up = -self.hypotheses[0].pose.rotation[:, 1]
+            extra = self._injected(self._inject_places(proposal), up, rolls=s.inject_rolls)
+            cands.extend(extra)
+            owner.extend([-1] * len(extra))
+        positions = np.stack([c.position for c in cands])
+        prior = np.zeros(len(cands))
+        if s.use_belief:
+            log_p = b.place_log_prior(positions)
+            prior = -s.belief_weight * (log_p - log_p.max())
+        if s.rotation_weight > 0:
+            last = self.hypotheses[0].pose.rotation
+            angles = np.array([_angle(last, c.rotation) for c in cands])
+            prior = prior + s.rotation_weight * angles ** 2
+        scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
+                                               refine=min(s.refine, len(cands)),
+                                               max_evaluations=s.max_evaluations)
+        # the new hypotheses: refined first, then the best unrefined ones
+        chosen: list[tuple[Pose, float, float, int]] = []
+        for idx, r in zip(scored.refined_index, scored.refined, strict=True):
+            chosen.append((r.pose, r.cost, float(prior[idx]), owner[idx]))
+        evaluations = len(cands) + sum(r.evaluations for r in scored.refined)
+        order = np.argsort(scored.costs + prior, kind="stable")
+        for idx in order:
+            if len(chosen) >= s.hypotheses:
+                break
+            if idx in scored.refined_index:
+                continue
+            p = cands[idx]
+            if min(np.linalg.norm(p.position - c[0].position) for c in chosen) < 1.0:
+                continue
+            chosen.append((p, float(scored.costs[idx]), float(prior[idx]), owner[int(idx)]))
+        chosen = chosen[: max(1, s.hypotheses)]
+        total = np.array([c[1] + c[2] for c in chosen])
+        best = int(np.argmin(total))
+        weights = np.exp(-(total - total.min()) / max(s.cost_temperature, 1e-9))
+        weights = weights / weights.sum()
+        new: list[Hypothesis] = []
+        for (pose, cost, _, k), w in zip(chosen, weights, strict=True):
+            velocity = np.zeros(3)
+            if k >= 0 and s.velocity_gain > 0:
+                old = self.hypotheses[k]
+                velocity = (1 - s.velocity_gain) * old.velocity + s.velocity_gain * (
+                    pose.position - old.pose.position)
+            new.append(Hypothesis(pose, velocity, float(w), cost))
+        new.insert(0, new.pop(best))
+        self.hypotheses = new
+        reported = new[0]
+        pts = np.stack([h.pose.position for h in new])
+        wts = np.array([h.weight for h in new])
+        quality = self._quality(reported.pose, pts, wts)
+        if s.use_belief and s.belief_from_registration:
+            costed = [c.position for c in cands] + [r.pose.position for r in scored.refined]
+            costs = np.concatenate([scored.costs, [r.cost for r in scored.refined]])
+            b.observe_costs(np.stack(costed), costs)
+        return NavigatorStep(reported.pose, reported.cost, quality, evaluations)
+
+    def hold(self) -> TrackingQuality:
+        """A frame that is not registered (no structure, a stage unavailable): the
+        belief diffuses, the pose is held; returns the quality of the held pose."""
+        if self.settings.use_belief:
+            self.belief.predict(1)
+        pts = np.stack([h.pose.position for h in self.hypotheses])
+        wts = np.array([h.weight for h in self.hypotheses])
+        return self._quality(self.hypotheses[0].pose, pts, wts)
+
+    def _quality(self, pose: Pose, positions: FloatArray, weights: FloatArray) -> TrackingQuality:
+        s = self.settings
+        spread = float(np.sqrt(np.sum(weights * np.sum((positions - pose.position) ** 2, axis=1))
+                               / max(float(weights.sum()), 1e-12)))
+        if s.use_belief:
+            confidence = self.belief.mass_near(pose.position, s.confident_radius_mm)
+        else:
+            confidence = float(weights[0])
+        if self.lost:
+            self.lost = confidence < s.found_above
+        else:
+            self.lost = confidence < s.lost_below
+        if self.lost:
+            state = TrackingState.LOST
+        elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm:
+            state = TrackingState.UNCERTAIN
+        else:
+            state = TrackingState.TRACKING
+        return TrackingQuality(state, confidence, spread)
+
+    def branch(self) -> str:
+        """The branch the motion context is built from: the belief's (or, without
+        one, the reported pose's)."""
+        if self.settings.use_belief:
+            return self.belief.branch()
+        names, _ = self.tree.locate(self.hypotheses[0].pose.position[None, :])
+        return names[0]
+
+
+def _angle(r_a: FloatArray, r_b: FloatArray) -> float:
+    """Angle (rad) of the rotation between two rotation matrices."""
+    c = (float(np.trace(r_a.T @ r_b)) - 1.0) / 2.0
+    return float(np.arccos(min(1.0, max(-1.0, c))))
