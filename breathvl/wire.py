@@ -307,7 +307,8 @@ def proposal_to_proto(p: SemanticProposal) -> pb.SemanticProposal:
         landmarks=[pb.ProposedLandmark(name=lm.name, x=lm.x, y=lm.y) for lm in p.landmarks],
         description=p.description, confidence=p.confidence, frame=p.frame,
         latency_ms=p.latency_ms, backend=p.backend, rejected=p.rejected or "",
-        branch_posterior=posterior or {}, has_branch_posterior=posterior is not None)
+        branch_posterior=posterior or {}, has_branch_posterior=posterior is not None,
+        branch_insertion_depth=p.branch_insertion_depth or {})
 
 
 def proposal_from_proto(msg: pb.SemanticProposal) -> SemanticProposal:
@@ -317,7 +318,9 @@ def proposal_from_proto(msg: pb.SemanticProposal) -> SemanticProposal:
         landmarks=tuple(ProposedLandmark(lm.name, lm.x, lm.y) for lm in msg.landmarks),
         description=msg.description, confidence=msg.confidence, frame=int(msg.frame),
         latency_ms=msg.latency_ms, backend=msg.backend, rejected=msg.rejected or None,
-        branch_posterior=dict(msg.branch_posterior) if msg.has_branch_posterior else None)
+        branch_posterior=dict(msg.branch_posterior) if msg.has_branch_posterior else None,
+        branch_insertion_depth=(dict(msg.branch_insertion_depth) if msg.has_branch_posterior
+                                else None))
 
 
 # -- tracking quality and the session's start ---------------------------------------

@@ -90,7 +90,7 @@ def _start(args: argparse.Namespace) -> StartHint | None:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from breathvl.tracking.methods import METHODS
+    from breathvl.tracking.methods import DEFAULT_METHOD, METHODS
 
     tr = sub.add_parser(
         "track", help="track a case's video: poses.tum, frames.jsonl, metrics.json",
@@ -98,8 +98,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                     "airway.ply, centerline.json and video.mp4 only; when the case has "
                     "ground truth, metrics.json is written too.")
     tr.add_argument("--case", type=Path, required=True, help="case folder")
-    tr.add_argument("--method", choices=list(METHODS), default="breath-vl",
-                    help="tracking method (default breath-vl)")
+    tr.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
+                    help=f"tracking method (default {DEFAULT_METHOD}, the shipped tracker; "
+                         "breath-vl is the paper's method)")
     tr.add_argument("--out", type=Path, required=True, help="result folder")
     _add_track_options(tr)
     tr.add_argument("--base-url", default=None,

@@ -14,8 +14,10 @@ and the method has ``"by_tracking_state": {STATE: {"frames": total over cases,
 "fraction", "trans_mean_mm", "trans_median_mm": means over the cases (those with
 frames in that state for the errors)}}``. ``fps`` is frames tracked per second of
 wall time over all cases (the semantic backend included, since replay runs it
-in line). The variant ``semantic-only/no-context`` is ``semantic-only`` with the
-motion context switched off (the ablation of the paper's Table 4).
+in line). Variants are a method with one part switched off (:data:`ABLATIONS`):
+``semantic-only/no-context`` is ``semantic-only`` with the motion context switched
+off (the ablation of the paper's Table 4); ``navigator/<part>`` is the shipped
+tracker with one of its parts off, one row each.
 ``OUT/bench.md`` holds the same numbers as Markdown tables; tracked results are
 kept in ``OUT/results/<method>/<case>/``.
 """
@@ -25,7 +27,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -33,11 +35,34 @@ from typing import Any
 from breathvl.io.case import TRACKING_STATES
 from breathvl.metrics.evaluate import METRIC_KEYS, aggregate_metrics
 from breathvl.metrics.summary import summarize_values
+from breathvl.registration.cost import CostWeights
 from breathvl.tracking.run import TrackOptions, track_case
 
 NO_CONTEXT = "/no-context"
 STAGES = ("perception", "registration", "semantic", "frame")
 
+
+def _navigator(opts: TrackOptions, **changes: Any) -> TrackOptions:
+    nav = replace(opts.settings.navigator, **changes)
+    return replace(opts, settings=replace(opts.settings, navigator=nav))
+
+
+ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
+    "no-context": lambda o: replace(o, settings=replace(o.settings, use_motion_context=False)),
+    "no-belief": lambda o: _navigator(o, use_belief=False),
+    "one-hypothesis": lambda o: _navigator(o, hypotheses=1, refine=1, belief_places=0),
+    "paper-cost": lambda o: _navigator(o, weights=CostWeights()),
+    "no-lumen-roll": lambda o: _navigator(o, lumen_roll=False),
+}
+"""``variant -> options with that part off``: ``no-context`` (the backend gets no
+motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
+their own branch), ``one-hypothesis`` (part 2: one hypothesis, refined alone),
+``paper-cost`` (part 4: the paper's FAM weights instead of the navigator's cost),
+``no-lumen-roll`` (part 3: no roll and child from the lumens)."""
+
+NAVIGATOR_ABLATIONS = ("no-belief", "one-hypothesis", "no-lumen-roll", "paper-cost",
+                       "no-context")
+"""The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 
 def _machine() -> dict[str, Any]:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
@@ -62,8 +87,10 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
 
     Args:
         case_dirs: case folders with ground truth.
-        methods: method names; with ``ablate_context`` and ``semantic-only`` among
-            them, ``semantic-only/no-context`` is added.
+        methods: method names, or ``method/variant`` (:data:`ABLATIONS`); with
+            ``ablate_context``, ``semantic-only/no-context`` follows
+            ``semantic-only`` and the :data:`NAVIGATOR_ABLATIONS` follow
+            ``navigator``.
         options: common tracking options (the method is replaced per run).
     """
     base = options or TrackOptions()
@@ -71,13 +98,22 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
     runs = list(methods)
     if ablate_context and "semantic-only" in runs:
         runs.insert(runs.index("semantic-only") + 1, "semantic-only" + NO_CONTEXT)
+    if ablate_context and "navigator" in runs:
+        at = runs.index("navigator") + 1
+        runs[at:at] = [f"navigator/{a}" for a in NAVIGATOR_ABLATIONS
+                       if f"navigator/{a}" not in runs]
+    for run in runs:
+        _, _, variant = run.partition("/")
+        if variant and variant not in ABLATIONS:
+            raise ValueError(f"unknown variant {variant!r} in {run!r}; known: "
+                             f"{', '.join(ABLATIONS)}")
     report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
                               "methods": {}}
     for run in runs:
         method, _, variant = run.partition("/")
         opts = replace(base, method=method)
-        if variant == "no-context":
-            opts = replace(opts, settings=replace(opts.settings, use_motion_context=False))
+        if variant:
+            opts = ABLATIONS[variant](opts)
         per_case: dict[str, Any] = {}
         stages: dict[str, list[float]] = {s: [] for s in STAGES}
         frames, wall = 0, 0.0

@@ -219,12 +219,18 @@ def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pos
     while active.any():
         owners, cands = [], []
         for i in np.flatnonzero(active):
+            room = max_evaluations - int(evaluations[i])
+            if room <= 0:
+                active[i] = False
+                continue
             c = x[i] + axes * steps[i]
             if np.any(momentum[i]):
                 c = np.vstack([c, x[i] + 2.0 * momentum[i]])
-            c = np.clip(c, -bound, bound)[: max_evaluations - int(evaluations[i])]
+            c = np.clip(c, -bound, bound)[:room]
             owners.append(np.full(len(c), i))
             cands.append(c)
+        if not cands:
+            break
         own = np.concatenate(owners)
         cand = np.concatenate(cands)
         r_all = np.empty((len(cand), 3, 3))

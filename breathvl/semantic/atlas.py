@@ -376,6 +376,7 @@ class AtlasBackend:
         else:  # every entry of the branch pruned: the prior alone chose it
             p = 0.5
         top = int(best[0])
+        posterior, depths = self._frame_evidence(m)
         landmarks = self._landmarks(name, self.entry_pose(top, int(m.roll_index[top])))
         ahead = ", ".join(lm.name for lm in landmarks[:3])
         description = f"In {name} at {p:.0%} of its length; " + (
@@ -384,15 +385,26 @@ class AtlasBackend:
             branch=name, insertion_depth=p, landmarks=tuple(landmarks),
             description=description, confidence=float(m.posterior[bi]), frame=frame_index,
             latency_ms=(time.perf_counter() - t0) * 1e3, backend=NAME,
-            branch_posterior=self._frame_posterior(m))
+            branch_posterior=posterior, branch_insertion_depth=depths)
 
-    def _frame_posterior(self, m: AtlasMatch) -> dict[str, float]:
-        """The posterior over branches given the frame alone (uniform prior: the
-        normalized branch likelihood), branches at or above ``POSTERIOR_FLOOR``."""
+    def _frame_evidence(self, m: AtlasMatch) -> tuple[dict[str, float], dict[str, float]]:
+        """``branch_posterior``: the posterior over branches given the frame alone
+        (uniform prior: the normalized branch likelihood), branches at or above
+        ``POSTERIOR_FLOOR``; ``branch_insertion_depth``: for each of them the
+        likelihood-weighted mean depth of its ``top_k`` best entries."""
         lik = np.bincount(self._branch, weights=m.likelihood, minlength=len(self.tree))
         total = float(lik.sum())
         post = lik / total if total > 0 else np.full(len(lik), 1.0 / len(lik))
-        return {self.tree.names[i]: float(post[i]) for i in np.flatnonzero(post >= POSTERIOR_FLOOR)}
+        kept = np.flatnonzero(post >= POSTERIOR_FLOOR)
+        depth: dict[str, float] = {}
+        k = self.settings.top_k
+        for i in kept:
+            mine = np.flatnonzero(self._branch == i)
+            best = mine[np.argsort(-m.likelihood[mine])[:k]]
+            w = m.likelihood[best]
+            depth[self.tree.names[i]] = float(np.sum(w * self._depth[best]) / w.sum()) \
+                if float(w.sum()) > 0 else 0.5
+        return {self.tree.names[i]: float(post[i]) for i in kept}, depth
 
     def _landmarks(self, branch: str, pose: Pose) -> list[ProposedLandmark]:
         """Branches visible from ``pose`` other than ``branch`` and its ancestors whose

@@ -59,6 +59,9 @@ class SemanticProposal:
             answer with the context's prior. Branches below
             :data:`POSTERIOR_FLOOR` are left out, so the values may sum to slightly
             less than 1.
+        branch_insertion_depth: for the branches of ``branch_posterior``, where
+            along each the frame matches best (normalized insertion depth), when
+            the backend says (the atlas); None otherwise.
     """
 
     branch: str | None
@@ -71,6 +74,7 @@ class SemanticProposal:
     backend: str
     rejected: str | None = None
     branch_posterior: dict[str, float] | None = None
+    branch_insertion_depth: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "landmarks", tuple(self.landmarks))
@@ -84,6 +88,11 @@ class SemanticProposal:
             object.__setattr__(self, "branch", None)
             object.__setattr__(self, "confidence", 0.0)
             object.__setattr__(self, "branch_posterior", None)
+            object.__setattr__(self, "branch_insertion_depth", None)
+        if self.branch_insertion_depth is not None:
+            object.__setattr__(self, "branch_insertion_depth", {
+                str(k): min(1.0, max(0.0, float(v)))
+                for k, v in self.branch_insertion_depth.items()})
 
     @staticmethod
     def rejection(reason: str, frame: int, latency_ms: float, backend: str,
@@ -101,7 +110,9 @@ class SemanticProposal:
                 "frame": int(self.frame), "latency_ms": float(self.latency_ms),
                 "backend": self.backend, "rejected": self.rejected,
                 "branch_posterior": None if self.branch_posterior is None
-                else dict(self.branch_posterior)}
+                else dict(self.branch_posterior),
+                "branch_insertion_depth": None if self.branch_insertion_depth is None
+                else dict(self.branch_insertion_depth)}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> SemanticProposal:
@@ -111,4 +122,5 @@ class SemanticProposal:
             description=str(d.get("description", "")),
             confidence=float(d.get("confidence", 0.0)), frame=int(d["frame"]),
             latency_ms=float(d.get("latency_ms", 0.0)), backend=str(d.get("backend", "")),
-            rejected=d.get("rejected"), branch_posterior=d.get("branch_posterior"))
+            rejected=d.get("rejected"), branch_posterior=d.get("branch_posterior"),
+            branch_insertion_depth=d.get("branch_insertion_depth"))

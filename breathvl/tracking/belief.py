@@ -65,7 +65,7 @@ class BeliefSettings:
     depth_sigma_mm: float = 6.0
     position_sigma_mm: float = 4.0
     cost_radius_mm: float = 3.0
-    cost_temperature: float = 0.01
+    cost_temperature: float = 0.1
 
 
 class PlaceBelief:
@@ -156,6 +156,11 @@ class PlaceBelief:
             p = (1.0 - floor) * (self._transition.T @ p) + floor / self.size
         self.probability = p / p.sum()
 
+    def flatten(self, fraction: float) -> None:
+        """Mix ``fraction`` of uniform belief in (a lost tracker's: any place again)."""
+        f = min(1.0, max(0.0, float(fraction)))
+        self.probability = (1.0 - f) * self.probability + f / self.size
+
     def _update(self, likelihood: FloatArray) -> None:
         p = self.probability * likelihood
         total = float(p.sum())
@@ -181,11 +186,15 @@ class PlaceBelief:
             post[tree.index(proposal.branch)] = conf
         branch_lik = np.maximum(post, 0.0) ** s.proposal_power + s.proposal_floor
         lik = branch_lik[self.branch_index]
-        bi = tree.index(proposal.branch)
-        on = self.branch_index == bi
-        s0 = float(proposal.insertion_depth) * tree[proposal.branch].length
-        along = np.exp(-0.5 * ((self.arclength[on] - s0) / s.depth_sigma_mm) ** 2)
-        lik[on] = lik[on] * (0.25 + along)
+        depths = dict(proposal.branch_insertion_depth or {})
+        depths.setdefault(proposal.branch, proposal.insertion_depth)
+        for name, p in depths.items():
+            if name not in tree:
+                continue
+            on = self.branch_index == tree.index(name)
+            s0 = float(p) * tree[name].length
+            along = 0.25 + np.exp(-0.5 * ((self.arclength[on] - s0) / s.depth_sigma_mm) ** 2)
+            lik[on] = lik[on] * (along / along.mean())  # reshapes along the branch only
         return np.asarray(lik / lik.max())
 
     def observe_proposal(self, proposal: SemanticProposal) -> bool:

@@ -32,12 +32,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from breathvl.airway.tree import CenterlineTree
-from breathvl.geometry import Pose
+from breathvl.airway.map import AirwayMap
+from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
+from breathvl.perception.lumens import Lumen
+from breathvl.registration.cost import CostWeights
 from breathvl.registration.stage import Registrar
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.belief import BeliefSettings, PlaceBelief
+from breathvl.tracking.lumen_roll import fit_roll
 from breathvl.tracking.quality import TrackingQuality, TrackingState
 
 FloatArray = NDArray[np.float64]
@@ -73,6 +76,20 @@ class NavigatorSettings:
             lost, and above which a lost track is declared found again.
         uncertain_below: a found track with a confidence below this, or a spread
             above ``uncertain_spread_mm``, is ``uncertain``.
+        relocalize_branches: while lost, candidates at the proposal's this many
+            most likely branches (at their insertion depths), anywhere in the tree.
+        relocalize_spread: while lost, this fraction of the belief is spread
+            uniformly every frame, so that the proposals can move it anywhere.
+        fit_cost, fit_scale: the fit of the reported pose (:meth:`Navigator.fit`),
+            a factor of the confidence.
+        lumen_roll: part 3: roll and child from the detected lumens
+            (:mod:`breathvl.tracking.lumen_roll`): the reported pose rolled as
+            they say is a candidate of the next frame, when the fit's mean angular
+            residual is below ``lumen_roll_residual`` rad and the roll at least
+            ``lumen_roll_min`` rad.
+        weights: the registration cost (None = the method's: depth, a weak
+            centerline prior and the lumen barrier; ``CostWeights()`` = the
+            paper's, the cost ablation).
         belief: the place belief's settings.
     """
 
@@ -95,6 +112,14 @@ class NavigatorSettings:
     found_above: float = 0.35
     uncertain_below: float = 0.5
     uncertain_spread_mm: float = 5.0
+    relocalize_branches: int = 3
+    relocalize_spread: float = 0.3
+    fit_cost: float = 0.01
+    fit_scale: float = 0.02
+    lumen_roll: bool = True
+    lumen_roll_residual: float = 0.2
+    lumen_roll_min: float = 0.17
+    weights: CostWeights | None = None
     belief: BeliefSettings = field(default_factory=BeliefSettings)
 
 
@@ -124,16 +149,18 @@ class Navigator:
     """The multi-hypothesis state of one session.
 
     Args:
-        tree: the patient's centerline tree.
+        amap, intrinsics: the patient's map and the scope's camera.
         start: the first hypothesis (the session's start pose).
         settings: see :class:`NavigatorSettings`.
         known_start: the start is known (a navigation UI passed it): the belief
             starts concentrated there instead of spread over the root branch.
     """
 
-    def __init__(self, tree: CenterlineTree, start: Pose,
+    def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, start: Pose,
                  settings: NavigatorSettings | None = None, known_start: bool = False) -> None:
-        self.tree = tree
+        self.amap = amap
+        self.intrinsics = intrinsics
+        self.tree = tree = amap.tree
         self.settings = s = settings or NavigatorSettings()
         self.belief = PlaceBelief(tree, s.belief)
         if known_start:
@@ -141,6 +168,7 @@ class Navigator:
         self.hypotheses: list[Hypothesis] = [Hypothesis(start, np.zeros(3), 1.0, np.inf)]
         self.lost = not known_start
         self.frames = 0
+        self._rolled: Pose | None = None
 
     # -- candidates ----------------------------------------------------------------
     def _injected(self, places: Sequence[int], up: FloatArray, rolls: int) -> list[Pose]:
@@ -158,9 +186,31 @@ class Navigator:
                                 base.position))
         return out
 
+    def _proposal_places(self, proposal: SemanticProposal, count: int) -> list[int]:
+        """The places a proposal alone points at: its ``count`` most likely branches
+        (its answer first), each at its insertion depth."""
+        b = self.belief
+        ranked: list[str] = [proposal.branch] if proposal.branch is not None and \
+            proposal.branch in self.tree else []
+        post = proposal.branch_posterior or {}
+        ranked += [n for n, _ in sorted(post.items(), key=lambda kv: -kv[1])
+                   if n in self.tree and n not in ranked]
+        depths = dict(proposal.branch_insertion_depth or {})
+        depths.setdefault(str(proposal.branch), proposal.insertion_depth)
+        out = []
+        for name in ranked[:count]:
+            on = np.flatnonzero(b.branch_index == self.tree.index(name))
+            out.append(int(on[np.argmin(np.abs(b.depth[on] - depths.get(name, 0.5)))]))
+        return out
+
     def _inject_places(self, proposal: SemanticProposal | None) -> list[int]:
         s = self.settings
         b = self.belief
+        if s.use_belief and self.lost and proposal is not None and proposal.branch is not None:
+            # lost: relocalize over the whole tree from the proposal itself
+            places = self._proposal_places(proposal, s.relocalize_branches)
+            places += b.modes(s.inject_modes, s.inject_separation_mm)
+            return places
         if s.use_belief:
             places = b.modes(s.inject_modes + len(self.hypotheses), s.inject_separation_mm)
         elif proposal is not None and proposal.branch is not None and proposal.branch in self.tree:
@@ -177,14 +227,17 @@ class Navigator:
 
     # -- the step ------------------------------------------------------------------
     def step(self, registrar: Registrar, depth: NDArray[np.floating], response: DepthResponse,
-             landmarks: Sequence[LandmarkDetection],
-             proposal: SemanticProposal | None) -> NavigatorStep:
-        """Track one frame whose depth estimate has structure."""
+             landmarks: Sequence[LandmarkDetection], proposal: SemanticProposal | None,
+             lumens: Sequence[Lumen] = ()) -> NavigatorStep:
+        """Track one frame whose depth estimate has structure; ``lumens``: the
+        frame's tracked lumens, for the roll from the lumens (part 3)."""
         s = self.settings
         b = self.belief
         self.frames += 1
         if s.use_belief:
             b.predict(1)
+            if self.lost:
+                b.flatten(s.relocalize_spread)
             if proposal is not None:
                 b.observe_proposal(proposal)
         cands: list[Pose] = []
@@ -195,6 +248,10 @@ class Navigator:
             if np.any(h.velocity):
                 cands.append(Pose(h.pose.rotation, h.pose.position + h.velocity))
                 owner.append(k)
+        if self._rolled is not None:
+            cands.append(self._rolled)
+            owner.append(0)
+            self._rolled = None
         if s.use_belief and s.belief_places > 0:
             # the belief's strongest places, at the reported pose's roll: their cost is
             # the registration's evidence about the places, and they re-inject
@@ -232,12 +289,13 @@ class Navigator:
             if idx in scored.refined_index:
                 continue
             p = cands[idx]
-            if min(np.linalg.norm(p.position - c[0].position) for c in chosen) < 1.0:
+            if chosen and min(np.linalg.norm(p.position - c[0].position) for c in chosen) < 1.0:
                 continue
             chosen.append((p, float(scored.costs[idx]), float(prior[idx]), owner[int(idx)]))
+        chosen.sort(key=lambda c: c[1] + c[2])  # stable: the refined first among equals
         chosen = chosen[: max(1, s.hypotheses)]
         total = np.array([c[1] + c[2] for c in chosen])
-        best = int(np.argmin(total))
+        best = 0
         weights = np.exp(-(total - total.min()) / max(s.cost_temperature, 1e-9))
         weights = weights / weights.sum()
         new: list[Hypothesis] = []
@@ -253,12 +311,31 @@ class Navigator:
         reported = new[0]
         pts = np.stack([h.pose.position for h in new])
         wts = np.array([h.weight for h in new])
-        quality = self._quality(reported.pose, pts, wts)
+        quality = self._quality(reported.pose, pts, wts, reported.cost)
+        if s.lumen_roll and lumens:
+            self._rolled = self._roll_from_lumens(reported.pose, lumens)
         if s.use_belief and s.belief_from_registration:
             costed = [c.position for c in cands] + [r.pose.position for r in scored.refined]
             costs = np.concatenate([scored.costs, [r.cost for r in scored.refined]])
             b.observe_costs(np.stack(costed), costs)
         return NavigatorStep(reported.pose, reported.cost, quality, evaluations)
+
+    def _roll_from_lumens(self, pose: Pose, lumens: Sequence[Lumen]) -> Pose | None:
+        """The pose rolled as the lumens say (:func:`fit_roll` against the visible
+        children of the pose's branch), a candidate for the next frame; None when
+        the lumens do not say, or agree already."""
+        s = self.settings
+        names, _ = self.tree.locate(pose.position[None, :])
+        children = set(self.tree.children(names[0]))
+        if len(children) < 2:
+            return None
+        exclude = {b.name for b in self.tree} - children
+        ahead = self.amap.visible_branches(pose, self.intrinsics, exclude=exclude)
+        fit = fit_roll(lumens, ahead, self.intrinsics)
+        if fit is None or fit.residual > s.lumen_roll_residual or \
+                abs(fit.roll) < s.lumen_roll_min:
+            return None
+        return fit.apply(pose)
 
     def hold(self) -> TrackingQuality:
         """A frame that is not registered (no structure, a stage unavailable): the
@@ -267,9 +344,20 @@ class Navigator:
             self.belief.predict(1)
         pts = np.stack([h.pose.position for h in self.hypotheses])
         wts = np.array([h.weight for h in self.hypotheses])
-        return self._quality(self.hypotheses[0].pose, pts, wts)
+        return self._quality(self.hypotheses[0].pose, pts, wts, self.hypotheses[0].cost)
 
-    def _quality(self, pose: Pose, positions: FloatArray, weights: FloatArray) -> TrackingQuality:
+    def fit(self, cost: float) -> float:
+        """How well the reported pose explains the frame, in [0, 1]: 1 up to a cost
+        of ``fit_cost``, then ``exp(-(cost - fit_cost) / fit_scale)``. On the
+        bench's phantoms the median position error is about 1 mm below a cost of
+        0.02 and 6-11 mm above it."""
+        s = self.settings
+        if not np.isfinite(cost):
+            return 1.0
+        return float(np.exp(-max(0.0, cost - s.fit_cost) / s.fit_scale))
+
+    def _quality(self, pose: Pose, positions: FloatArray, weights: FloatArray,
+                 cost: float = float("nan")) -> TrackingQuality:
         s = self.settings
         spread = float(np.sqrt(np.sum(weights * np.sum((positions - pose.position) ** 2, axis=1))
                                / max(float(weights.sum()), 1e-12)))
@@ -277,6 +365,7 @@ class Navigator:
             confidence = self.belief.mass_near(pose.position, s.confident_radius_mm)
         else:
             confidence = float(weights[0])
+        confidence *= self.fit(cost)
         if self.lost:
             self.lost = confidence < s.found_above
         else:

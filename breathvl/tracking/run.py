@@ -30,7 +30,12 @@ from breathvl.perception.base import DepthEstimator, LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.semantic.backend import SemanticBackend
-from breathvl.tracking.methods import Method, get_method, semantic_backend_options
+from breathvl.tracking.methods import (
+    DEFAULT_METHOD,
+    Method,
+    get_method,
+    semantic_backend_options,
+)
 from breathvl.tracking.schedule import (
     LiveSchedule,
     ReplaySchedule,
@@ -68,7 +73,7 @@ class TrackOptions:
             start. UnknownBranch for a branch the case's map lacks.
     """
 
-    method: str = "breath-vl"
+    method: str = DEFAULT_METHOD
     live: bool = False
     every: int | None = None
     delay: int | None = None

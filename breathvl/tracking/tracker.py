@@ -216,8 +216,8 @@ class Tracker:
         if method.navigates:
             if registrar is None:
                 raise ValueError(f"method {method.name} needs a registrar")
-            self.navigator = Navigator(self.tree, self.state.pose, self.settings.navigator,
-                                       known_start=start is not None)
+            self.navigator = Navigator(amap, intrinsics, self.state.pose,
+                                       self.settings.navigator, known_start=start is not None)
 
     # -- helpers -----------------------------------------------------------------
     def _where(self, pose: Pose) -> tuple[str, float]:
@@ -321,8 +321,9 @@ class Tracker:
         except StageUnavailable as e:
             percept = None
             status = FrameStatus.stage_unavailable(e.stage)
+        lumens = []
         if percept is not None:
-            self.lumens.track(percept.lumens, frame.shape[:2])
+            lumens = self.lumens.track(percept.lumens, frame.shape[:2])
         timing["perception"] = (time.perf_counter() - t0) * 1000.0
         t1 = time.perf_counter()
         cost: float | None = None
@@ -331,7 +332,8 @@ class Tracker:
         if status == OK:
             assert percept is not None
             try:
-                step = nav.step(self.registrar, percept.depth, percept.response, (), used)
+                step = nav.step(self.registrar, percept.depth, percept.response, (), used,
+                                lumens)
                 pose, cost, quality = step.pose, step.cost, step.quality
             except StageUnavailable as e:
                 status = FrameStatus.stage_unavailable(e.stage)
@@ -442,6 +444,9 @@ def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
     registrar = None
     if method.registers:
         assert method.weights is not None, f"method {method.name} registers without weights"
-        registrar = LocalRegistrar(amap, intrinsics, method.weights, settings.registration)
+        weights = method.weights
+        if method.navigates and settings.navigator.weights is not None:
+            weights = settings.navigator.weights
+        registrar = LocalRegistrar(amap, intrinsics, weights, settings.registration)
     return Tracker(amap, intrinsics, method, LocalPerception(depth_estimator, landmark_detector),
                    registrar=registrar, schedule=schedule, settings=settings, start=start)

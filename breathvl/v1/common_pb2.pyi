@@ -141,8 +141,15 @@ class ProposedLandmark(_message.Message):
     def __init__(self, name: _Optional[str] = ..., x: _Optional[float] = ..., y: _Optional[float] = ...) -> None: ...
 
 class SemanticProposal(_message.Message):
-    __slots__ = ("branch", "insertion_depth", "landmarks", "description", "confidence", "frame", "latency_ms", "backend", "rejected", "branch_posterior", "has_branch_posterior")
+    __slots__ = ("branch", "insertion_depth", "landmarks", "description", "confidence", "frame", "latency_ms", "backend", "rejected", "branch_posterior", "has_branch_posterior", "branch_insertion_depth")
     class BranchPosteriorEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    class BranchInsertionDepthEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -160,6 +167,7 @@ class SemanticProposal(_message.Message):
     REJECTED_FIELD_NUMBER: _ClassVar[int]
     BRANCH_POSTERIOR_FIELD_NUMBER: _ClassVar[int]
     HAS_BRANCH_POSTERIOR_FIELD_NUMBER: _ClassVar[int]
+    BRANCH_INSERTION_DEPTH_FIELD_NUMBER: _ClassVar[int]
     branch: str
     insertion_depth: float
     landmarks: _containers.RepeatedCompositeFieldContainer[ProposedLandmark]
@@ -171,7 +179,8 @@ class SemanticProposal(_message.Message):
     rejected: str
     branch_posterior: _containers.ScalarMap[str, float]
     has_branch_posterior: bool
-    def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., landmarks: _Optional[_Iterable[_Union[ProposedLandmark, _Mapping]]] = ..., description: _Optional[str] = ..., confidence: _Optional[float] = ..., frame: _Optional[int] = ..., latency_ms: _Optional[float] = ..., backend: _Optional[str] = ..., rejected: _Optional[str] = ..., branch_posterior: _Optional[_Mapping[str, float]] = ..., has_branch_posterior: _Optional[bool] = ...) -> None: ...
+    branch_insertion_depth: _containers.ScalarMap[str, float]
+    def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., landmarks: _Optional[_Iterable[_Union[ProposedLandmark, _Mapping]]] = ..., description: _Optional[str] = ..., confidence: _Optional[float] = ..., frame: _Optional[int] = ..., latency_ms: _Optional[float] = ..., backend: _Optional[str] = ..., rejected: _Optional[str] = ..., branch_posterior: _Optional[_Mapping[str, float]] = ..., has_branch_posterior: _Optional[bool] = ..., branch_insertion_depth: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class CostWeights(_message.Message):
     __slots__ = ("depth", "landmarks", "centerline", "barrier")

@@ -22,7 +22,7 @@ from breathvl.registration.options import (
     OPTIMIZER_NAMES,
     RegistrationOptions,
 )
-from breathvl.tracking.methods import Method, get_method
+from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
 from breathvl.tracking.tracker import Tracker, TrackerSettings
 from breathvl.v1 import (
@@ -177,7 +177,7 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
     settings = downstream.settings
     patient_id = check_patient_id(msg.patient_id)
     try:
-        method = get_method(msg.method or "breath-vl")
+        method = get_method(msg.method or DEFAULT_METHOD)
     except BreathVLError as e:
         raise InvalidSession(f"method: {e}") from None
     if not msg.HasField("camera"):

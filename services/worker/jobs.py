@@ -20,6 +20,7 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job
 
 from breathvl.errors import BreathVLError
+from breathvl.tracking.methods import DEFAULT_METHOD
 from services.common.jobs import RESULT_FILES, JobPaths, is_job_id
 from services.worker.recovery import arm_retries, disarm_retries
 from services.worker.settings import WorkerSettings
@@ -60,7 +61,7 @@ def _strip(message: str, root: Path) -> str:
     return message.replace(f"{root}/", "").replace(str(root), ".")
 
 
-def track_job(job_id: str, method: str = "breath-vl",
+def track_job(job_id: str, method: str = DEFAULT_METHOD,
               data_dir: str | None = None) -> dict[str, Any]:
     """Track ``{data_dir}/jobs/{job_id}/case`` with ``method`` (replay schedule, the
     library's defaults: the same results as ``breathvl track``), write

@@ -31,7 +31,9 @@ from breathvl_client import __version__
 from breathvl_client.errors import ClientError, UsageError
 
 PATIENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
-METHODS = ("breath-vl", "fam", "depth-reg", "breath-vl-depth", "semantic-only")
+METHODS = ("navigator", "breath-vl", "fam", "depth-reg", "breath-vl-depth", "semantic-only")
+"""The gateway's tracking methods: ``navigator`` (the default, the shipped tracker)
+and the paper's five (``breath-vl`` is its method)."""
 
 
 def patient_id(value: str) -> str:
@@ -137,8 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--camera", type=existing_file, required=True,
                     help="camera.json of the case (K, distortion, width, height, fps)")
     tr.add_argument("--out", type=Path, required=True, help="result folder")
-    tr.add_argument("--method", choices=METHODS, default="breath-vl",
-                    help="tracking method (default breath-vl)")
+    tr.add_argument("--method", choices=METHODS, default="navigator",
+                    help="tracking method (default navigator, the shipped tracker; "
+                         "breath-vl is the paper's method)")
     tr.add_argument("--fast", action="store_true",
                     help="send as fast as the gateway answers (at most --max-pending "
                          "frames in flight) instead of at the video's frame rate")

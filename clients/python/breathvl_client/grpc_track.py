@@ -53,7 +53,8 @@ class TrackConfig:
         patient_id: whose airway map (``^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$``).
         camera: the scope's intrinsics; width and height are the frames' size (px).
         fps: the video's frame rate (frames/s, > 0); also sets the timestamps.
-        method: tracking method name (``breath-vl``, ``fam``, ...).
+        method: tracking method name (``navigator``, the default; ``breath-vl``,
+            ``fam``, ...).
         map_version: the map version (0 = the latest).
         schedule: the semantic schedule, ``live`` or ``replay``.
         image_format: ``jpeg``, ``png`` or ``raw``; ``jpeg_quality`` 0-100.
@@ -69,7 +70,7 @@ class TrackConfig:
     patient_id: str
     camera: Intrinsics
     fps: float
-    method: str = "breath-vl"
+    method: str = "navigator"
     map_version: int = 0
     schedule: str = "live"
     image_format: str = "jpeg"

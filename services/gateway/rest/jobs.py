@@ -26,7 +26,7 @@ from breathvl.errors import BreathVLError, InvalidCase
 from breathvl.geometry import Intrinsics
 from breathvl.io.case import FrameLabel, read_camera, read_jsonl
 from breathvl.io.tum import read_tum
-from breathvl.tracking.methods import METHODS, get_method
+from breathvl.tracking.methods import DEFAULT_METHOD, METHODS, get_method
 from services.common.jobs import JOB_FUNCTION, RESULT_FILES, JobPaths, is_job_id
 from services.common.metrics import ERRORS
 from services.common.patients import check_patient_id, patient_tag
@@ -162,7 +162,7 @@ def submit_job(
                                                 "(with labels)")] = None,
     labels: Annotated[UploadFile | None, File(description="ground truth labels.jsonl "
                                               "(with poses_gt)")] = None,
-    method: Annotated[str, Form(description=f"one of {', '.join(METHODS)}")] = "breath-vl",
+    method: Annotated[str, Form(description=f"one of {', '.join(METHODS)}")] = DEFAULT_METHOD,
     map_version: Annotated[int, Form(ge=0, description="0 = latest")] = 0,
 ) -> JobAccepted:
     settings = state.settings

@@ -1,0 +1,353 @@
+"""The multi-hypothesis navigator (breathvl.tracking.navigator) on the Y airway, with a
+registrar whose cost is the distance to a chosen pose, and end to end through
+``local_tracker`` with the real registrar on frames shaded from the Y mesh."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from breathvl.airway.map import AirwayMap
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
+from breathvl.perception.depth import ShadingDepthEstimator
+from breathvl.perception.stage import LocalPerception
+from breathvl.registration.stage import Registered, ScoredHypotheses
+from breathvl.semantic.context import MotionContext
+from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.methods import get_method
+from breathvl.tracking.navigator import (
+    Hypothesis,
+    Navigator,
+    NavigatorSettings,
+    NavigatorStep,
+)
+from breathvl.tracking.quality import TrackingState
+from breathvl.tracking.schedule import ReplaySchedule
+from breathvl.tracking.start import StartHint
+from breathvl.tracking.tracker import Tracker, initial_pose, local_tracker
+
+K = Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=32.0, width=64, height=64)
+DEPTH = np.ones((64, 64), dtype=np.float32)  # the fake registrar does not look at it
+MM_COST = 0.2  # the fake registrar's cost per mm from its target
+
+
+def _look(position: Sequence[float] | NDArray[np.float64],
+          forward: Sequence[float] | NDArray[np.float64] = (0.0, 0.0, -1.0)) -> Pose:
+    return Pose.look_at(np.asarray(position, dtype=np.float64),
+                        np.asarray(forward, dtype=np.float64), np.array([0.0, -1.0, 0.0]))
+
+
+A = _look((0.0, 0.0, 20.0))  # mid-trachea, looking down it
+RMB_DIR = np.array([15.0, 0.0, -20.0]) / 25.0
+T = _look(0.8 * np.array([15.0, 0.0, -20.0]), RMB_DIR)  # 20 mm down the RMB
+
+
+class _DistanceRegistrar:
+    """Cost = MM_COST · distance (mm) from ``target``. The refinement returns the
+    target itself (cost 0), or with ``to_target=False`` the start unchanged. Records
+    every call's poses, prior and costs."""
+
+    reach = 20.0
+
+    def __init__(self, target: Pose, to_target: bool = True) -> None:
+        self.target = target
+        self.to_target = to_target
+        self.calls: list[tuple[list[Pose], NDArray[np.float64], NDArray[np.float64]]] = []
+
+    def register(self, depth: NDArray[np.floating], response: DepthResponse,
+                 landmarks: Sequence[LandmarkDetection], start: Pose,
+                 reorient: bool) -> Registered:
+        raise AssertionError("the navigator costs hypotheses, it never calls register")
+
+    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
+                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
+                            prior_cost: NDArray[np.floating] | None, refine: int,
+                            max_evaluations: int) -> ScoredHypotheses:
+        costs = np.array([MM_COST * np.linalg.norm(p.position - self.target.position)
+                          for p in poses])
+        prior = np.zeros(len(poses)) if prior_cost is None else np.asarray(prior_cost,
+                                                                            dtype=np.float64)
+        order = [int(i) for i in np.argsort(costs + prior, kind="stable")[:refine]]
+        if self.to_target:
+            refined = tuple(Registered(self.target, 0.0, float(costs[i]), 5, ()) for i in order)
+        else:
+            refined = tuple(Registered(poses[i], float(costs[i]), float(costs[i]), 1, ())
+                            for i in order)
+        self.calls.append((list(poses), prior.copy(), costs))
+        return ScoredHypotheses(costs, tuple(order), refined)
+
+
+def _step(nav: Navigator, reg: _DistanceRegistrar,
+          proposal: SemanticProposal | None = None) -> NavigatorStep:
+    return nav.step(reg, DEPTH, Z_DEPTH_RESPONSE, (), proposal)
+
+
+def _same(a: Pose, b: Pose) -> bool:
+    return bool(np.allclose(a.position, b.position, atol=1e-9)
+                and np.allclose(a.rotation, b.rotation, atol=1e-9))
+
+
+def test_a_known_start_concentrates_the_belief(small_map: AirwayMap) -> None:
+    known = Navigator(small_map, K, A, known_start=True)
+    assert known.belief.mass_near(A.position, 6.0) > 0.8
+    assert not known.lost
+    unknown = Navigator(small_map, K, A)
+    # spread over the whole trachea (21 places, 2 mm apart): 7 of them within 6 mm
+    assert unknown.belief.mass_near(A.position, 6.0) == pytest.approx(7 / 21)
+    assert unknown.lost
+
+
+def test_the_reported_pose_is_the_candidate_of_lowest_cost_plus_belief_cost(
+        small_map: AirwayMap) -> None:
+    nav = Navigator(small_map, K, A, known_start=True)
+    reg = _DistanceRegistrar(_look((0.0, 0.0, 15.0)), to_target=False)
+    for _ in range(3):
+        step = _step(nav, reg)
+        poses, prior, costs = reg.calls[-1]
+        best = int(np.argmin(costs + prior))
+        assert _same(step.pose, poses[best])
+        assert step.cost == pytest.approx(costs[best])
+        assert np.all(prior >= 0.0)
+
+
+def test_the_belief_cost_can_outweigh_a_lower_registration_cost(
+        small_map: AirwayMap) -> None:
+    # two hypotheses, A where the belief is and B 10 mm up the trachea, cheaper by 0.4:
+    # no belief places or velocity, so they are the only candidates
+    b_pose = _look((0.0, 0.0, 30.0))
+    target = _look((0.0, 0.0, 26.0))  # A costs 6 mm · 0.2 = 1.2, B 4 mm · 0.2 = 0.8
+    runs = {}
+    for use_belief in (True, False):
+        s = NavigatorSettings(use_belief=use_belief, belief_places=0, belief_weight=1.0,
+                              velocity_gain=0.0, lumen_roll=False)
+        nav = Navigator(small_map, K, A, s, known_start=True)
+        nav.hypotheses = [Hypothesis(A, np.zeros(3), 0.5, np.inf),
+                          Hypothesis(b_pose, np.zeros(3), 0.5, np.inf)]
+        before = nav.belief.probability.copy()
+        reg = _DistanceRegistrar(target, to_target=False)
+        runs[use_belief] = (_step(nav, reg), reg)
+        if not use_belief:
+            # no belief cost: the prior is the rotation term alone, 0 for the same rotation
+            np.testing.assert_array_equal(reg.calls[0][1], np.zeros(2))
+            np.testing.assert_array_equal(nav.belief.probability, before)  # never touched
+    with_belief, reg = runs[True]
+    poses, prior, costs = reg.calls[0]
+    assert [_same(p, q) for p, q in zip(poses, [A, b_pose], strict=True)] == [True, True]
+    np.testing.assert_allclose(costs, [1.2, 0.8])
+    assert prior[0] == 0.0 and prior[1] > 0.4  # B is 10 mm (about 2 sigma) off the belief
+    assert _same(with_belief.pose, A)
+    assert _same(runs[False][0].pose, b_pose)
+
+
+def test_the_quality_is_a_state_a_confidence_and_a_spread(small_map: AirwayMap) -> None:
+    for known in (True, False):
+        nav = Navigator(small_map, K, A, known_start=known)
+        reg = _DistanceRegistrar(_look((0.0, 0.0, 17.0)), to_target=False)
+        for _ in range(4):
+            q = _step(nav, reg).quality
+            assert q.state in set(TrackingState)
+            assert 0.0 <= q.confidence <= 1.0
+            assert q.position_spread_mm >= 0.0
+
+
+def test_a_lost_track_is_declared_and_found_again(small_map: AirwayMap) -> None:
+    # the registration alone re-weights the belief when it is off: the belief hears
+    # only the semantic loop, so the contradiction lasts while the costs say T
+    # (and, without proposals here, nothing would bring a belief spread over the
+    # tree back: relocalize_spread 0 keeps it where it was)
+    s = NavigatorSettings(belief_from_registration=False, relocalize_spread=0.0)
+    nav = Navigator(small_map, K, A, s, known_start=True)
+    reg = _DistanceRegistrar(A)
+    states = [_step(nav, reg).quality.state for _ in range(3)]
+    assert TrackingState.LOST not in states
+    reg.target = T  # the cost now says 20 mm down the RMB, the belief says mid-trachea
+    lost = [_step(nav, reg) for _ in range(4)]
+    assert all(_same(st.pose, T) for st in lost)
+    assert all(st.quality.state == TrackingState.LOST for st in lost)
+    assert all(st.quality.confidence < s.lost_below for st in lost)
+    reg.target = A  # evidence and belief agree again: found within a few frames (while
+    # lost, part of the belief is spread over the tree every frame, to relocalize)
+    again = [_step(nav, reg).quality for _ in range(6)]
+    first = next(i for i, q in enumerate(again) if q.state != TrackingState.LOST)
+    assert again[first].confidence >= s.found_above
+    assert all(q.state != TrackingState.LOST for q in again[first:])
+
+
+def test_registration_evidence_moves_the_belief_to_where_the_cost_is_low(
+        small_map: AirwayMap) -> None:
+    nav = Navigator(small_map, K, A, known_start=True)  # belief_from_registration on
+    reg = _DistanceRegistrar(A)
+    _step(nav, reg)
+    reg.target = T
+    jump = _step(nav, reg)
+    assert jump.quality.state == TrackingState.LOST  # the belief was elsewhere
+    after = [_step(nav, reg).quality for _ in range(2)]
+    assert all(q.state != TrackingState.LOST for q in after)
+    assert nav.branch() == "RMB"
+
+
+def _confidence_around(nav: Navigator, near_mass: float) -> None:
+    """Put ``near_mass`` of the belief on A's place, the rest at LMB's far end."""
+    b = nav.belief
+    p = np.zeros(b.size)
+    p[int(np.argmin(np.linalg.norm(b.positions - A.position, axis=1)))] = near_mass
+    p[int(np.argmin(np.linalg.norm(b.positions - [-15.0, 0.0, -20.0], axis=1)))] = \
+        1.0 - near_mass
+    b.probability = p
+
+
+def test_lost_and_found_have_hysteresis(small_map: AirwayMap) -> None:
+    s = NavigatorSettings()
+    assert s.lost_below < 0.25 < s.found_above
+    nav = Navigator(small_map, K, A, s, known_start=True)  # the held pose is A
+    # a confidence between the two thresholds keeps the state it had
+    _confidence_around(nav, 0.25)
+    q = nav.hold()
+    assert s.lost_below < q.confidence < s.found_above
+    assert q.state == TrackingState.UNCERTAIN and not nav.lost
+    nav.lost = True
+    _confidence_around(nav, 0.25)
+    assert nav.hold().state == TrackingState.LOST
+    # above found_above it is found again, below lost_below it is lost
+    _confidence_around(nav, 0.6)
+    assert nav.hold().state != TrackingState.LOST and not nav.lost
+    _confidence_around(nav, 0.05)
+    assert nav.hold().state == TrackingState.LOST and nav.lost
+
+
+def test_a_lost_navigator_re_injects_rolled_poses_at_the_belief_modes(
+        small_map: AirwayMap) -> None:
+    s = NavigatorSettings(belief_places=0)
+    nav = Navigator(small_map, K, A, s)  # unknown start: lost
+    reg = _DistanceRegistrar(A, to_target=False)
+    _step(nav, reg)
+    poses = reg.calls[0][0]
+    assert len(poses) == 1 + s.inject_modes * s.inject_rolls
+    injected = poses[1:1 + s.inject_rolls]
+    assert all(np.allclose(p.position, injected[0].position) for p in injected)
+    assert len({round(float(np.arctan2(p.rotation[1, 0], p.rotation[0, 0])), 6)
+                for p in injected}) == s.inject_rolls
+    # each injected place is at least inject_separation_mm from the hypothesis
+    for p in poses[1:]:
+        assert np.linalg.norm(p.position - A.position) >= s.inject_separation_mm
+
+
+class _SecondRefinesBetter(_DistanceRegistrar):
+    """The first refined start stays where it is, the second reaches the target (cost 0)."""
+
+    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
+                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
+                            prior_cost: NDArray[np.floating] | None, refine: int,
+                            max_evaluations: int) -> ScoredHypotheses:
+        scored = super().register_hypotheses(depth, response, landmarks, poses, prior_cost,
+                                             refine, max_evaluations)
+        first, second = scored.refined_index
+        cost = float(scored.costs[first])
+        refined = (Registered(poses[first], cost, cost, 1, ()),
+                   Registered(self.target, 0.0, float(scored.costs[second]), 1, ()))
+        return ScoredHypotheses(scored.costs, scored.refined_index, refined)
+
+
+def test_a_single_hypothesis_keeps_the_best_refinement(small_map: AirwayMap) -> None:
+    target = _look((0.0, 0.0, 17.0))
+    s = NavigatorSettings(hypotheses=1, refine=2, rotation_weight=0.0)
+    nav = Navigator(small_map, K, A, s, known_start=True)
+    reg = _SecondRefinesBetter(target, to_target=False)
+    step = _step(nav, reg)
+    _, prior, _ = reg.calls[0]
+    # the second refinement reached the target at cost 0; every candidate's belief
+    # cost is below 0.2, the first refinement's cost (it starts 1 mm or more off the
+    # target): the target has the lowest cost + belief cost of the frame
+    assert prior.max() < 0.2
+    assert _same(step.pose, target)
+
+
+def test_no_refinement_reports_the_best_costed_candidate(small_map: AirwayMap) -> None:
+    nav = Navigator(small_map, K, A, NavigatorSettings(refine=0), known_start=True)
+    reg = _DistanceRegistrar(_look((0.0, 0.0, 15.0)), to_target=False)
+    step = _step(nav, reg)
+    poses, prior, costs = reg.calls[0]
+    assert _same(step.pose, poses[int(np.argmin(costs + prior))])
+
+
+# -- end to end: local_tracker, the real registrar, shaded frames ----------------------
+def _shaded(amap: AirwayMap, pose: Pose) -> NDArray[np.uint8]:
+    """A frame lit from the camera: radiance cos(incidence) / d², the optics'
+    vignetting, 97th percentile at 80 %, display gamma 2.2 (what the shading
+    estimator inverts). One ray cast; no OpenGL."""
+    rays = K.pixel_rays()
+    dirs = rays @ pose.rotation.T
+    dist, face = amap.raycaster.cast(np.broadcast_to(pose.position, dirs.shape), dirs)
+    normals = np.asarray(amap.mesh.face_normals)[np.maximum(face, 0)]
+    cos = np.clip(np.abs((normals * dirs).sum(axis=1)), 0.05, 1.0)
+    rad = np.where(np.isfinite(dist), cos / np.maximum(dist, 1.0) ** 2, 0.0)
+    rad = rad.reshape(K.height, K.width) * K.vignetting(0.7)
+    x = np.clip(0.8 * rad / np.percentile(rad, 97), 0.0, 1.0) ** (1 / 2.2)
+    return (np.stack([x, 0.45 * x, 0.4 * x], axis=-1) * 255 + 0.5).astype(np.uint8)
+
+
+class _FixedBackend:
+    """Always answers the trachea at 30 % of its length."""
+
+    name = "fixed"
+
+    def propose(self, frame: NDArray[np.uint8], frame_index: int,
+                context: MotionContext | None) -> SemanticProposal:
+        return SemanticProposal(branch="Trachea", insertion_depth=0.3, landmarks=(),
+                                description="", confidence=0.8, frame=frame_index,
+                                latency_ms=1.0, backend=self.name)
+
+
+def test_the_navigator_needs_a_schedule(small_map: AirwayMap) -> None:
+    with pytest.raises(ValueError, match="needs a semantic schedule"):
+        local_tracker(small_map, K, get_method("navigator"), ShadingDepthEstimator(K))
+
+
+def test_local_tracker_navigates_shaded_frames_inside_the_airway(
+        small_map: AirwayMap) -> None:
+    schedule = ReplaySchedule(_FixedBackend(), every=2, delay=1)
+    tracker = local_tracker(small_map, K, get_method("navigator"), ShadingDepthEstimator(K),
+                            schedule=schedule)
+    assert tracker.navigator is not None and tracker.navigator.lost  # no start hint
+    start = initial_pose(small_map.tree)
+    updates = []
+    for i in range(6):  # 1.5 mm per frame down the trachea
+        truth = Pose(start.rotation, start.position + np.array([0.0, 0.0, -1.5 * i]))
+        updates.append(tracker.process(_shaded(small_map, truth), i, i / 15))
+    tracker.close()
+    for u in updates:
+        assert u.quality is not None
+        assert str(u.status) == "ok" and u.cost is not None
+        assert small_map.contains(u.pose.position[None, :])[0]
+        assert u.branch == "Trachea"
+    # requested on frames 0, 2, 4, arriving one frame later
+    assert [u.proposal is not None for u in updates] == [False, True, False, True, False, True]
+    assert [u.semantic_valid for u in updates] == [False, True, False, True, False, True]
+
+
+class _FlatDepth:
+    name = "flat"
+    response = Z_DEPTH_RESPONSE
+    undistorts = True
+
+    def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        return np.ones(frame.shape[:2], dtype=np.float32)
+
+
+def test_a_frame_without_structure_holds_the_pose_with_a_quality(
+        small_map: AirwayMap) -> None:
+    tracker = Tracker(small_map, K, get_method("navigator"), LocalPerception(_FlatDepth()),
+                      registrar=_DistanceRegistrar(A),
+                      schedule=ReplaySchedule(_FixedBackend(), every=1, delay=0),
+                      start=StartHint(branch="Trachea", insertion_depth=0.5))
+    assert tracker.navigator is not None and not tracker.navigator.lost  # a known start
+    before = tracker.state.pose
+    np.testing.assert_allclose(before.position, [0.0, 0.0, 20.0], atol=1e-9)
+    u = tracker.process(np.full((64, 64, 3), 128, dtype=np.uint8), 0, 0.0)
+    assert str(u.status) == "held:no-structure"
+    assert u.pose is before and u.cost is None
+    assert u.quality is not None and u.quality.state != TrackingState.LOST
