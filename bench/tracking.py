@@ -25,15 +25,15 @@ from breathvl.tracking.run import TrackOptions
 from breathvl.tracking.tracker import TrackerSettings
 
 
-def cached_case(root: Path, seed: int, frames: int) -> Path:
+def cached_case(root: Path, seed: int, frames: int, degradations: str = "default") -> Path:
     """The case folder of ``seed``, generated unless a matching one is there."""
     out = root / f"seed-{seed}"
-    settings = CaseSettings(seed=seed, frames=frames, degradations="default")
+    settings = CaseSettings(seed=seed, frames=frames, degradations=degradations)
     info = out / "case.json"
     if info.is_file():
         got = json.loads(info.read_text()).get("settings", {})
         if got.get("seed") == seed and got.get("frames") == frames and \
-                got.get("degradations") == "default" and (out / "video.mp4").is_file():
+                got.get("degradations") == degradations and (out / "video.mp4").is_file():
             return out
     t0 = time.perf_counter()
     print(generate_case(out, settings, progress=False), f"({time.perf_counter() - t0:.0f} s)",
@@ -49,13 +49,21 @@ def main() -> int:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--batched-methods", default="fam,breath-vl",
                     help="methods also run with the batched optimizer ('' = none)")
+    ap.add_argument("--degradations", default="default",
+                    help="the cases' degradations (default, heavy, none); cases other than "
+                         "default are cached in OUT/cases-<degradations>/")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="rows tracked in parallel processes (timings then share the cores)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    cases = [cached_case(args.out / "cases", s, args.frames) for s in seeds]
+    root = args.out / ("cases" if args.degradations == "default"
+                       else f"cases-{args.degradations}")
+    cases = [cached_case(root, s, args.frames, args.degradations) for s in seeds]
     methods = [m for m in args.methods.split(",") if m]
     powell = RegistrationOptions(optimizer="powell")
     run_bench(cases, methods, args.out / "tracking",
-              TrackOptions(settings=TrackerSettings(registration=powell)), progress=False)
+              TrackOptions(settings=TrackerSettings(registration=powell)), progress=False,
+              jobs=args.jobs)
     print((args.out / "tracking" / "bench.md").read_text())
     batched = [m for m in args.batched_methods.split(",") if m]
     if batched:

@@ -312,14 +312,16 @@ def proposal_to_proto(p: SemanticProposal) -> pb.SemanticProposal:
 
 
 def proposal_from_proto(msg: pb.SemanticProposal) -> SemanticProposal:
-    """The proposal; ``branch_posterior`` is None unless ``has_branch_posterior``."""
+    """The proposal; ``branch_posterior`` is None unless ``has_branch_posterior``, and
+    ``branch_insertion_depth`` None unless it has one too and the map is not empty."""
     return SemanticProposal(
         branch=msg.branch or None, insertion_depth=msg.insertion_depth,
         landmarks=tuple(ProposedLandmark(lm.name, lm.x, lm.y) for lm in msg.landmarks),
         description=msg.description, confidence=msg.confidence, frame=int(msg.frame),
         latency_ms=msg.latency_ms, backend=msg.backend, rejected=msg.rejected or None,
         branch_posterior=dict(msg.branch_posterior) if msg.has_branch_posterior else None,
-        branch_insertion_depth=(dict(msg.branch_insertion_depth) if msg.has_branch_posterior
+        branch_insertion_depth=(dict(msg.branch_insertion_depth)
+                                if msg.has_branch_posterior and msg.branch_insertion_depth
                                 else None))
 
 

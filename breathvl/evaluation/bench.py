@@ -52,15 +52,16 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "no-belief": lambda o: _navigator(o, use_belief=False),
     "one-hypothesis": lambda o: _navigator(o, hypotheses=1, refine=1, belief_places=0),
     "paper-cost": lambda o: _navigator(o, weights=CostWeights()),
-    "no-lumen-roll": lambda o: _navigator(o, lumen_roll=False),
+    "lumen-roll": lambda o: _navigator(o, lumen_roll=True),
 }
 """``variant -> options with that part off``: ``no-context`` (the backend gets no
 motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
 their own branch), ``one-hypothesis`` (part 2: one hypothesis, refined alone),
 ``paper-cost`` (part 4: the paper's FAM weights instead of the navigator's cost),
-``no-lumen-roll`` (part 3: no roll and child from the lumens)."""
+``lumen-roll`` (part 3, roll from the lumens, switched *on*: it is off in the
+shipped settings because it made the rotation worse)."""
 
-NAVIGATOR_ABLATIONS = ("no-belief", "one-hypothesis", "no-lumen-roll", "paper-cost",
+NAVIGATOR_ABLATIONS = ("no-belief", "one-hypothesis", "lumen-roll", "paper-cost",
                        "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 
@@ -80,9 +81,46 @@ def _stage_values(result_dir: Path) -> dict[str, list[float]]:
     return out
 
 
+def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str, Any]:
+    """One row of the bench: ``run`` (a method or ``method/variant``) on every case."""
+    run, case_dirs, out_dir, base, progress = work
+    out = Path(out_dir)
+    method, _, variant = run.partition("/")
+    opts = replace(base, method=method)
+    if variant:
+        opts = ABLATIONS[variant](opts)
+    per_case: dict[str, Any] = {}
+    stages: dict[str, list[float]] = {s: [] for s in STAGES}
+    frames, wall = 0, 0.0
+    for case in case_dirs:
+        name = Path(case).name
+        res_dir = out / "results" / run.replace("/", "_") / name
+        summary = track_case(case, res_dir, opts, progress=progress)
+        m = summary.metrics or {}
+        per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
+        if m.get("by_tracking_state") is not None:
+            per_case[name]["by_tracking_state"] = m["by_tracking_state"]
+        for k, v in _stage_values(res_dir).items():
+            stages[k].extend(v)
+        frames += summary.frames
+        wall += summary.wall_s
+    agg = aggregate_metrics(list(per_case.values()))
+    row: dict[str, Any] = {
+        "per_case": per_case,
+        "mean": {k: agg[k]["mean"] if k in agg else None for k in METRIC_KEYS},
+        "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
+        "timing_ms": {s: summarize_values(v) for s, v in stages.items()},
+        "fps": frames / wall if wall > 0 else None,
+    }
+    by_state = tracking_state_summary(list(per_case.values()))
+    if by_state is not None:
+        row["by_tracking_state"] = by_state
+    return row
+
+
 def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: str | Path,
               options: TrackOptions | None = None, ablate_context: bool = True,
-              progress: bool = False) -> dict[str, Any]:
+              progress: bool = False, jobs: int = 1) -> dict[str, Any]:
     """Track every case with every method, evaluate, write bench.json and bench.md.
 
     Args:
@@ -92,6 +130,8 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             ``semantic-only`` and the :data:`NAVIGATOR_ABLATIONS` follow
             ``navigator``.
         options: common tracking options (the method is replaced per run).
+        jobs: rows tracked in parallel processes (the timings and ``fps`` of rows
+            that ran side by side share the machine's cores: measure speed with 1).
     """
     base = options or TrackOptions()
     out = Path(out_dir)
@@ -109,37 +149,16 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
                              f"{', '.join(ABLATIONS)}")
     report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
                               "methods": {}}
-    for run in runs:
-        method, _, variant = run.partition("/")
-        opts = replace(base, method=method)
-        if variant:
-            opts = ABLATIONS[variant](opts)
-        per_case: dict[str, Any] = {}
-        stages: dict[str, list[float]] = {s: [] for s in STAGES}
-        frames, wall = 0, 0.0
-        for case in case_dirs:
-            name = Path(case).name
-            res_dir = out / "results" / run.replace("/", "_") / name
-            summary = track_case(case, res_dir, opts, progress=progress)
-            m = summary.metrics or {}
-            per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
-            if m.get("by_tracking_state") is not None:
-                per_case[name]["by_tracking_state"] = m["by_tracking_state"]
-            for k, v in _stage_values(res_dir).items():
-                stages[k].extend(v)
-            frames += summary.frames
-            wall += summary.wall_s
-        agg = aggregate_metrics(list(per_case.values()))
-        report["methods"][run] = {
-            "per_case": per_case,
-            "mean": {k: agg[k]["mean"] if k in agg else None for k in METRIC_KEYS},
-            "std": {k: agg[k]["std"] if k in agg else None for k in METRIC_KEYS},
-            "timing_ms": {s: summarize_values(v) for s, v in stages.items()},
-            "fps": frames / wall if wall > 0 else None,
-        }
-        by_state = tracking_state_summary(list(per_case.values()))
-        if by_state is not None:
-            report["methods"][run]["by_tracking_state"] = by_state
+    work = [(run, [str(c) for c in case_dirs], str(out), base, progress) for run in runs]
+    if jobs > 1 and len(work) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            rows = list(pool.map(_bench_run, work))
+    else:
+        rows = [_bench_run(w) for w in work]
+    for run, row in zip(runs, rows, strict=True):
+        report["methods"][run] = row
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     (out / "bench.md").write_text(format_bench(report))

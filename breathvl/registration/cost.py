@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.airway.tree import CenterlineTree
+from breathvl.airway.tree import CenterlineTree, ClosestPoints
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import LandmarkDetection
 
@@ -108,19 +108,21 @@ def landmark_term(rotations: FloatArray, positions: FloatArray, intrinsics: Intr
 
 def centerline_term(rotations: FloatArray, positions: FloatArray, tree: CenterlineTree,
                     sigma_angle: float = np.pi / 6, radius_fraction: float = 0.5,
-                    segments: NDArray[np.bool_] | None = None) -> FloatArray:
+                    segments: NDArray[np.bool_] | None = None,
+                    closest: ClosestPoints | None = None) -> FloatArray:
     """``d²/(2σ1²) + φ²/(2σ2²)`` for N poses (σ1 = radius_fraction · r).
 
     Args:
         rotations, positions: (N, 3, 3) and (N, 3) camera-to-world poses, mm.
         tree: the centerline tree; the nearest centerline point is used.
         segments: optional search restriction (:meth:`CenterlineTree.segments_near`).
+        closest: the positions' closest centerline points, when already known.
     Returns:
         (N,) dimensionless.
     """
     rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    c = tree.closest(pos, segments)
+    c = closest if closest is not None else tree.closest(pos, segments)
     sigma_d = np.maximum(radius_fraction * c.radius, 1e-3)
     forward = rot[:, :, 2]
     cos_phi = np.clip(np.einsum("ni,ni->n", forward, c.tangent), -1.0, 1.0)
@@ -129,7 +131,8 @@ def centerline_term(rotations: FloatArray, positions: FloatArray, tree: Centerli
 
 
 def barrier_term(positions: FloatArray, tree: CenterlineTree, margin: float = 0.85,
-                 segments: NDArray[np.bool_] | None = None) -> FloatArray:
+                 segments: NDArray[np.bool_] | None = None,
+                 closest: ClosestPoints | None = None) -> FloatArray:
     """A barrier against leaving the airway: ``max(0, d / r − margin)²`` for N camera
     positions, d the distance to the nearest centerline and r the lumen radius there
     (0 well inside the lumen, growing fast beyond ``margin`` radii: at the wall and
@@ -140,6 +143,6 @@ def barrier_term(positions: FloatArray, tree: CenterlineTree, margin: float = 0.
         (N,) dimensionless.
     """
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    c = tree.closest(pos, segments)
+    c = closest if closest is not None else tree.closest(pos, segments)
     excess = np.maximum(c.distance / np.maximum(c.radius, 1e-3) - margin, 0.0)
     return np.asarray(excess ** 2)

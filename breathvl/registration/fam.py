@@ -119,13 +119,18 @@ class FamCost:
         if w.landmarks != 0 and observation.landmarks:
             l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks,
                                   observation.landmark_points)
+        closest = None
+        if w.centerline != 0 and w.barrier != 0:  # one search serves both terms
+            closest = self.amap.tree.closest(pos, observation.segments)
         l_ctr = zeros
         if w.centerline != 0:
-            l_ctr = centerline_term(rot, pos, self.amap.tree, segments=observation.segments)
+            l_ctr = centerline_term(rot, pos, self.amap.tree, segments=observation.segments,
+                                    closest=closest)
         total = w.depth * l_depth + w.landmarks * l_lmk + w.centerline * l_ctr
         l_bar = zeros
         if w.barrier != 0:
-            l_bar = barrier_term(pos, self.amap.tree, segments=observation.segments)
+            l_bar = barrier_term(pos, self.amap.tree, segments=observation.segments,
+                                 closest=closest)
             total = total + w.barrier * l_bar
         return CostBreakdown(total=total, depth=l_depth, landmarks=l_lmk, centerline=l_ctr,
                              barrier=l_bar)

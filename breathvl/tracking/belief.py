@@ -193,8 +193,11 @@ class PlaceBelief:
                 continue
             on = self.branch_index == tree.index(name)
             s0 = float(p) * tree[name].length
+            # the evidence is about places: full at the depth the branch matched
+            # best, a quarter of it elsewhere along the branch (the branch's mass is
+            # not kept: a place the frame does not look like is less likely)
             along = 0.25 + np.exp(-0.5 * ((self.arclength[on] - s0) / s.depth_sigma_mm) ** 2)
-            lik[on] = lik[on] * (along / along.mean())  # reshapes along the branch only
+            lik[on] = lik[on] * along
         return np.asarray(lik / lik.max())
 
     def observe_proposal(self, proposal: SemanticProposal) -> bool:

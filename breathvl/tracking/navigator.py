@@ -72,7 +72,8 @@ class NavigatorSettings:
         cost_temperature: hypothesis weight ``exp(-Δcost / cost_temperature)``.
         confident_radius_mm: the confidence is the belief mass within this radius of
             the reported position.
-        lost_below, found_above: the confidence below which the track is declared
+        lost_below, found_above: the belief's support of the reported pose (its
+            mass within ``confident_radius_mm``) below which the track is declared
             lost, and above which a lost track is declared found again.
         uncertain_below: a found track with a confidence below this, or a spread
             above ``uncertain_spread_mm``, is ``uncertain``.
@@ -86,10 +87,16 @@ class NavigatorSettings:
             (:mod:`breathvl.tracking.lumen_roll`): the reported pose rolled as
             they say is a candidate of the next frame, when the fit's mean angular
             residual is below ``lumen_roll_residual`` rad and the roll at least
-            ``lumen_roll_min`` rad.
+            ``lumen_roll_min`` rad. Off by default: on bench cases 101 and 105
+            (450 frames) it made the rotation error worse (101: 72° against 23°),
+            the detected lumens lining up with the wrong children as often as not.
         weights: the registration cost (None = the method's: depth, a weak
             centerline prior and the lumen barrier; ``CostWeights()`` = the
             paper's, the cost ablation).
+        render_width: width of the navigator's depth grid, px (16: 16×12 rays per
+            pose on a 4:3 camera; the paper's methods use 24). On bench cases 101
+            and 102 it tracked as well as 24 (3.1 and 8.9 mm against 3.8 and
+            6.8 mm) at 25 frames/s against 14.
         belief: the place belief's settings.
     """
 
@@ -113,13 +120,14 @@ class NavigatorSettings:
     uncertain_below: float = 0.5
     uncertain_spread_mm: float = 5.0
     relocalize_branches: int = 3
-    relocalize_spread: float = 0.3
+    relocalize_spread: float = 0.05
     fit_cost: float = 0.01
     fit_scale: float = 0.02
-    lumen_roll: bool = True
+    lumen_roll: bool = False
     lumen_roll_residual: float = 0.2
     lumen_roll_min: float = 0.17
     weights: CostWeights | None = None
+    render_width: int = 16
     belief: BeliefSettings = field(default_factory=BeliefSettings)
 
 
@@ -362,14 +370,17 @@ class Navigator:
         spread = float(np.sqrt(np.sum(weights * np.sum((positions - pose.position) ** 2, axis=1))
                                / max(float(weights.sum()), 1e-12)))
         if s.use_belief:
-            confidence = self.belief.mass_near(pose.position, s.confident_radius_mm)
+            support = self.belief.mass_near(pose.position, s.confident_radius_mm)
         else:
-            confidence = float(weights[0])
-        confidence *= self.fit(cost)
+            support = float(weights[0])
+        # lost and found follow the belief's support alone (a poor fit for a few
+        # frames, e.g. a blurred frame, must not trigger a relocalization); the
+        # confidence a UI sees also says how well the pose explains the frame
         if self.lost:
-            self.lost = confidence < s.found_above
+            self.lost = support < s.found_above
         else:
-            self.lost = confidence < s.lost_below
+            self.lost = support < s.lost_below
+        confidence = support * self.fit(cost)
         if self.lost:
             state = TrackingState.LOST
         elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm:

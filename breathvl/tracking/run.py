@@ -71,6 +71,8 @@ class TrackOptions:
         start: where the scope is at the first frame, when known
             (:class:`~breathvl.tracking.start.StartHint`); None = the method's own
             start. UnknownBranch for a branch the case's map lacks.
+        render_threads: threads per registration render call (the depth maps are the
+            same for any number; 2 fills this project's 2-core machines).
     """
 
     method: str = DEFAULT_METHOD
@@ -86,6 +88,7 @@ class TrackOptions:
     settings: TrackerSettings = field(default_factory=TrackerSettings)
     frames: int | None = None
     start: StartHint | None = None
+    render_threads: int = 2
 
 
 @dataclass(frozen=True)
@@ -164,7 +167,7 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
                                      options.delay)
     tracker = local_tracker(amap, intrinsics, method, depth, schedule=schedule,
                             landmark_detector=landmarks, settings=options.settings,
-                            start=options.start)
+                            start=options.start, render_threads=options.render_threads)
     return tracker, fps
 
 

@@ -55,6 +55,7 @@ from breathvl.perception.base import (
 from breathvl.perception.lumen_naming import assign_branches
 from breathvl.perception.lumens import LumenDetector
 from breathvl.perception.stage import LocalPerception, Perception
+from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.stage import LocalRegistrar, Registrar
 from breathvl.semantic.consistency import (
@@ -345,9 +346,9 @@ class Tracker:
         timing["registration"] = (time.perf_counter() - t1) * 1000.0
         state.pose = pose
         state.history.update(nav.branch())
-        self._offer(frame, index, timing)
         branch, p = self._where(pose)
         timing["frame"] = (time.perf_counter() - t_frame) * 1000.0
+        self._offer(frame, index, timing)  # as the paper's methods: not in "frame"
         return FrameUpdate(index, timestamp, pose, branch, p, used is not None, cost,
                            timing, status, (), proposal, quality)
 
@@ -433,20 +434,33 @@ class Tracker:
             self.schedule.close()
 
 
+def registration_for(method: Method, settings: TrackerSettings
+                     ) -> tuple[CostWeights, RegistrationOptions]:
+    """The cost weights and registration options a method registers with: the
+    method's weights and ``settings.registration``; for the navigator its own
+    weights when set (``settings.navigator.weights``, the cost ablation) and its
+    depth grid width (``settings.navigator.render_width``). The one place of this
+    rule: the in-process tracker and the gateway's remote registrar use it."""
+    assert method.weights is not None, f"method {method.name} registers without weights"
+    if not method.navigates:
+        return method.weights, settings.registration
+    nav = settings.navigator
+    return (nav.weights if nav.weights is not None else method.weights,
+            replace(settings.registration, render_width=nav.render_width))
+
+
 def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                   depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
                   landmark_detector: LandmarkDetector | None = None,
                   settings: TrackerSettings | None = None,
-                  start: StartHint | None = None) -> Tracker:
+                  start: StartHint | None = None, render_threads: int = 1) -> Tracker:
     """A tracker whose perception and registration run in this process; the
-    registration as ``settings.registration`` says."""
+    registration as ``settings.registration`` says, its render calls split over
+    ``render_threads`` threads (the same depth maps, sooner on several cores)."""
     settings = settings or TrackerSettings()
     registrar = None
     if method.registers:
-        assert method.weights is not None, f"method {method.name} registers without weights"
-        weights = method.weights
-        if method.navigates and settings.navigator.weights is not None:
-            weights = settings.navigator.weights
-        registrar = LocalRegistrar(amap, intrinsics, weights, settings.registration)
+        weights, options = registration_for(method, settings)
+        registrar = LocalRegistrar(amap, intrinsics, weights, options, threads=render_threads)
     return Tracker(amap, intrinsics, method, LocalPerception(depth_estimator, landmark_detector),
                    registrar=registrar, schedule=schedule, settings=settings, start=start)

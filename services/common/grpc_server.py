@@ -19,6 +19,10 @@ from grpc_reflection.v1alpha import reflection
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 """Largest message accepted: a raw 1920×1080 RGB frame is 6.2 MB."""
 
+INTERNAL_CONNECTION_AGE_S = 30.0
+"""Connections to the internal services are recycled after this long, so that the
+gateways' round-robin channels find replicas an autoscaler added (docs/kubernetes.md)."""
+
 
 class Server:
     """A started gRPC server and its health servicer."""
@@ -56,14 +60,24 @@ def server_credentials(cert: Path | None, key: Path | None) -> grpc.ServerCreden
 def start_server(bind: str, port: int,
                  add_servicers: Callable[[grpc.Server], None], service_names: Sequence[str],
                  max_workers: int = 8, interceptors: Sequence[Any] = (),
-                 tls_cert: Path | None = None, tls_key: Path | None = None) -> Server:
+                 tls_cert: Path | None = None, tls_key: Path | None = None,
+                 max_connection_age_s: float | None = None) -> Server:
     """Start a server on ``bind:port`` (0 = a free port) with ``add_servicers``'
-    services plus health and reflection; returns it with its actual port."""
+    services plus health and reflection; returns it with its actual port.
+
+    ``max_connection_age_s``: connections are closed (gracefully, 10 s to finish
+    their calls) after this long, so that clients re-resolve DNS and spread over
+    replicas added since (the internal services; never the gateway, whose Track
+    streams are long-lived)."""
+    options: list[tuple[str, Any]] = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+                                      ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+                                      ("grpc.so_reuseport", 0)]
+    if max_connection_age_s is not None:
+        options += [("grpc.max_connection_age_ms", int(max_connection_age_s * 1000)),
+                    ("grpc.max_connection_age_grace_ms", 10_000)]
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers), interceptors=list(interceptors),
-        options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-                 ("grpc.so_reuseport", 0)])
+        options=options)
     add_servicers(server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
@@ -84,8 +98,11 @@ def start_server(bind: str, port: int,
 def channel(target: str, tls: bool = False, ca: Path | None = None) -> grpc.Channel:
     """A client channel to an internal service (TLS with ``ca`` when ``tls``). It
     reconnects within a second of a restarted service coming back (gRPC's default
-    backoff grows to two minutes)."""
-    options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+    backoff grows to two minutes). Calls are balanced round-robin over every
+    address the target resolves to (a headless Kubernetes Service's pods with a
+    ``dns:///`` target; one address otherwise)."""
+    options = [("grpc.lb_policy_name", "round_robin"),
+               ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                ("grpc.initial_reconnect_backoff_ms", 200),
                ("grpc.min_reconnect_backoff_ms", 200),

@@ -24,7 +24,7 @@ from breathvl.registration.options import (
 )
 from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
-from breathvl.tracking.tracker import Tracker, TrackerSettings
+from breathvl.tracking.tracker import Tracker, TrackerSettings, registration_for
 from breathvl.v1 import (
     common_pb2,
     registration_pb2_grpc,
@@ -207,9 +207,9 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
     camera = wire.intrinsics_to_proto(k)
     registrar = None
     if method.registers:
-        assert method.weights is not None
-        registrar = RemoteRegistrar(downstream.registration, map_ref, camera, method.weights,
-                                    settings.stage_timeout_s, options.tracker.registration)
+        weights, registration = registration_for(method, options.tracker)
+        registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
+                                    settings.stage_timeout_s, registration)
     semantic = None
     loop = None
     if method.semantic:

@@ -19,7 +19,7 @@ from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.perception.stage import LocalPerception
 from breathvl.v1 import perception_pb2, perception_pb2_grpc
 from services.common.grpc_errors import abort_for
-from services.common.grpc_server import Server, start_server
+from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
 from services.common.metrics import FRAMES, STAGE_LATENCY
 from services.perception.settings import PerceptionSettings
@@ -79,4 +79,5 @@ def serve(settings: PerceptionSettings) -> Server:
         settings.bind, settings.perception_port,
         lambda s: perception_pb2_grpc.add_PerceptionServicer_to_server(servicer, s),
         [perception_pb2.DESCRIPTOR.services_by_name["Perception"].full_name],
-        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key)
+        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key,
+        max_connection_age_s=INTERNAL_CONNECTION_AGE_S)

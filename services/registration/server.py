@@ -32,7 +32,7 @@ from breathvl.registration.options import (
 from breathvl.registration.stage import LocalRegistrar
 from breathvl.v1 import common_pb2, registration_pb2, registration_pb2_grpc
 from services.common.grpc_errors import abort_for
-from services.common.grpc_server import Server, start_server
+from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
 from services.common.metrics import FRAMES, MAPS_CACHED, STAGE_LATENCY
@@ -210,4 +210,5 @@ def serve(settings: RegistrationSettings) -> Server:
         settings.bind, settings.registration_port,
         lambda s: registration_pb2_grpc.add_RegistrationServicer_to_server(servicer, s),
         [registration_pb2.DESCRIPTOR.services_by_name["Registration"].full_name],
-        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key)
+        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key,
+        max_connection_age_s=INTERNAL_CONNECTION_AGE_S)

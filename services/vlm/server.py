@@ -30,7 +30,7 @@ from breathvl.semantic.backend import (
 from breathvl.tracking.methods import semantic_backend_options
 from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
 from services.common.grpc_errors import abort_for
-from services.common.grpc_server import Server, start_server
+from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
 from services.common.metrics import PROPOSALS, STAGE_LATENCY, VLM_STATS
@@ -138,4 +138,5 @@ def serve(settings: VlmSettings) -> Server:
         settings.bind, settings.vlm_port,
         lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(servicer, s),
         [semantic_pb2.DESCRIPTOR.services_by_name["Semantic"].full_name],
-        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key)
+        max_workers=settings.workers, tls_cert=settings.tls_cert, tls_key=settings.tls_key,
+        max_connection_age_s=INTERNAL_CONNECTION_AGE_S)

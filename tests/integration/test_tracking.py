@@ -37,7 +37,7 @@ def blind_case(case_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
 
 
 def test_no_method_reads_ground_truth(case_dir: Path, blind_case: Path, tmp_path: Path) -> None:
-    for method in ("fam", "breath-vl"):
+    for method in ("fam", "breath-vl", "navigator"):
         with_gt = track_case(case_dir, tmp_path / f"{method}-gt", TrackOptions(method=method))
         without = track_case(blind_case, tmp_path / f"{method}-blind", TrackOptions(method=method))
         assert with_gt.metrics is not None and without.metrics is None
@@ -71,6 +71,26 @@ def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path)
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert metrics["frames_evaluated"] == FRAMES
     assert np.isfinite(metrics["ate_trans_mm"])
+
+
+def test_the_navigator_says_how_far_each_pose_can_be_trusted(case_dir: Path,
+                                                             tmp_path: Path) -> None:
+    summary = track_case(case_dir, tmp_path / "n", TrackOptions())  # the default method
+    assert summary.method == "navigator"
+    recs = [json.loads(line) for line in (tmp_path / "n" / "frames.jsonl").read_text().splitlines()]
+    assert len(recs) == FRAMES
+    for rec in recs:
+        assert rec["tracking_state"] in ("tracking", "uncertain", "lost")
+        assert 0.0 <= rec["confidence"] <= 1.0 and rec["position_spread_mm"] >= 0.0
+    metrics = json.loads((tmp_path / "n" / "metrics.json").read_text())
+    by_state = metrics["by_tracking_state"]
+    assert sum(v["frames"] for v in by_state.values()) == FRAMES
+    # replay at 15 fps: the navigator asks the atlas every 120 ms (2 frames), one
+    # frame of lag, and its proposals carry the whole frame-alone posterior
+    arrivals = [r["frame"] for r in recs if r["proposal"] is not None]
+    assert arrivals[:3] == [1, 3, 5]
+    posterior = recs[1]["proposal"]["branch_posterior"]
+    assert posterior and 0.9 <= sum(posterior.values()) <= 1.0 + 1e-9
 
 
 def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path: Path) -> None:

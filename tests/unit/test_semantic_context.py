@@ -107,7 +107,8 @@ def test_proposal_round_trips_through_json_with_the_shared_field_names() -> None
     p = proposal()
     d = json.loads(json.dumps(p.to_dict()))
     assert set(d) == {"branch", "insertion_depth", "landmarks", "description", "confidence",
-                      "frame", "latency_ms", "backend", "rejected"}
+                      "frame", "latency_ms", "backend", "rejected", "branch_posterior",
+                      "branch_insertion_depth"}
     assert d["landmarks"][0] == {"name": "RML", "x": 80.0, "y": 120.5}
     assert SemanticProposal.from_dict(d) == p
 

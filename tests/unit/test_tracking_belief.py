@@ -275,13 +275,29 @@ def test_concentrate_puts_the_belief_around_a_position(small_tree: CenterlineTre
     assert b.mass_near(np.array([0.0, 0.0, 20.0]), 6.0) > 0.85
 
 
-def test_the_answered_depth_does_not_take_mass_off_the_answered_branch(
+def test_the_evidence_is_about_places_full_at_the_matched_depth(
         small_tree: CenterlineTree) -> None:
     b = PlaceBelief(small_tree)
     _uniform(b)
-    # the backend is split evenly between the bronchi and answers RMB half-way down:
-    # the depth should reshape mass along RMB, not hand LMB the lead
-    b.observe_proposal(_proposal("RMB", 0.5, insertion_depth=0.5,
-                                 posterior={"RMB": 0.5, "LMB": 0.5}))
-    mass = b.branch_probabilities()
-    assert mass[small_tree.index("RMB")] >= mass[small_tree.index("LMB")]
+    # the backend is split evenly between the bronchi, both matched half-way down
+    # (it answers RMB): on each branch the place at the matched depth keeps the full
+    # likelihood, places far along the branch a quarter of it (plus the floor's)
+    lik = b.proposal_likelihood(_proposal("RMB", 0.5, insertion_depth=0.5,
+                                          posterior={"RMB": 0.5, "LMB": 0.5},
+                                          depths={"RMB": 0.5, "LMB": 0.5}))
+    assert lik is not None
+    for name in ("RMB", "LMB"):
+        on = np.flatnonzero(b.branch_index == small_tree.index(name))
+        mid = on[np.argmin(np.abs(b.depth[on] - 0.5))]
+        end = on[np.argmin(np.abs(b.depth[on] - 1.0))]
+        assert lik[mid] == pytest.approx(1.0, abs=0.02)
+        ds = (b.arclength[end] - 0.5 * small_tree[name].length) / b.settings.depth_sigma_mm
+        expected = (0.25 + np.exp(-0.5 * ds ** 2)) / 1.25
+        assert lik[end] / lik[mid] == pytest.approx(expected, abs=0.03)
+        assert lik[end] < 0.5 * lik[mid]
+    # without a depth for a branch (only the answer's), its places are not reshaped
+    lik2 = b.proposal_likelihood(_proposal("RMB", 0.5, insertion_depth=0.5,
+                                           posterior={"RMB": 0.5, "LMB": 0.5}, depths={}))
+    assert lik2 is not None
+    on = np.flatnonzero(b.branch_index == small_tree.index("LMB"))
+    assert np.ptp(lik2[on]) == pytest.approx(0.0, abs=1e-12)
