@@ -3,8 +3,10 @@
 For every registered frame of a ``breath-vl`` (or other) run, compares the cost at
 the ground-truth pose with the cost where the optimizer ended, and the position
 error before and after registration, separately for frames that started from a
-semantic pose and frames warm-started from the previous one. A measurement, not a
-test.
+semantic pose and frames warm-started from the previous one. For the
+``navigator`` the end point is its reported pose (after the hypotheses and the
+refinement), its start the previous frame's pose, and the cost its own (the
+navigator's weights and depth grid). A measurement, not a test.
 
     .venv/bin/python bench/registration_diagnostics.py --case out/bench/cases/seed-101 \
         --method breath-vl --frames 450
@@ -46,24 +48,41 @@ def main() -> None:
         calls.append((init, result))
         return result
 
-    registrar.optimizer.optimize = recording  # type: ignore[method-assign]
+    registrar.optimizer.optimize = recording  # type: ignore[method-assign, assignment]
+    depths: list[Any] = []
+    hypotheses = registrar.register_hypotheses
+
+    def recording_hypotheses(depth: Any, *rest: Any, **kw: Any) -> Any:
+        depths.append(depth)  # the navigator: its reported pose is the tracker's answer
+        return hypotheses(depth, *rest, **kw)
+
+    registrar.register_hypotheses = recording_hypotheses  # type: ignore[method-assign]
     rows = []
     for i, frame in enumerate(read_frames(args.case / "video.mp4")):
         if i >= args.frames:
             break
-        n = len(calls)
+        n, nd = len(calls), len(depths)
+        previous = tracker.state.pose
         update = tracker.process(frame, i, i / fps)
-        if len(calls) == n or not case.labels[i].has_gt:
+        if not case.labels[i].has_gt:
             continue
-        init, res = calls[-1]
         gt = case.poses_gt[i]
         cost = registrar.cost(perception.response)
-        obs = cost.observe(perception.depth_estimator.estimate(frame), update.landmarks)
+        if len(depths) > nd and update.cost is not None:  # the navigator
+            obs = cost.observe(depths[-1], ())
+            end = update.pose
+            end_cost, init = float(update.cost), previous
+        elif len(calls) > n:
+            init_pose, res = calls[-1]
+            obs = cost.observe(perception.depth_estimator.estimate(frame), update.landmarks)
+            end, end_cost, init = res.pose, float(res.cost), init_pose
+        else:
+            continue
         at_gt = float(cost.evaluate(gt.rotation[None], gt.position[None], obs).total[0])
         rows.append((update.semantic_valid, np.linalg.norm(init.position - gt.position),
-                     np.linalg.norm(res.pose.position - gt.position),
-                     np.degrees(rotation_angle(res.pose.rotation, gt.rotation)),
-                     res.cost, at_gt))
+                     np.linalg.norm(end.position - gt.position),
+                     np.degrees(rotation_angle(end.rotation, gt.rotation)),
+                     end_cost, at_gt))
     a = np.array(rows, dtype=float)
     print(f"{args.case.name} {args.method}: {len(a)} registered frames with ground truth")
     for name, m in (("semantic start", a[:, 0] == 1), ("warm start", a[:, 0] == 0)):

@@ -52,6 +52,8 @@ def main() -> int:
     ap.add_argument("--degradations", default="default",
                     help="the cases' degradations (default, heavy, none); cases other than "
                          "default are cached in OUT/cases-<degradations>/")
+    ap.add_argument("--no-ablations", action="store_true",
+                    help="no semantic-only/no-context and navigator/<part> rows")
     ap.add_argument("--jobs", type=int, default=1,
                     help="rows tracked in parallel processes (timings then share the cores)")
     args = ap.parse_args()
@@ -63,7 +65,7 @@ def main() -> int:
     powell = RegistrationOptions(optimizer="powell")
     run_bench(cases, methods, args.out / "tracking",
               TrackOptions(settings=TrackerSettings(registration=powell)), progress=False,
-              jobs=args.jobs)
+              jobs=args.jobs, ablate_context=not args.no_ablations)
     print((args.out / "tracking" / "bench.md").read_text())
     batched = [m for m in args.batched_methods.split(",") if m]
     if batched:

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 from breathvl.errors import BreathVLError
 
 if TYPE_CHECKING:
+    from breathvl.tracking.navigator import NavigatorSettings
     from breathvl.tracking.run import TrackOptions
     from breathvl.tracking.start import StartHint
 
@@ -16,13 +17,17 @@ if TYPE_CHECKING:
 def _add_track_options(p: argparse.ArgumentParser) -> None:
     from breathvl.registration.options import DEFAULT_REGISTRATION as REG
     from breathvl.registration.options import OPTIMIZER_NAMES
+    from breathvl.tracking.navigator import NavigatorSettings
+
+    NAV = NavigatorSettings()  # noqa: N806 - the defaults, read like REG
 
     p.add_argument("--live", action="store_true",
                    help="run the semantic loop in its own thread (latest frame wins; not "
                         "reproducible); default: replay, deterministic")
     p.add_argument("--every", type=int, default=None,
                    help="replay: request a proposal every N frames (default: the paper's "
-                        "240 ms at the case's fps; semantic-only: every frame)")
+                        "240 ms at the case's fps, the navigator's 120 ms; semantic-only: "
+                        "every frame)")
     p.add_argument("--delay", type=int, default=None,
                    help="replay: a proposal arrives N frames after its frame (default as --every)")
     p.add_argument("--backend", default="atlas", help="semantic backend (default atlas)")
@@ -40,17 +45,22 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--providers", default=None,
                    help="onnxruntime execution providers, comma-separated "
                         "(default CPUExecutionProvider)")
-    p.add_argument("--optimizer", choices=list(OPTIMIZER_NAMES), default=REG.optimizer,
-                   help=f"FAM optimizer (default {REG.optimizer}, as in the paper)")
-    p.add_argument("--max-evaluations", type=int, default=REG.max_evaluations,
-                   help=f"cost evaluations per frame (default {REG.max_evaluations})")
-    p.add_argument("--render-width", type=int, default=REG.render_width,
-                   help=f"registration depth grid width, px (default {REG.render_width})")
+    p.add_argument("--optimizer", choices=list(OPTIMIZER_NAMES), default=None,
+                   help=f"FAM optimizer of the paper's methods (default {REG.optimizer}, as in "
+                        "the paper; the navigator refines with its own lockstep compass "
+                        "search)")
+    p.add_argument("--max-evaluations", type=int, default=None,
+                   help=f"cost evaluations per frame (default {REG.max_evaluations}); for the "
+                        f"navigator per refined hypothesis (default {NAV.max_evaluations})")
+    p.add_argument("--render-width", type=int, default=None,
+                   help=f"registration depth grid width, px (default {REG.render_width}; "
+                        f"navigator {NAV.render_width})")
     p.add_argument("--frames", type=int, default=None, help="track only the first N frames")
 
 
 def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
     from breathvl.perception.providers import parse_providers
+    from breathvl.registration.options import DEFAULT_REGISTRATION as REG
     from breathvl.registration.options import RegistrationOptions
     from breathvl.tracking.run import TrackOptions
     from breathvl.tracking.tracker import TrackerSettings
@@ -68,10 +78,34 @@ def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
         providers=parse_providers(args.providers, blank_is_default=True),
         settings=TrackerSettings(
             use_motion_context=not args.no_motion_context,
-            registration=RegistrationOptions(optimizer=args.optimizer,
-                                             max_evaluations=args.max_evaluations,
-                                             render_width=args.render_width)),
+            registration=RegistrationOptions(
+                optimizer=args.optimizer or REG.optimizer,
+                max_evaluations=args.max_evaluations or REG.max_evaluations,
+                render_width=args.render_width or REG.render_width),
+            navigator=_navigator_settings(args, method)),
         frames=args.frames)
+
+
+def _navigator_settings(args: argparse.Namespace, method: str) -> NavigatorSettings:
+    """The navigator's settings with ``--max-evaluations`` / ``--render-width`` when
+    given; ``--optimizer`` is refused for it (it has one search of its own)."""
+    from dataclasses import replace
+
+    from breathvl.tracking.methods import get_method
+    from breathvl.tracking.navigator import NavigatorSettings
+
+    nav = NavigatorSettings()
+    if not get_method(method).navigates:
+        return nav
+    if args.optimizer is not None:
+        raise BreathVLError(f"--optimizer is an option of the paper's methods; {method} "
+                            "refines its hypotheses with its own lockstep compass search")
+    changes = {}
+    if args.max_evaluations is not None:
+        changes["max_evaluations"] = args.max_evaluations
+    if args.render_width is not None:
+        changes["render_width"] = args.render_width
+    return replace(nav, **changes)
 
 
 def _start(args: argparse.Namespace) -> StartHint | None:

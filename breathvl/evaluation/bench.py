@@ -50,18 +50,19 @@ def _navigator(opts: TrackOptions, **changes: Any) -> TrackOptions:
 ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "no-context": lambda o: replace(o, settings=replace(o.settings, use_motion_context=False)),
     "no-belief": lambda o: _navigator(o, use_belief=False),
-    "one-hypothesis": lambda o: _navigator(o, hypotheses=1, refine=1, belief_places=0),
+    "several-hypotheses": lambda o: _navigator(o, hypotheses=3, refine=2, belief_places=12),
     "paper-cost": lambda o: _navigator(o, weights=CostWeights()),
     "lumen-roll": lambda o: _navigator(o, lumen_roll=True),
 }
 """``variant -> options with that part off``: ``no-context`` (the backend gets no
 motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
-their own branch), ``one-hypothesis`` (part 2: one hypothesis, refined alone),
+their own branch), ``several-hypotheses`` (part 2 with three hypotheses kept, two refined and the
+belief's 12 strongest places costed every frame: the shipped settings keep one),
 ``paper-cost`` (part 4: the paper's FAM weights instead of the navigator's cost),
 ``lumen-roll`` (part 3, roll from the lumens, switched *on*: it is off in the
 shipped settings because it made the rotation worse)."""
 
-NAVIGATOR_ABLATIONS = ("no-belief", "one-hypothesis", "lumen-roll", "paper-cost",
+NAVIGATOR_ABLATIONS = ("no-belief", "several-hypotheses", "lumen-roll", "paper-cost",
                        "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 

@@ -53,7 +53,12 @@ class NavigatorSettings:
     Attributes:
         use_belief: part 1: the place belief (off: no belief cost, no re-injection
             from it; proposals re-inject at their own branch and depth).
-        hypotheses: part 2: hypotheses kept from frame to frame (1 = a single one).
+        hypotheses: part 2: hypotheses kept from frame to frame. One by default:
+            on the five bench cases (900 frames) keeping three (with ``refine`` 2
+            and ``belief_places`` 12) tracked worse, 8.6 mm against 6.0 mm ATE,
+            better on one case of five: the extra hypotheses at the belief's places
+            let a pose jump to a look-alike place. Candidates are still re-injected
+            at the belief's modes on every proposal frame and while lost.
         refine: candidates refined per frame.
         max_evaluations: compass-search budget per refined candidate.
         belief_weight: weight of ``-log belief`` in the candidates' cost.
@@ -101,14 +106,14 @@ class NavigatorSettings:
     """
 
     use_belief: bool = True
-    hypotheses: int = 3
-    refine: int = 2
+    hypotheses: int = 1
+    refine: int = 1
     max_evaluations: int = 40
     belief_weight: float = 0.02
     inject_modes: int = 2
     inject_rolls: int = 8
     inject_separation_mm: float = 6.0
-    belief_places: int = 12
+    belief_places: int = 0
     place_separation_mm: float = 4.0
     belief_from_registration: bool = True
     rotation_weight: float = 0.005

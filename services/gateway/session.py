@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from breathvl import wire
 from breathvl.airway.map import AirwayMap
@@ -189,6 +189,12 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
     if not (math.isfinite(msg.fps) and 0.0 < msg.fps <= MAX_FPS):
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
     options = session_options(msg, settings)
+    if method.navigates and msg.options.optimizer:
+        raise InvalidSession(f"options.optimizer is an option of the paper's methods; "
+                             f"{method.name} refines its hypotheses with its own search")
+    if method.navigates and msg.options.max_evaluations:
+        options = replace(options, tracker=replace(options.tracker, navigator=replace(
+            options.tracker.navigator, max_evaluations=msg.options.max_evaluations)))
     start = None
     if msg.HasField("start"):
         try:
