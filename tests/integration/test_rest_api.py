@@ -368,14 +368,14 @@ def test_a_job_runs_on_the_worker_and_equals_breathvl_track(
     accepted = r.json()
     job_id = accepted["job_id"]
     assert accepted == {"job_id": job_id, "status": "queued", "patient_id": pid,
-                        "method": "breath-vl", "map_version": 1, "frames_total": FRAMES}
+                        "method": "navigator", "map_version": 1, "frames_total": FRAMES}
     assert len(job_id) == 32
     case = JobPaths.of(data_dir, job_id).case
     assert {p.name for p in case.iterdir()} == {
         "video.mp4", "camera.json", "poses_gt.tum", "labels.jsonl", "airway.ply",
         "centerline.json"}
     # what `breathvl track` gives on the same files, while the worker runs
-    direct = track_case(case, tmp_path / "direct", TrackOptions(method="breath-vl"))
+    direct = track_case(case, tmp_path / "direct", TrackOptions())  # the default method
 
     status, seen = wait_for_job(client, job_id)
     assert status["status"] == "finished", (status, worker.log.read_text()[-3000:])
@@ -391,8 +391,10 @@ def test_a_job_runs_on_the_worker_and_equals_breathvl_track(
     assert status["metrics"]["frames_evaluated"] == FRAMES
     assert direct.metrics is not None
     assert status["metrics"]["ate_trans_mm"] == pytest.approx(direct.metrics["ate_trans_mm"])
-    # breath-vl does not estimate its tracking state: nothing counted, no error per state
-    assert status["tracking_states"] is None and "by_tracking_state" not in status["metrics"]
+    # the default method (navigator) says how far each pose can be trusted: every frame
+    # counted in a state, and the error per state in the metrics
+    assert sum(status["tracking_states"].values()) == FRAMES
+    assert set(status["metrics"]["by_tracking_state"]) <= {"tracking", "uncertain", "lost"}
 
     r = client.get(f"/v1/jobs/{job_id}/results/poses.tum", headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")

@@ -179,7 +179,8 @@ def test_a_lost_track_is_declared_and_found_again(small_map: AirwayMap) -> None:
 
 def test_registration_evidence_moves_the_belief_to_where_the_cost_is_low(
         small_map: AirwayMap) -> None:
-    nav = Navigator(small_map, K, A, known_start=True)  # belief_from_registration on
+    # belief_from_registration on; the belief's places costed every frame
+    nav = Navigator(small_map, K, A, NavigatorSettings(belief_places=12), known_start=True)
     reg = _DistanceRegistrar(A)
     _step(nav, reg)
     reg.target = T
@@ -254,7 +255,7 @@ class _SecondRefinesBetter(_DistanceRegistrar):
 
 def test_a_single_hypothesis_keeps_the_best_refinement(small_map: AirwayMap) -> None:
     target = _look((0.0, 0.0, 17.0))
-    s = NavigatorSettings(hypotheses=1, refine=2, rotation_weight=0.0)
+    s = NavigatorSettings(hypotheses=1, refine=2, rotation_weight=0.0, belief_places=12)
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _SecondRefinesBetter(target, to_target=False)
     step = _step(nav, reg)
