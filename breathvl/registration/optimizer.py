@@ -194,12 +194,15 @@ class BatchedPatternSearch:
 
 def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pose],
                 max_evaluations: int, space: SearchSpace | None = None,
-                min_step_fraction: float = 0.06) -> list[RegistrationResult]:
+                min_step_fraction: float = 0.06,
+                initial_costs: NDArray[np.floating] | None = None) -> list[RegistrationResult]:
     """The compass search of :class:`BatchedPatternSearch` run from several initial
     poses in lockstep: every iteration costs the 12 axis moves (and the momentum
     move) of *every* start in one render call. Each start has ``max_evaluations``
     of its own; a start whose steps have shrunk below ``min_step_fraction`` of the
-    initial steps stops. Returns one result per initial pose, in order."""
+    initial steps stops. ``initial_costs``: the starts' costs when the caller has
+    them already (not computed again). Returns one result per initial pose, in
+    order."""
     t0 = time.perf_counter()
     space = space or SearchSpace()
     k = len(initials)
@@ -211,7 +214,10 @@ def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pos
     momentum = np.zeros((k, 6))
     rot = np.stack([p.rotation for p in initials])
     pos = np.stack([p.position for p in initials])
-    fx = cost.evaluate(rot, pos, observation).total.astype(np.float64)
+    if initial_costs is not None:
+        fx = np.array(initial_costs, dtype=np.float64).reshape(k)
+    else:
+        fx = cost.evaluate(rot, pos, observation).total.astype(np.float64)
     f0 = fx.copy()
     evaluations = np.ones(k, dtype=np.int64)
     active = np.ones(k, dtype=bool)

@@ -191,7 +191,7 @@ class LocalRegistrar:
         order = np.argsort(costs + prior, kind="stable")[: max(0, int(refine))]
         space = getattr(self.optimizer, "space", None)
         results = refine_many(cost, observation, [poses[i] for i in order], max_evaluations,
-                              space=space)
+                              space=space, initial_costs=costs[order])
         refined = tuple(Registered(pose=r.pose, cost=r.cost, initial_cost=r.initial_cost,
                                    evaluations=r.evaluations, landmarks=observation.landmarks)
                         for r in results)

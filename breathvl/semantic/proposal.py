@@ -94,6 +94,15 @@ class SemanticProposal:
                 str(k): min(1.0, max(0.0, float(v)))
                 for k, v in self.branch_insertion_depth.items()})
 
+    def insertion_depths(self) -> dict[str, float]:
+        """Where along each branch the frame matches: ``branch_insertion_depth`` with
+        the answer's own ``insertion_depth`` for ``branch`` when it has none (empty for
+        a rejection)."""
+        out = dict(self.branch_insertion_depth or {})
+        if self.branch is not None:
+            out.setdefault(self.branch, self.insertion_depth)
+        return out
+
     @staticmethod
     def rejection(reason: str, frame: int, latency_ms: float, backend: str,
                   description: str = "") -> SemanticProposal:

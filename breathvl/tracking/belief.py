@@ -186,9 +186,7 @@ class PlaceBelief:
             post[tree.index(proposal.branch)] = conf
         branch_lik = np.maximum(post, 0.0) ** s.proposal_power + s.proposal_floor
         lik = branch_lik[self.branch_index]
-        depths = dict(proposal.branch_insertion_depth or {})
-        depths.setdefault(proposal.branch, proposal.insertion_depth)
-        for name, p in depths.items():
+        for name, p in proposal.insertion_depths().items():
             if name not in tree:
                 continue
             on = self.branch_index == tree.index(name)

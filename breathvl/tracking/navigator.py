@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from breathvl.airway.map import AirwayMap
-from breathvl.geometry import Intrinsics, Pose
+from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
@@ -208,8 +208,7 @@ class Navigator:
         post = proposal.branch_posterior or {}
         ranked += [n for n, _ in sorted(post.items(), key=lambda kv: -kv[1])
                    if n in self.tree and n not in ranked]
-        depths = dict(proposal.branch_insertion_depth or {})
-        depths.setdefault(str(proposal.branch), proposal.insertion_depth)
+        depths = proposal.insertion_depths()
         out = []
         for name in ranked[:count]:
             on = np.flatnonzero(b.branch_index == self.tree.index(name))
@@ -285,7 +284,7 @@ class Navigator:
             prior = -s.belief_weight * (log_p - log_p.max())
         if s.rotation_weight > 0:
             last = self.hypotheses[0].pose.rotation
-            angles = np.array([_angle(last, c.rotation) for c in cands])
+            angles = np.array([rotation_angle(last, c.rotation) for c in cands])
             prior = prior + s.rotation_weight * angles ** 2
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
                                                refine=min(s.refine, len(cands)),
@@ -402,8 +401,3 @@ class Navigator:
         names, _ = self.tree.locate(self.hypotheses[0].pose.position[None, :])
         return names[0]
 
-
-def _angle(r_a: FloatArray, r_b: FloatArray) -> float:
-    """Angle (rad) of the rotation between two rotation matrices."""
-    c = (float(np.trace(r_a.T @ r_b)) - 1.0) / 2.0
-    return float(np.arccos(min(1.0, max(-1.0, c))))
