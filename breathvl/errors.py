@@ -73,3 +73,8 @@ class BackendUnavailable(BreathVLError):
 class InvalidPrompt(BackendUnavailable):
     """A prompt file of the ``openai`` semantic backend that cannot be used (missing,
     not JSON, wrong fields)."""
+
+
+class InvalidCheckpoint(BreathVLError, ValueError):
+    """A tracker checkpoint that does not fit this tracker (another map, method or
+    format version), or is malformed."""

@@ -138,6 +138,36 @@ def rotation_angle(r_a: FloatArray, r_b: FloatArray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+"""The 4×4 change of patient frame from LPS (DICOM, ITK) to RAS (3D Slicer's scene)
+and back (it is its own inverse): x and y flip."""
+
+
+def to_ras(matrix: FloatArray, orientation: str | None) -> FloatArray:
+    """A (4, 4) transform into the patient frame ``orientation`` ("RAS" or "LPS"),
+    as a transform into RAS: ``LPS_TO_RAS @ matrix`` for LPS, unchanged for RAS.
+    Points too: a (N, 3) array of LPS points maps with the same flip (use
+    :func:`points_to_ras`). Raises ValueError for another or an unknown
+    orientation (None: the map does not say, and guessing would mirror it)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"a transform is 4x4, got {m.shape}")
+    if orientation == "RAS":
+        return m.copy()
+    if orientation == "LPS":
+        return LPS_TO_RAS @ m
+    raise ValueError(f"the map's patient frame is {orientation!r}: RAS or LPS is needed to "
+                     "convert to RAS (set 'orientation' in its centerline.json)")
+
+
+def points_to_ras(points: FloatArray, orientation: str | None) -> FloatArray:
+    """(N, 3) points (mm) in ``orientation`` as RAS points; ValueError as
+    :func:`to_ras`."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    flip = to_ras(np.eye(4), orientation)[:3, :3]
+    return p @ flip.T
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """A calibrated pinhole camera with OpenCV distortion.

@@ -13,11 +13,13 @@ The ``*_dict`` helpers give the client's ``frames.jsonl`` records.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from breathvl.errors import BadFrame
 from breathvl.geometry import Intrinsics, Pose
@@ -51,23 +53,76 @@ _EXTENSIONS = {"png": ".png", "jpeg": ".jpg", "jpg": ".jpg"}
 # -- poses and cameras ---------------------------------------------------------------
 def pose_to_proto(pose: Pose) -> pb.Pose:
     """Camera-to-CT pose (mm) as position + the rotation's unit quaternion, with the
-    sign scipy gives it (:attr:`Pose.quaternion_wxyz_as_computed`)."""
+    sign scipy gives it (:attr:`Pose.quaternion_wxyz_as_computed`), and the rotation
+    matrix itself (``rotation``: the pose crosses the wire bit for bit)."""
     w, x, y, z = pose.quaternion_wxyz_as_computed
     p = pose.position
     return pb.Pose(position=pb.Vec3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                   orientation=pb.Quaternion(w=float(w), x=float(x), y=float(y), z=float(z)))
+                   orientation=pb.Quaternion(w=float(w), x=float(x), y=float(y), z=float(z)),
+                   rotation=np.asarray(pose.rotation, dtype=np.float64).ravel().tolist())
+
+
+def poses_to_proto(poses: Sequence[Pose]) -> list[pb.Pose]:
+    """:func:`pose_to_proto` of each pose, the quaternions computed in one scipy call
+    (the same values, bit for bit, as one call per pose)."""
+    if not poses:
+        return []
+    rot = np.stack([np.asarray(p.rotation, dtype=np.float64) for p in poses])
+    quats = Rotation.from_matrix(rot).as_quat()  # (N, 4) x, y, z, w
+    out = []
+    for pose, r, (x, y, z, w) in zip(poses, rot, quats.tolist(), strict=True):
+        p = pose.position
+        out.append(pb.Pose(position=pb.Vec3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                           orientation=pb.Quaternion(w=w, x=x, y=y, z=z),
+                           rotation=r.ravel().tolist()))
+    return out
+
+
+ROTATION_TOLERANCE = 1e-6
+"""Largest |RᵀR - I| and |det R - 1| of a ``rotation`` the wire takes as it is."""
+
+
+def poses_from_proto(msgs: Sequence[pb.Pose]) -> list[Pose]:
+    """:func:`pose_from_proto` of each message (the same poses), the rotation
+    matrices checked in one numpy call when every message carries one. Raises
+    ValueError as :func:`pose_from_proto`."""
+    if not msgs or not all(len(m.rotation) == 9 for m in msgs):
+        return [pose_from_proto(m) for m in msgs]
+    rot = np.array([v for m in msgs for v in m.rotation], dtype=np.float64).reshape(-1, 3, 3)
+    pos = np.array([(m.position.x, m.position.y, m.position.z) for m in msgs],
+                   dtype=np.float64)
+    if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(pos))):
+        raise ValueError("pose rotation needs 9 finite values (row-major 3x3) and a "
+                         "finite position")
+    gram = np.einsum("nji,njk->nik", rot, rot)
+    if np.abs(gram - np.eye(3)).max() > ROTATION_TOLERANCE or \
+            np.abs(np.linalg.det(rot) - 1.0).max() > ROTATION_TOLERANCE:
+        raise ValueError("pose rotation is not a rotation matrix")
+    return [Pose(r, p) for r, p in zip(rot, pos, strict=True)]
 
 
 def pose_from_proto(msg: pb.Pose) -> Pose:
-    """Camera-to-CT pose (mm); the quaternion is normalized (:meth:`Pose.from_quaternion`).
+    """Camera-to-CT pose (mm): the ``rotation`` matrix when sent (exactly), else the
+    quaternion, normalized (:meth:`Pose.from_quaternion`).
 
-    Raises ValueError for a non-finite position or quaternion, or a zero quaternion.
+    Raises ValueError for a non-finite position or quaternion, a zero quaternion, or
+    a ``rotation`` that is not 9 finite values of a rotation matrix.
     """
     o = msg.orientation
+    p = np.array([msg.position.x, msg.position.y, msg.position.z])
+    if msg.rotation:
+        rot = np.array(msg.rotation, dtype=np.float64)
+        if rot.shape != (9,) or not (np.all(np.isfinite(rot)) and np.all(np.isfinite(p))):
+            raise ValueError("pose rotation needs 9 finite values (row-major 3x3) and a "
+                             "finite position")
+        rot = rot.reshape(3, 3)
+        if np.abs(rot.T @ rot - np.eye(3)).max() > ROTATION_TOLERANCE or \
+                abs(np.linalg.det(rot) - 1.0) > ROTATION_TOLERANCE:
+            raise ValueError("pose rotation is not a rotation matrix")
+        return Pose(rot, p)
     # the norm is summed in scipy's (x, y, z, w) order, as it always was: the
     # rotation matrices are bit-identical to those of earlier releases
     q = np.array([o.x, o.y, o.z, o.w])
-    p = np.array([msg.position.x, msg.position.y, msg.position.z])
     n = float(np.linalg.norm(q))
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))) or n < 1e-9:
         raise ValueError("pose needs a finite position and a non-zero quaternion")

@@ -63,6 +63,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     bd.add_argument("--out", type=Path, required=True, help="output folder")
     bd.set_defaults(func=_cmd_map_build)
 
+    ex = msub.add_parser(
+        "export", help="write a map as files another tool loads (--slicer: 3D Slicer)",
+        description="Write a map folder (airway.ply + centerline.json, as `map build` or "
+                    "a case folder holds it) as files 3D Slicer loads in the frame of the "
+                    "scope transforms breathvl-client sends over OpenIGTLink: airway.stl "
+                    "(RAS, header SPACE=RAS), centerline/<branch>.mrk.json (one markups "
+                    "curve per branch, RAS) and slicer.json. An LPS map is flipped to RAS; "
+                    "a map without an orientation is refused.")
+    ex.add_argument("--slicer", action="store_true", required=True,
+                    help="3D Slicer files (the one format there is)")
+    ex.add_argument("--map", dest="map_dir", type=Path, required=True,
+                    help="map folder with airway.ply and centerline.json")
+    ex.add_argument("--out", type=Path, required=True, help="output folder")
+    ex.set_defaults(func=_cmd_map_export)
+
 
 def _cmd_map_build(args: argparse.Namespace) -> int:
     from breathvl.airway.assemble import build_named_map, describe_built_map, write_built_map
@@ -77,6 +92,24 @@ def _cmd_map_build(args: argparse.Namespace) -> int:
     out = write_built_map(args.out, built)
     for line in describe_built_map(built, out):
         print(line)
+    return 0
+
+
+def _cmd_map_export(args: argparse.Namespace) -> int:
+    from breathvl.airway.io import load_map
+    from breathvl.airway.slicer import export_slicer
+
+    mesh, centerline = args.map_dir / "airway.ply", args.map_dir / "centerline.json"
+    for f in (mesh, centerline):
+        if not f.is_file():
+            raise BreathVLError(f"{args.map_dir} is not a map folder: {f.name} is missing")
+    amap = load_map(mesh, centerline, validate=False)
+    try:
+        record = export_slicer(amap, args.out)
+    except ValueError as e:
+        raise BreathVLError(f"{centerline}: {e}") from None
+    print(f"{record['triangles']} triangles, {len(record['curves'])} branch curves, RAS "
+          f"(from {record['from_orientation']}) -> {args.out}")
     return 0
 
 

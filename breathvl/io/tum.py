@@ -22,12 +22,19 @@ def write_tum(path: str | Path, timestamps: Sequence[float] | NDArray[np.float64
     """Write poses with their timestamps (s) to ``path``."""
     if len(timestamps) != len(poses):
         raise ValueError(f"{len(timestamps)} timestamps for {len(poses)} poses")
-    lines = ["# t tx ty tz qx qy qz qw (camera-to-world, mm, s)"]
-    for t, pose in zip(timestamps, poses, strict=True):
-        w, x, y, z = pose.quaternion_wxyz
-        tx, ty, tz = pose.position
-        lines.append(f"{float(t):.9f} {tx:.9g} {ty:.9g} {tz:.9g} {x:.12g} {y:.12g} {z:.12g} {w:.12g}")
+    lines = [TUM_HEADER]
+    lines += [tum_line(t, pose) for t, pose in zip(timestamps, poses, strict=True)]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+TUM_HEADER = "# t tx ty tz qx qy qz qw (camera-to-world, mm, s)"
+
+
+def tum_line(t: float, pose: Pose) -> str:
+    """One pose as a line of a TUM file (no newline), as :func:`write_tum` writes it."""
+    w, x, y, z = pose.quaternion_wxyz
+    tx, ty, tz = pose.position
+    return f"{float(t):.9f} {tx:.9g} {ty:.9g} {tz:.9g} {x:.12g} {y:.12g} {z:.12g} {w:.12g}"
 
 
 def read_tum(path: str | Path) -> tuple[NDArray[np.float64], list[Pose]]:

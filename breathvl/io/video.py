@@ -5,7 +5,7 @@ Frames everywhere in the library are ``(H, W, 3) uint8`` RGB arrays.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import cv2
@@ -43,3 +43,25 @@ def count_frames(path: str | Path) -> int:
         return int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     finally:
         cap.release()
+
+
+def write_video(path: str | Path, frames: Iterable[NDArray[np.uint8]], fps: float,
+                width: int, height: int) -> int:
+    """Write (H, W, 3) uint8 RGB frames of ``width`` x ``height`` px to an mp4 (mp4v,
+    as the simulator writes cases) at ``fps``; returns the frames written.
+
+    Raises InvalidCase for a frame of another size.
+    """
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), float(fps),
+                             (int(width), int(height)))
+    n = 0
+    try:
+        for frame in frames:
+            if frame.shape[:2] != (height, width):
+                raise InvalidCase(f"frame {n} is {frame.shape[1]}x{frame.shape[0]} px, "
+                                  f"the video {width}x{height}")
+            writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
+            n += 1
+    finally:
+        writer.release()
+    return n

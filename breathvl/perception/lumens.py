@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -167,6 +168,20 @@ class LumenDetector:
         """Forget every track (a new video, or after a cut); ids start again at 1."""
         self._tracks = []
         self._next_id = 1
+
+    def track_state(self) -> dict[str, Any]:
+        """The tracks, JSON-ready (:meth:`restore_tracks` takes them back): per track
+        ``[track_id, x, y, age, missed]`` (frame px), and the next id."""
+        return {"next_id": self._next_id,
+                "tracks": [[t.track_id, t.x, t.y, t.age, t.missed] for t in self._tracks]}
+
+    def restore_tracks(self, state: dict[str, Any]) -> None:
+        """Take back what :meth:`track_state` returned (KeyError/ValueError when
+        malformed)."""
+        tracks = [_Track(track_id=int(i), x=float(x), y=float(y), age=int(a), missed=int(m))
+                  for i, x, y, a, m in state["tracks"]]
+        self._tracks = tracks
+        self._next_id = int(state["next_id"])
 
     # -- single frame ---------------------------------------------------------------
 

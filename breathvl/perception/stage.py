@@ -30,7 +30,9 @@ class Percept:
     """What perception found in one frame.
 
     Attributes:
-        depth: (H, W) float32 relative depth (up to scale) at the frame's size.
+        depth: (H, W) float32 relative depth (up to scale) at the frame's size, or at
+            its working size (:mod:`breathvl.perception.working`: what the stack's
+            perception service is sent); registration resamples it to its grid.
         response: what ``depth`` measures along a ray (for the registration renderer).
         lumens: untracked lumens, parents before children (``track_id`` = index,
             ``parent_id`` = the parent's index).

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -18,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
+from breathvl.perception.working import working_factor
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import FamCost, FrameObservation
 from breathvl.registration.optimizer import Optimizer, optimizer_for, refine_many
@@ -67,7 +69,8 @@ class Registrar(Protocol):
     def register(self, depth: NDArray[np.floating], response: DepthResponse,
                  landmarks: Sequence[LandmarkDetection], start: Pose,
                  reorient: bool) -> Registered:
-        """Register one frame's (H, W) relative depth (``response`` says what it
+        """Register one frame's relative depth (at the frame's size, its working
+        size or the grid's: :func:`depth_grid`) (``response`` says what it
         measures) and landmarks (frame pixels) from ``start``. With ``reorient`` the
         start's roll is first re-chosen by the cost (:func:`reorient_start`)."""
         ...
@@ -83,6 +86,38 @@ class Registrar(Protocol):
         each, one render call per iteration for all of them. The centerline term
         searches the whole tree (the hypotheses may lie anywhere)."""
         ...
+
+
+def grid_shape(intrinsics: Intrinsics, width: int) -> tuple[int, int]:
+    """(height, width) of the depth grid a registrar of ``width`` samples (the
+    :class:`~breathvl.registration.depth_render.DepthRenderer`'s shape: the camera's
+    aspect ratio kept)."""
+    return max(2, round(width * intrinsics.height / intrinsics.width)), int(width)
+
+
+def depth_grid(depth: NDArray[np.floating], shape: tuple[int, int]) -> NDArray[np.float32]:
+    """An (H, W) relative depth map resampled to the registration grid ``shape``
+    (cv2.INTER_AREA on float32, as :meth:`FamCost.observe` does: resampling the
+    grid again is a copy, so a registrar given the grid computes the same cost as
+    one given the full map). What a remote registrar is sent."""
+    d = np.asarray(depth, dtype=np.float32)
+    if d.shape == tuple(shape):
+        return d
+    return np.asarray(cv2.resize(d, (shape[1], shape[0]), interpolation=cv2.INTER_AREA),
+                      dtype=np.float32)
+
+
+def check_depth_shape(depth: NDArray[np.floating], k: Intrinsics, width: int) -> None:
+    """ValueError unless ``depth`` is (H, W) at the frame's size, at its working size
+    (:func:`breathvl.perception.working.working_factor`) or the registration grid of
+    ``width`` (:func:`grid_shape`)."""
+    f = working_factor(k.width, k.height)
+    shapes = {(k.height, k.width), (k.height // f, k.width // f), grid_shape(k, width)}
+    if depth.shape not in shapes:
+        size = "x".join(str(v) for v in depth.shape[::-1])
+        raise ValueError(f"depth map is {size}; expected the camera's {k.width}x{k.height}, "
+                         f"its working size {k.width // f}x{k.height // f} or the "
+                         f"{grid_shape(k, width)[1]}x{grid_shape(k, width)[0]} grid")
 
 
 def optimizer_reach(optimizer: Optimizer) -> float:
@@ -154,10 +189,7 @@ class LocalRegistrar:
     def register(self, depth: NDArray[np.floating], response: DepthResponse,
                  landmarks: Sequence[LandmarkDetection], start: Pose,
                  reorient: bool) -> Registered:
-        k = self.intrinsics
-        if depth.shape != (k.height, k.width):
-            raise ValueError(f"depth map is {depth.shape[1]}x{depth.shape[0]}, "
-                             f"the camera is {k.width}x{k.height}")
+        check_depth_shape(depth, self.intrinsics, self.render_width)
         cost = self.cost(response)
         observation = cost.observe(depth, landmarks, near=start, reach=self.reach)
         evaluations = 0
@@ -173,10 +205,7 @@ class LocalRegistrar:
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
                             max_evaluations: int) -> ScoredHypotheses:
-        k = self.intrinsics
-        if depth.shape != (k.height, k.width):
-            raise ValueError(f"depth map is {depth.shape[1]}x{depth.shape[0]}, "
-                             f"the camera is {k.width}x{k.height}")
+        check_depth_shape(depth, self.intrinsics, self.render_width)
         if not poses:
             raise ValueError("register_hypotheses needs at least one pose")
         n = len(poses)

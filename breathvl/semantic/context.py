@@ -104,3 +104,17 @@ class MotionHistory:
         """Forget everything (a new session, or the tracker declared itself lost)."""
         self._branches.clear()
         self._candidate, self._streak = None, 0
+
+    def state(self) -> dict[str, Any]:
+        """JSON-ready state (:meth:`restore` takes it back): the branches kept, the
+        candidate branch and its streak of frames."""
+        return {"branches": list(self._branches), "candidate": self._candidate,
+                "streak": self._streak}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take back what :meth:`state` returned (KeyError/TypeError when malformed)."""
+        branches = [str(b) for b in state["branches"]]
+        self._branches = deque(branches[-self.size:], maxlen=self.size)
+        candidate = state["candidate"]
+        self._candidate = None if candidate is None else str(candidate)
+        self._streak = int(state["streak"])

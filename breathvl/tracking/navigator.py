@@ -25,14 +25,17 @@ Each part has an ablation switch in :class:`NavigatorSettings`.
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from breathvl.airway.map import AirwayMap
+from breathvl.errors import InvalidCheckpoint
 from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
@@ -392,6 +395,52 @@ class Navigator:
         else:
             state = TrackingState.TRACKING
         return TrackingQuality(state, confidence, spread)
+
+    # -- checkpoints ---------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        """The session's navigator state, JSON-ready (:meth:`restore` takes it back
+        exactly): the belief's probabilities (little-endian float64, base64), the
+        hypotheses (pose as a 4×4
+        camera-to-CT matrix, mm; velocity mm per frame; weight; cost), lost or not,
+        frames stepped and the lumen-roll candidate."""
+        return {
+            "belief": base64.b64encode(
+                self.belief.probability.astype("<f8").tobytes()).decode("ascii"),
+            "hypotheses": [{"pose": h.pose.matrix.tolist(), "velocity": h.velocity.tolist(),
+                            "weight": h.weight, "cost": h.cost} for h in self.hypotheses],
+            "lost": self.lost, "frames": self.frames,
+            "rolled": None if self._rolled is None else self._rolled.matrix.tolist()}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take back what :meth:`state` returned. Raises InvalidCheckpoint when it does
+        not fit this map (another number of belief places) or is malformed."""
+        try:
+            raw = base64.b64decode(str(state["belief"]), validate=True)
+            if len(raw) % 8:
+                raise InvalidCheckpoint("the checkpoint's belief is not float64 data")
+            p = np.frombuffer(raw, dtype="<f8").astype(np.float64)
+            if p.shape != (self.belief.size,):
+                raise InvalidCheckpoint(f"the checkpoint's belief has {p.size} places, this "
+                                        f"map's {self.belief.size}: another map")
+            if not (np.all(np.isfinite(p)) and np.all(p >= 0) and p.sum() > 0):
+                raise InvalidCheckpoint("the checkpoint's belief is not a distribution")
+            hyps = [Hypothesis(Pose.from_matrix(np.asarray(h["pose"], dtype=np.float64)),
+                               np.asarray(h["velocity"], dtype=np.float64).reshape(3),
+                               float(h["weight"]), float(h["cost"]))
+                    for h in state["hypotheses"]]
+            if not hyps:
+                raise InvalidCheckpoint("the checkpoint holds no hypothesis")
+            rolled = state["rolled"]
+            self._rolled = None if rolled is None else Pose.from_matrix(
+                np.asarray(rolled, dtype=np.float64))
+            self.belief.probability = p
+            self.hypotheses = hyps
+            self.lost = bool(state["lost"])
+            self.frames = int(state["frames"])
+        except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, InvalidCheckpoint):
+                raise
+            raise InvalidCheckpoint(f"malformed navigator state: {e!r}") from None
 
     def branch(self) -> str:
         """The branch the motion context is built from: the belief's (or, without

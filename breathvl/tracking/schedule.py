@@ -26,7 +26,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +58,18 @@ class SemanticSchedule(Protocol):
     def poll(self, index: int) -> SemanticProposal | None:
         """The newest proposal that has arrived by frame ``index`` and was not handed
         out yet, or None."""
+        ...
+
+    def pending(self) -> list[dict[str, Any]]:
+        """The proposals that arrived or are due and were not handed out yet,
+        JSON-ready (for a session checkpoint): ``{"arrival": frame index or None,
+        "proposal": SemanticProposal.to_dict()}``. A request still running in a
+        live schedule's worker is not in it."""
+        ...
+
+    def restore_pending(self, pending: list[dict[str, Any]]) -> None:
+        """Take back what :meth:`pending` returned (KeyError/ValueError when
+        malformed)."""
         ...
 
     def close(self) -> None: ...
@@ -95,6 +107,13 @@ class ReplaySchedule:
             return None
         self._pending = [p for p in self._pending if p.arrival > index]
         return arrived[-1].proposal
+
+    def pending(self) -> list[dict[str, Any]]:
+        return [{"arrival": p.arrival, "proposal": p.proposal.to_dict()} for p in self._pending]
+
+    def restore_pending(self, pending: list[dict[str, Any]]) -> None:
+        self._pending = [_Pending(int(p["arrival"]), SemanticProposal.from_dict(p["proposal"]))
+                         for p in pending]
 
     def close(self) -> None:
         self._pending.clear()
@@ -155,6 +174,16 @@ class LiveSchedule:
         with self._lock:
             out, self._ready = self._ready, None
         return out
+
+    def pending(self) -> list[dict[str, Any]]:
+        with self._lock:
+            ready = self._ready
+        return [] if ready is None else [{"arrival": None, "proposal": ready.to_dict()}]
+
+    def restore_pending(self, pending: list[dict[str, Any]]) -> None:
+        proposals = [SemanticProposal.from_dict(p["proposal"]) for p in pending]
+        with self._lock:
+            self._ready = proposals[-1] if proposals else None
 
     def close(self) -> None:
         with self._lock:

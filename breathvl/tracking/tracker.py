@@ -36,15 +36,17 @@ The first frame starts from :func:`initial_pose` (the trachea entrance).
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.airway.tree import CenterlineTree
-from breathvl.errors import StageUnavailable
+from breathvl.errors import InvalidCheckpoint, StageUnavailable
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import (
     DepthEstimator,
@@ -73,6 +75,15 @@ from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.schedule import SemanticSchedule
 from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import NO_STRUCTURE, OK, SEMANTIC_ONLY, FrameStatus
+
+CHECKPOINT_FORMAT = 1
+
+
+def tree_digest(tree: CenterlineTree) -> str:
+    """A short digest of the tree's branch names, parents and lengths: a checkpoint
+    is restored only on the map it was taken on."""
+    text = ";".join(f"{b.name}<{b.parent}:{b.length:.6f}" for b in tree)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def root_branch(tree: CenterlineTree) -> str:
@@ -219,6 +230,64 @@ class Tracker:
                 raise ValueError(f"method {method.name} needs a registrar")
             self.navigator = Navigator(amap, intrinsics, self.state.pose,
                                        self.settings.navigator, known_start=start is not None)
+
+    # -- checkpoints ---------------------------------------------------------------
+    def checkpoint(self) -> dict[str, Any]:
+        """The session state after the last frame, JSON-ready and without frames:
+        pose (4×4 camera-to-CT matrix, mm), the last proposal, the motion history,
+        the relocalization streak, the lumen tracks, the navigator's belief and
+        hypotheses, the proposals due and not yet used. :meth:`restore` on a tracker
+        built with the same map, camera, method and settings takes it back exactly:
+        the frames that follow give the same poses as without the interruption
+        (with the replay schedule; a live schedule's request in flight is lost)."""
+        st = self.state
+        return {
+            "format": CHECKPOINT_FORMAT, "method": self.method.name,
+            "tree": tree_digest(self.tree),
+            "pose": st.pose.matrix.tolist(),
+            "last_proposal": None if st.last_proposal is None else st.last_proposal.to_dict(),
+            "history": st.history.state(), "unreachable": list(st.unreachable),
+            "lumens": self.lumens.track_state(),
+            "navigator": None if self.navigator is None else self.navigator.state(),
+            "semantic_pending": [] if self.schedule is None else self.schedule.pending(),
+        }
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        """Continue from :meth:`checkpoint`'s state. Raises InvalidCheckpoint (and
+        changes nothing) when it was taken with another format, method or map, or
+        is malformed."""
+        if not isinstance(checkpoint, dict):
+            raise InvalidCheckpoint("a checkpoint is a JSON object")
+        if checkpoint.get("format") != CHECKPOINT_FORMAT:
+            raise InvalidCheckpoint(f"checkpoint format {checkpoint.get('format')!r}, this "
+                                    f"tracker reads {CHECKPOINT_FORMAT}")
+        if checkpoint.get("method") != self.method.name:
+            raise InvalidCheckpoint(f"the checkpoint is of method {checkpoint.get('method')!r}, "
+                                    f"this tracker runs {self.method.name}")
+        if checkpoint.get("tree") != tree_digest(self.tree):
+            raise InvalidCheckpoint("the checkpoint was taken on another airway map")
+        if (checkpoint.get("navigator") is None) != (self.navigator is None):
+            raise InvalidCheckpoint("the checkpoint's navigator state does not fit the method")
+        try:
+            pose = Pose.from_matrix(np.asarray(checkpoint["pose"], dtype=np.float64))
+            last = checkpoint["last_proposal"]
+            last_proposal = None if last is None else SemanticProposal.from_dict(last)
+            history = MotionHistory(self.state.history.size, self.state.history.min_frames)
+            history.restore(checkpoint["history"])
+            unreachable = [str(b) for b in checkpoint["unreachable"]]
+            LumenDetector().restore_tracks(checkpoint["lumens"])  # validates
+            pending = list(checkpoint["semantic_pending"])
+            for p in pending:
+                SemanticProposal.from_dict(p["proposal"])  # validates
+        except (KeyError, TypeError, ValueError) as e:
+            raise InvalidCheckpoint(f"malformed checkpoint: {e!r}") from None
+        if self.navigator is not None:  # the last check: it changes nothing when it raises
+            self.navigator.restore(checkpoint["navigator"])
+        if self.schedule is not None:
+            self.schedule.restore_pending(pending)
+        self.lumens.restore_tracks(checkpoint["lumens"])
+        self.state = _State(pose=pose, last_proposal=last_proposal, history=history,
+                            unreachable=unreachable)
 
     # -- helpers -----------------------------------------------------------------
     def _where(self, pose: Pose) -> tuple[str, float]:

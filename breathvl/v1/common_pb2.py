@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x62reathvl/v1/common.proto\x12\x0b\x62reathvl.v1\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\"8\n\nQuaternion\x12\t\n\x01w\x18\x01 \x01(\x01\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\t\n\x01z\x18\x04 \x01(\x01\"Y\n\x04Pose\x12#\n\x08position\x18\x01 \x01(\x0b\x32\x11.breathvl.v1.Vec3\x12,\n\x0borientation\x18\x02 \x01(\x0b\x32\x17.breathvl.v1.Quaternion\"u\n\x10\x43\x61meraIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\r\x12\x0e\n\x06height\x18\x06 \x01(\r\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"6\n\x08RawImage\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0b\n\x03rgb\x18\x03 \x01(\x0c\"H\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12$\n\x03raw\x18\x02 \x01(\x0b\x32\x15.breathvl.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\":\n\x08\x44\x65pthMap\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0f\n\x07\x66loat32\x18\x03 \x01(\x0c\"A\n\rDepthResponse\x12\x10\n\x08\x64istance\x18\x01 \x01(\x01\x12\x11\n\tincidence\x18\x02 \x01(\x01\x12\x0b\n\x03ray\x18\x03 \x01(\x01\"R\n\x08Landmark\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\x12\n\nvisibility\x18\x04 \x01(\x01\x12\x0e\n\x06source\x18\x05 \x01(\t\"k\n\x05Lumen\x12\r\n\x05index\x18\x01 \x01(\r\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\x0c\n\x04\x61rea\x18\x04 \x01(\x01\x12\r\n\x05level\x18\x05 \x01(\r\x12\x0e\n\x06parent\x18\x06 \x01(\x05\x12\x10\n\x08\x64\x61rkness\x18\x07 \x01(\x01\"!\n\rMotionContext\x12\x10\n\x08\x62ranches\x18\x01 \x03(\t\"6\n\x10ProposedLandmark\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\"\x96\x04\n\x10SemanticProposal\x12\x0e\n\x06\x62ranch\x18\x01 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x02 \x01(\x01\x12\x30\n\tlandmarks\x18\x03 \x03(\x0b\x32\x1d.breathvl.v1.ProposedLandmark\x12\x13\n\x0b\x64\x65scription\x18\x04 \x01(\t\x12\x12\n\nconfidence\x18\x05 \x01(\x01\x12\r\n\x05\x66rame\x18\x06 \x01(\x03\x12\x12\n\nlatency_ms\x18\x07 \x01(\x01\x12\x0f\n\x07\x62\x61\x63kend\x18\x08 \x01(\t\x12\x10\n\x08rejected\x18\t \x01(\t\x12L\n\x10\x62ranch_posterior\x18\n \x03(\x0b\x32\x32.breathvl.v1.SemanticProposal.BranchPosteriorEntry\x12\x1c\n\x14has_branch_posterior\x18\x0b \x01(\x08\x12W\n\x16\x62ranch_insertion_depth\x18\x0c \x03(\x0b\x32\x37.breathvl.v1.SemanticProposal.BranchInsertionDepthEntry\x1a\x36\n\x14\x42ranchPosteriorEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x1a;\n\x19\x42ranchInsertionDepthEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"T\n\x0b\x43ostWeights\x12\r\n\x05\x64\x65pth\x18\x01 \x01(\x01\x12\x11\n\tlandmarks\x18\x02 \x01(\x01\x12\x12\n\ncenterline\x18\x03 \x01(\x01\x12\x0f\n\x07\x62\x61rrier\x18\x04 \x01(\x01\"-\n\x06MapRef\x12\x12\n\npatient_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\rb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x62reathvl/v1/common.proto\x12\x0b\x62reathvl.v1\"\'\n\x04Vec3\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01\"8\n\nQuaternion\x12\t\n\x01w\x18\x01 \x01(\x01\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\t\n\x01z\x18\x04 \x01(\x01\"k\n\x04Pose\x12#\n\x08position\x18\x01 \x01(\x0b\x32\x11.breathvl.v1.Vec3\x12,\n\x0borientation\x18\x02 \x01(\x0b\x32\x17.breathvl.v1.Quaternion\x12\x10\n\x08rotation\x18\x03 \x03(\x01\"u\n\x10\x43\x61meraIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\r\x12\x0e\n\x06height\x18\x06 \x01(\r\x12\x12\n\ndistortion\x18\x07 \x03(\x01\"6\n\x08RawImage\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0b\n\x03rgb\x18\x03 \x01(\x0c\"H\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12$\n\x03raw\x18\x02 \x01(\x0b\x32\x15.breathvl.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\":\n\x08\x44\x65pthMap\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0f\n\x07\x66loat32\x18\x03 \x01(\x0c\"A\n\rDepthResponse\x12\x10\n\x08\x64istance\x18\x01 \x01(\x01\x12\x11\n\tincidence\x18\x02 \x01(\x01\x12\x0b\n\x03ray\x18\x03 \x01(\x01\"R\n\x08Landmark\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\x12\n\nvisibility\x18\x04 \x01(\x01\x12\x0e\n\x06source\x18\x05 \x01(\t\"k\n\x05Lumen\x12\r\n\x05index\x18\x01 \x01(\r\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\x12\x0c\n\x04\x61rea\x18\x04 \x01(\x01\x12\r\n\x05level\x18\x05 \x01(\r\x12\x0e\n\x06parent\x18\x06 \x01(\x05\x12\x10\n\x08\x64\x61rkness\x18\x07 \x01(\x01\"!\n\rMotionContext\x12\x10\n\x08\x62ranches\x18\x01 \x03(\t\"6\n\x10ProposedLandmark\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\t\n\x01x\x18\x02 \x01(\x01\x12\t\n\x01y\x18\x03 \x01(\x01\"\x96\x04\n\x10SemanticProposal\x12\x0e\n\x06\x62ranch\x18\x01 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x02 \x01(\x01\x12\x30\n\tlandmarks\x18\x03 \x03(\x0b\x32\x1d.breathvl.v1.ProposedLandmark\x12\x13\n\x0b\x64\x65scription\x18\x04 \x01(\t\x12\x12\n\nconfidence\x18\x05 \x01(\x01\x12\r\n\x05\x66rame\x18\x06 \x01(\x03\x12\x12\n\nlatency_ms\x18\x07 \x01(\x01\x12\x0f\n\x07\x62\x61\x63kend\x18\x08 \x01(\t\x12\x10\n\x08rejected\x18\t \x01(\t\x12L\n\x10\x62ranch_posterior\x18\n \x03(\x0b\x32\x32.breathvl.v1.SemanticProposal.BranchPosteriorEntry\x12\x1c\n\x14has_branch_posterior\x18\x0b \x01(\x08\x12W\n\x16\x62ranch_insertion_depth\x18\x0c \x03(\x0b\x32\x37.breathvl.v1.SemanticProposal.BranchInsertionDepthEntry\x1a\x36\n\x14\x42ranchPosteriorEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x1a;\n\x19\x42ranchInsertionDepthEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"T\n\x0b\x43ostWeights\x12\r\n\x05\x64\x65pth\x18\x01 \x01(\x01\x12\x11\n\tlandmarks\x18\x02 \x01(\x01\x12\x12\n\ncenterline\x18\x03 \x01(\x01\x12\x0f\n\x07\x62\x61rrier\x18\x04 \x01(\x01\"-\n\x06MapRef\x12\x12\n\npatient_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\rb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -40,33 +40,33 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_QUATERNION']._serialized_start=82
   _globals['_QUATERNION']._serialized_end=138
   _globals['_POSE']._serialized_start=140
-  _globals['_POSE']._serialized_end=229
-  _globals['_CAMERAINTRINSICS']._serialized_start=231
-  _globals['_CAMERAINTRINSICS']._serialized_end=348
-  _globals['_RAWIMAGE']._serialized_start=350
-  _globals['_RAWIMAGE']._serialized_end=404
-  _globals['_IMAGE']._serialized_start=406
-  _globals['_IMAGE']._serialized_end=478
-  _globals['_DEPTHMAP']._serialized_start=480
-  _globals['_DEPTHMAP']._serialized_end=538
-  _globals['_DEPTHRESPONSE']._serialized_start=540
-  _globals['_DEPTHRESPONSE']._serialized_end=605
-  _globals['_LANDMARK']._serialized_start=607
-  _globals['_LANDMARK']._serialized_end=689
-  _globals['_LUMEN']._serialized_start=691
-  _globals['_LUMEN']._serialized_end=798
-  _globals['_MOTIONCONTEXT']._serialized_start=800
-  _globals['_MOTIONCONTEXT']._serialized_end=833
-  _globals['_PROPOSEDLANDMARK']._serialized_start=835
-  _globals['_PROPOSEDLANDMARK']._serialized_end=889
-  _globals['_SEMANTICPROPOSAL']._serialized_start=892
-  _globals['_SEMANTICPROPOSAL']._serialized_end=1426
-  _globals['_SEMANTICPROPOSAL_BRANCHPOSTERIORENTRY']._serialized_start=1311
-  _globals['_SEMANTICPROPOSAL_BRANCHPOSTERIORENTRY']._serialized_end=1365
-  _globals['_SEMANTICPROPOSAL_BRANCHINSERTIONDEPTHENTRY']._serialized_start=1367
-  _globals['_SEMANTICPROPOSAL_BRANCHINSERTIONDEPTHENTRY']._serialized_end=1426
-  _globals['_COSTWEIGHTS']._serialized_start=1428
-  _globals['_COSTWEIGHTS']._serialized_end=1512
-  _globals['_MAPREF']._serialized_start=1514
-  _globals['_MAPREF']._serialized_end=1559
+  _globals['_POSE']._serialized_end=247
+  _globals['_CAMERAINTRINSICS']._serialized_start=249
+  _globals['_CAMERAINTRINSICS']._serialized_end=366
+  _globals['_RAWIMAGE']._serialized_start=368
+  _globals['_RAWIMAGE']._serialized_end=422
+  _globals['_IMAGE']._serialized_start=424
+  _globals['_IMAGE']._serialized_end=496
+  _globals['_DEPTHMAP']._serialized_start=498
+  _globals['_DEPTHMAP']._serialized_end=556
+  _globals['_DEPTHRESPONSE']._serialized_start=558
+  _globals['_DEPTHRESPONSE']._serialized_end=623
+  _globals['_LANDMARK']._serialized_start=625
+  _globals['_LANDMARK']._serialized_end=707
+  _globals['_LUMEN']._serialized_start=709
+  _globals['_LUMEN']._serialized_end=816
+  _globals['_MOTIONCONTEXT']._serialized_start=818
+  _globals['_MOTIONCONTEXT']._serialized_end=851
+  _globals['_PROPOSEDLANDMARK']._serialized_start=853
+  _globals['_PROPOSEDLANDMARK']._serialized_end=907
+  _globals['_SEMANTICPROPOSAL']._serialized_start=910
+  _globals['_SEMANTICPROPOSAL']._serialized_end=1444
+  _globals['_SEMANTICPROPOSAL_BRANCHPOSTERIORENTRY']._serialized_start=1329
+  _globals['_SEMANTICPROPOSAL_BRANCHPOSTERIORENTRY']._serialized_end=1383
+  _globals['_SEMANTICPROPOSAL_BRANCHINSERTIONDEPTHENTRY']._serialized_start=1385
+  _globals['_SEMANTICPROPOSAL_BRANCHINSERTIONDEPTHENTRY']._serialized_end=1444
+  _globals['_COSTWEIGHTS']._serialized_start=1446
+  _globals['_COSTWEIGHTS']._serialized_end=1530
+  _globals['_MAPREF']._serialized_start=1532
+  _globals['_MAPREF']._serialized_end=1577
 # @@protoc_insertion_point(module_scope)

@@ -16,7 +16,7 @@ class TrackRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenSession, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class OpenSession(_message.Message):
-    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options", "start")
+    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options", "start", "resume_session_id")
     PATIENT_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -24,6 +24,7 @@ class OpenSession(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
+    RESUME_SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     patient_id: str
     map_version: int
     camera: _common_pb2.CameraIntrinsics
@@ -31,7 +32,8 @@ class OpenSession(_message.Message):
     method: str
     options: SessionOptions
     start: TrackStart
-    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., start: _Optional[_Union[TrackStart, _Mapping]] = ...) -> None: ...
+    resume_session_id: str
+    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., start: _Optional[_Union[TrackStart, _Mapping]] = ..., resume_session_id: _Optional[str] = ...) -> None: ...
 
 class TrackStart(_message.Message):
     __slots__ = ("branch", "pose")
@@ -50,7 +52,7 @@ class BranchStart(_message.Message):
     def __init__(self, branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ...) -> None: ...
 
 class SessionOptions(_message.Message):
-    __slots__ = ("semantic_schedule", "semantic_every", "semantic_delay", "optimizer", "max_evaluations", "max_pending_frames", "no_motion_context", "backpressure")
+    __slots__ = ("semantic_schedule", "semantic_every", "semantic_delay", "optimizer", "max_evaluations", "max_pending_frames", "no_motion_context", "backpressure", "record")
     SEMANTIC_SCHEDULE_FIELD_NUMBER: _ClassVar[int]
     SEMANTIC_EVERY_FIELD_NUMBER: _ClassVar[int]
     SEMANTIC_DELAY_FIELD_NUMBER: _ClassVar[int]
@@ -59,6 +61,7 @@ class SessionOptions(_message.Message):
     MAX_PENDING_FRAMES_FIELD_NUMBER: _ClassVar[int]
     NO_MOTION_CONTEXT_FIELD_NUMBER: _ClassVar[int]
     BACKPRESSURE_FIELD_NUMBER: _ClassVar[int]
+    RECORD_FIELD_NUMBER: _ClassVar[int]
     semantic_schedule: str
     semantic_every: int
     semantic_delay: int
@@ -67,7 +70,8 @@ class SessionOptions(_message.Message):
     max_pending_frames: int
     no_motion_context: bool
     backpressure: str
-    def __init__(self, semantic_schedule: _Optional[str] = ..., semantic_every: _Optional[int] = ..., semantic_delay: _Optional[int] = ..., optimizer: _Optional[str] = ..., max_evaluations: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., no_motion_context: _Optional[bool] = ..., backpressure: _Optional[str] = ...) -> None: ...
+    record: bool
+    def __init__(self, semantic_schedule: _Optional[str] = ..., semantic_every: _Optional[int] = ..., semantic_delay: _Optional[int] = ..., optimizer: _Optional[str] = ..., max_evaluations: _Optional[int] = ..., max_pending_frames: _Optional[int] = ..., no_motion_context: _Optional[bool] = ..., backpressure: _Optional[str] = ..., record: _Optional[bool] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("image", "index", "timestamp")
@@ -129,7 +133,7 @@ class PoseUpdate(_message.Message):
     def __init__(self, frame: _Optional[int] = ..., timestamp: _Optional[float] = ..., pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., branch: _Optional[str] = ..., insertion_depth: _Optional[float] = ..., semantic_valid: _Optional[bool] = ..., cost: _Optional[float] = ..., latency_ms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., tracking_state: _Optional[str] = ..., confidence: _Optional[float] = ..., position_spread_mm: _Optional[float] = ...) -> None: ...
 
 class SessionStatus(_message.Message):
-    __slots__ = ("session_id", "state", "semantic_available", "message", "frames_tracked", "frames_dropped", "frames_rejected", "proposals", "map_version", "method")
+    __slots__ = ("session_id", "state", "semantic_available", "message", "frames_tracked", "frames_dropped", "frames_rejected", "proposals", "map_version", "method", "last_frame", "map_orientation", "recording_id")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     SEMANTIC_AVAILABLE_FIELD_NUMBER: _ClassVar[int]
@@ -140,6 +144,9 @@ class SessionStatus(_message.Message):
     PROPOSALS_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    LAST_FRAME_FIELD_NUMBER: _ClassVar[int]
+    MAP_ORIENTATION_FIELD_NUMBER: _ClassVar[int]
+    RECORDING_ID_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     state: str
     semantic_available: bool
@@ -150,7 +157,10 @@ class SessionStatus(_message.Message):
     proposals: int
     map_version: int
     method: str
-    def __init__(self, session_id: _Optional[str] = ..., state: _Optional[str] = ..., semantic_available: _Optional[bool] = ..., message: _Optional[str] = ..., frames_tracked: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., proposals: _Optional[int] = ..., map_version: _Optional[int] = ..., method: _Optional[str] = ...) -> None: ...
+    last_frame: int
+    map_orientation: str
+    recording_id: str
+    def __init__(self, session_id: _Optional[str] = ..., state: _Optional[str] = ..., semantic_available: _Optional[bool] = ..., message: _Optional[str] = ..., frames_tracked: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., proposals: _Optional[int] = ..., map_version: _Optional[int] = ..., method: _Optional[str] = ..., last_frame: _Optional[int] = ..., map_orientation: _Optional[str] = ..., recording_id: _Optional[str] = ...) -> None: ...
 
 class FrameError(_message.Message):
     __slots__ = ("frame", "code", "message")

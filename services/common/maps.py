@@ -11,7 +11,9 @@ Versions start at 1 and only grow, also across a delete (``...:counter`` is kept
 so that a cache keyed by (patient, version) never serves a deleted map for a new
 upload; deleting a patient removes every version.
 Maps are validated before they are stored (:func:`store_map` never stores an
-invalid map).
+invalid map). Storing a version enqueues the job that builds its caches
+(:mod:`services.common.map_caches`: the atlas, under ``...:v{n}:atlas:*``), so that
+a session's first frame does not wait for them.
 """
 
 from __future__ import annotations
@@ -19,12 +21,14 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import redis
 
 from breathvl.airway.io import map_from_blob, map_to_blob
 from breathvl.airway.map import AirwayMap
+from services.common.map_caches import MapCaches
 from services.common.patients import UnknownPatient, check_patient_id
 
 
@@ -78,6 +82,7 @@ class MapStore:
         pipe.set(self._key(patient_id, "latest"), version)
         pipe.sadd(f"{self.prefix}:patients", patient_id)
         pipe.execute()
+        MapCaches(self.redis, self.prefix).enqueue(patient_id, version)
         return info
 
     def latest_version(self, patient_id: str) -> int:
@@ -152,3 +157,33 @@ class MapStore:
         pipe.srem(f"{self.prefix}:patients", patient_id)
         pipe.execute()
         return len(versions)
+
+
+class RecentVersions:
+    """:meth:`MapStore.resolve` for calls made once per frame: an explicit version
+    found in Redis is trusted for ``ttl_s`` before it is looked up again (the
+    registration and vlm services otherwise asked Redis on every frame). A map
+    deleted meanwhile is refused at most ``ttl_s`` late; version 0 (the latest) is
+    always looked up."""
+
+    MAX_ENTRIES = 1024
+
+    def __init__(self, store: MapStore, ttl_s: float = 2.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.store = store
+        self.ttl_s = ttl_s
+        self.clock = clock
+        self._seen: dict[tuple[str, int], float] = {}
+
+    def resolve(self, patient_id: str, version: int = 0) -> int:
+        if version > 0:
+            seen = self._seen.get((patient_id, version))
+            if seen is not None and self.clock() - seen < self.ttl_s:
+                return version
+        v = self.store.resolve(patient_id, version)
+        if version > 0:
+            if len(self._seen) >= self.MAX_ENTRIES:
+                self._seen.clear()
+            self._seen[(patient_id, version)] = self.clock()
+        return v
+

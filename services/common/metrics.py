@@ -49,6 +49,8 @@ PROPOSALS = Counter("breathvl_proposals_total", "Semantic proposals by outcome",
                     ["service", "outcome"])
 ERRORS = Counter("breathvl_errors_total", "Errors by kind", ["service", "kind"])
 SESSIONS = Gauge("breathvl_sessions_active", "Open Track sessions", ["service"])
+CHECKPOINTS = Counter("breathvl_checkpoints_total", "Session checkpoints written, by occasion",
+                      ["service", "occasion"])
 MAPS_CACHED = Gauge("breathvl_maps_cached", "Airway maps held in memory", ["service"])
 
 

@@ -1,7 +1,9 @@
 """``python -m services.gateway``: the ``Tracker`` gRPC server and the REST API.
 
 The gRPC server runs in background threads; uvicorn serves the FastAPI app in the
-main thread and handles SIGTERM; the gRPC server is stopped when uvicorn returns.
+main thread and handles SIGTERM; when uvicorn returns, the open ``Track`` sessions
+are drained (checkpointed, their clients told to resume) and the gRPC server is
+stopped.
 """
 
 from __future__ import annotations
@@ -15,15 +17,24 @@ from services.common.grpc_server import Server, start_server
 from services.common.logs import configure_logging
 from services.common.maps import MapStore
 from services.common.settings import load_settings
+from services.gateway.checkpoints import CheckpointStore
+from services.gateway.recordings import MIB, RecordingQuota, recordings_root
 from services.gateway.session import Downstream
 from services.gateway.settings import GatewaySettings
 from services.gateway.track import TrackerServicer, add_tracker_to_server
 
 
-def serve_grpc(settings: GatewaySettings, token: str) -> tuple[Server, Downstream]:
-    store = MapStore(redis.Redis.from_url(settings.redis_url, socket_timeout=5.0))
+def serve_grpc(settings: GatewaySettings, token: str
+               ) -> tuple[Server, Downstream, TrackerServicer]:
+    client = redis.Redis.from_url(settings.redis_url, socket_timeout=5.0)
+    store = MapStore(client)
     downstream = Downstream(settings, store)
-    servicer = TrackerServicer(downstream, settings.max_sessions, settings.open_timeout_s)
+    servicer = TrackerServicer(downstream, settings.max_sessions, settings.open_timeout_s,
+                               checkpoints=CheckpointStore(client, settings.checkpoint_ttl_s),
+                               checkpoint_every=settings.checkpoint_every_frames,
+                               recordings=RecordingQuota(
+                                   recordings_root(settings.data_dir),
+                                   int(settings.recording_quota_mb * MIB)))
     server = start_server(
         settings.bind, settings.grpc_port,
         lambda s: add_tracker_to_server(servicer, s),  # malformed requests: FrameError
@@ -32,7 +43,7 @@ def serve_grpc(settings: GatewaySettings, token: str) -> tuple[Server, Downstrea
         max_workers=2 * settings.max_sessions + 4,
         interceptors=[BearerTokenInterceptor(token)],
         tls_cert=settings.tls_cert, tls_key=settings.tls_key)
-    return server, downstream
+    return server, downstream, servicer
 
 
 def main() -> None:
@@ -46,7 +57,7 @@ def main() -> None:
     from services.gateway.rest.app import create_app
 
     app = create_app(settings)
-    server, downstream = serve_grpc(settings, token)
+    server, downstream, servicer = serve_grpc(settings, token)
     log.info("serving", extra={"grpc_port": server.port, "rest_port": settings.rest_port,
                                "tls": settings.tls_cert is not None})
     try:
@@ -55,6 +66,10 @@ def main() -> None:
                     ssl_certfile=str(settings.tls_cert) if settings.tls_cert else None,
                     ssl_keyfile=str(settings.tls_key) if settings.tls_key else None)
     finally:
+        # SIGTERM: every open session checkpoints and its client is told to resume
+        left = servicer.drain(settings.drain_timeout_s)
+        if left:
+            log.warning("sessions still open after the drain", extra={"sessions": left})
         server.stop()
         downstream.close()
         log.info("stopped")

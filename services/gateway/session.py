@@ -9,13 +9,20 @@ field and nothing is left behind.
 
 from __future__ import annotations
 
+import base64
+import json
 import math
+import re
+import time
 import uuid
 from dataclasses import dataclass, field, replace
+from typing import Any
+
+from google.protobuf.message import DecodeError
 
 from breathvl import wire
 from breathvl.airway.map import AirwayMap
-from breathvl.errors import BreathVLError, UnknownBranch
+from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
 from breathvl.registration.options import (
     DEFAULT_REGISTRATION,
@@ -35,17 +42,36 @@ from breathvl.v1 import (
 from services.common.grpc_server import channel
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
-from services.common.patients import check_patient_id
+from services.common.patients import UnknownPatient, check_patient_id
+from services.gateway.checkpoints import CheckpointStore
+from services.gateway.recordings import Recording
 from services.gateway.settings import GatewaySettings
-from services.gateway.stages import RemotePerception, RemoteRegistrar, RemoteSemanticBackend
+from services.gateway.stages import (
+    RemotePerception,
+    RemoteRegistrar,
+    RemoteSemanticBackend,
+    WorkingFrames,
+)
 
 SCHEDULES = ("live", "replay")
 BACKPRESSURE = ("drop", "wait")
 OPTIMIZERS = OPTIMIZER_NAMES
 MAX_FPS = 240.0
+CHECKPOINT_FORMAT = 1
+_SESSION_ID = re.compile(r"[0-9a-f]{32}")
 
 class InvalidSession(BreathVLError, ValueError):
     """An ``OpenSession`` message that cannot open a session (names the field)."""
+
+
+class SessionNotFound(BreathVLError):
+    """A resume of a session that has no checkpoint (it closed normally, its
+    checkpoint expired, or it never existed): NOT_FOUND."""
+
+
+class MapVersionGone(BreathVLError):
+    """A resume of a session whose map version is no longer stored:
+    FAILED_PRECONDITION."""
 
 
 class Downstream:
@@ -71,9 +97,9 @@ class Downstream:
         if registers:
             registration_pb2_grpc.RegistrationStub(self.registration).Prepare.future(
                 map_ref, timeout=120)
-        if semantic:
+        if semantic:  # the camera the session's semantic calls send (the working one)
             semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
-                semantic_pb2.PrepareRequest(map=map_ref, camera=camera,
+                semantic_pb2.PrepareRequest(map=map_ref, camera=WorkingFrames(camera).camera,
                                             self_context=self_context), timeout=120)
 
     def close(self) -> None:
@@ -104,13 +130,36 @@ class Session:
     semantic_available: bool = True
     semantic_message: str = ""
     stage_status: dict[str, str] = field(default_factory=dict)
+    opened_with: bytes = b""  # the OpenSession it was opened with, serialized
+    lease: str = ""  # this stream's hold on the session's checkpoint
+    resumed: bool = False
+    recording: Recording | None = None  # options.record: the session's recording
+    recording_state: dict[str, Any] | None = None  # a resumed session's, from its checkpoint
 
     def status(self, state: str, message: str = "") -> tracking_pb2.SessionStatus:
         return tracking_pb2.SessionStatus(
             session_id=self.id, state=state, semantic_available=self.semantic_available,
             message=message or self.semantic_message, frames_tracked=self.frames_tracked,
             frames_dropped=self.frames_dropped, frames_rejected=self.frames_rejected,
-            proposals=self.proposals, map_version=self.version, method=self.method.name)
+            proposals=self.proposals, map_version=self.version, method=self.method.name,
+            last_frame=self.last_index,
+            map_orientation=self.tracker.tree.orientation or "",
+            recording_id=self.recording.id if self.recording is not None else "")
+
+    def checkpoint(self) -> bytes:
+        """The session's checkpoint (JSON, UTF-8; no frames): who and what it tracks,
+        the OpenSession it was opened with, its counters and the tracker's state
+        (:meth:`~breathvl.tracking.tracker.Tracker.checkpoint`)."""
+        return json.dumps({
+            "format": CHECKPOINT_FORMAT, "session_id": self.id, "patient_id": self.patient_id,
+            "map_version": self.version, "saved_at": time.time(),
+            "open": base64.b64encode(self.opened_with).decode("ascii"),
+            "counters": {"frames_tracked": self.frames_tracked,
+                         "frames_dropped": self.frames_dropped,
+                         "frames_rejected": self.frames_rejected, "proposals": self.proposals},
+            "last_index": self.last_index,
+            "recording": None if self.recording is None else self.recording.position(),
+            "tracker": self.tracker.checkpoint()}, separators=(",", ":")).encode()
 
     def close(self) -> None:
         self.tracker.close()
@@ -171,9 +220,13 @@ def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) ->
                                 registration=registration))
 
 
-def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Session:
+def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
+                 version: int | None = None, session_id: str | None = None) -> Session:
     """Validate ``msg`` and build its session. Raises InvalidPatientId, UnknownPatient,
-    InvalidSession (ValueError)."""
+    InvalidSession (ValueError). ``version`` and ``session_id`` are a resumed
+    session's (None: ``msg``'s map version resolved, a new id)."""
+    if msg.resume_session_id:
+        raise InvalidSession("resume_session_id: use resume_session")
     settings = downstream.settings
     patient_id = check_patient_id(msg.patient_id)
     try:
@@ -201,7 +254,8 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
             start = wire.start_from_proto(msg.start)
         except ValueError as e:
             raise InvalidSession(str(e)) from None
-    version = downstream.store.resolve(patient_id, msg.map_version)
+    if version is None:
+        version = downstream.store.resolve(patient_id, msg.map_version)
     amap = downstream.map(patient_id, version)
     if start is not None:
         try:
@@ -229,7 +283,77 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream) -> Sessi
     perception = RemotePerception(downstream.perception, camera, settings.stage_timeout_s)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
-    return Session(id=uuid.uuid4().hex, patient_id=patient_id, version=version, method=method,
-                   intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
+    return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,
+                   method=method, intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,
-                   tracker=tracker, semantic=semantic)
+                   tracker=tracker, semantic=semantic, opened_with=msg.SerializeToString(),
+                   lease=CheckpointStore.new_lease())
+
+
+def _differing_fields(resume: tracking_pb2.OpenSession,
+                      original: tracking_pb2.OpenSession) -> list[str]:
+    """The fields set in ``resume`` (other than resume_session_id) whose value
+    differs from ``original``'s."""
+    return [f.name for f, value in resume.ListFields()
+            if f.name != "resume_session_id" and getattr(original, f.name) != value]
+
+
+def resume_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
+                   checkpoints: CheckpointStore) -> Session:
+    """The session ``msg.resume_session_id`` continued from its checkpoint, under a
+    new lease (a stream still holding it stops at its next checkpoint). Raises
+    InvalidPatientId, InvalidSession, SessionNotFound, MapVersionGone,
+    redis.RedisError."""
+    session_id = msg.resume_session_id
+    if not _SESSION_ID.fullmatch(session_id):
+        raise InvalidSession("resume_session_id must be a session id as SessionStatus "
+                             "gives it (32 hexadecimal digits)")
+    patient_id = check_patient_id(msg.patient_id)
+    raw = checkpoints.load(session_id)
+    if raw is None:
+        raise SessionNotFound(
+            f"session {session_id} cannot be resumed: it has no checkpoint (it closed "
+            f"normally, or nothing resumed it within {checkpoints.ttl_s} s)")
+    try:
+        ck = json.loads(raw)
+        if ck.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"format {ck.get('format')!r}")
+        original = tracking_pb2.OpenSession.FromString(base64.b64decode(ck["open"]))
+        version = int(ck["map_version"])
+        counters = ck["counters"]
+    except (ValueError, KeyError, TypeError, DecodeError) as e:
+        raise SessionNotFound(f"session {session_id} cannot be resumed: its checkpoint "
+                              f"is unreadable ({e})") from None
+    if ck.get("patient_id") != patient_id:
+        raise InvalidSession(f"patient_id: session {session_id} is not a session of this "
+                             "patient")
+    differing = _differing_fields(msg, original)
+    if differing:
+        raise InvalidSession(f"{', '.join(differing)}: a resumed session keeps the settings "
+                             "it was opened with; leave these unset or send the original "
+                             "values")
+    try:
+        downstream.store.resolve(patient_id, version)
+    except UnknownPatient:
+        raise MapVersionGone(f"session {session_id} cannot be resumed: its airway map "
+                             f"(version {version}) is no longer stored") from None
+    session = open_session(original, downstream, version=version, session_id=session_id)
+    try:
+        session.tracker.restore(ck["tracker"])
+    except InvalidCheckpoint as e:
+        session.close()
+        raise SessionNotFound(f"session {session_id} cannot be resumed: {e}") from None
+    session.frames_tracked = int(counters["frames_tracked"])
+    session.frames_dropped = int(counters["frames_dropped"])
+    session.frames_rejected = int(counters["frames_rejected"])
+    session.proposals = int(counters["proposals"])
+    last = ck.get("last_index")
+    session.last_index = None if last is None else int(last)
+    session.resumed = True
+    recording = ck.get("recording")
+    session.recording_state = dict(recording) if isinstance(recording, dict) else None
+    if checkpoints.claim(session_id, session.lease) is None:
+        session.close()
+        raise SessionNotFound(f"session {session_id} cannot be resumed: its checkpoint "
+                              "expired or was deleted while resuming")
+    return session

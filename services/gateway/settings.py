@@ -29,6 +29,16 @@ class GatewaySettings(JobSettings):
         max_upload_mb: largest REST upload (video or mesh), MB.
         job_timeout_s: a job running longer is failed (the worker's RQ work horse is
             killed), s.
+        checkpoint_every_frames: a ``Track`` session's state is checkpointed to Redis
+            every this many tracked frames (and when its stream ends abnormally), so
+            that a client can resume it on this or another gateway.
+        checkpoint_ttl_s: a checkpoint nobody resumes or renews is deleted this long
+            after its last write, s.
+        drain_timeout_s: on shutdown, how long the gateway waits for its open
+            sessions to checkpoint and end (each told to resume elsewhere), s.
+        recording_quota_mb: the recordings under ``{data_dir}/recordings`` take at
+            most this much disk together, MiB; a recording that reaches it stops
+            (tracking goes on).
     """
 
     grpc_port: int = Field(default=50051, ge=0, le=65535)
@@ -45,3 +55,7 @@ class GatewaySettings(JobSettings):
     max_pending_frames: int = Field(default=4, ge=1, le=256)
     max_upload_mb: int = Field(default=512, ge=1, le=16384)
     job_timeout_s: int = Field(default=3600, ge=10)
+    checkpoint_every_frames: int = Field(default=5, ge=1, le=10000)
+    checkpoint_ttl_s: int = Field(default=900, ge=1, le=7 * 24 * 3600)
+    drain_timeout_s: float = Field(default=5.0, ge=0, le=600)
+    recording_quota_mb: float = Field(default=10240.0, gt=0)

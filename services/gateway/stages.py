@@ -30,10 +30,23 @@ from breathvl.errors import BadFrame, StageUnavailable
 from breathvl.geometry import Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.stage import Percept
+from breathvl.perception.working import (
+    landmarks_to_frame,
+    lumens_to_frame,
+    reduce_frame,
+    working_factor,
+    working_intrinsics,
+)
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.optimizer import optimizer_for
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
-from breathvl.registration.stage import Registered, ScoredHypotheses, optimizer_reach
+from breathvl.registration.stage import (
+    Registered,
+    ScoredHypotheses,
+    depth_grid,
+    grid_shape,
+    optimizer_reach,
+)
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.v1 import (
@@ -64,33 +77,56 @@ def _stage_error(stage: str, e: grpc.RpcError) -> Exception:
     return StageUnavailable(stage, f"{name}: {details}")
 
 
+class WorkingFrames:
+    """A camera's frames at the working resolution (:mod:`breathvl.perception.working`):
+    what the perception and vlm services are sent (raw RGB, with the working
+    camera), so that their cost does not grow with the scope's resolution."""
+
+    def __init__(self, camera: common_pb2.CameraIntrinsics) -> None:
+        k = wire.intrinsics_from_proto(camera)
+        self.factor = working_factor(k.width, k.height)
+        self.camera = camera if self.factor == 1 else wire.intrinsics_to_proto(
+            working_intrinsics(k, self.factor))
+
+    def image(self, frame: NDArray[np.uint8]) -> common_pb2.Image:
+        return wire.encode_image(reduce_frame(frame, self.factor), "raw")
+
+
 class RemotePerception:
-    """Perception by the perception service; frames go as raw RGB."""
+    """Perception by the perception service, at the working resolution: the frame
+    goes reduced, as raw RGB; lumens and landmarks come back in working pixels and
+    are returned in frame pixels, the depth map at the working size."""
 
     def __init__(self, channel: grpc.Channel, camera: common_pb2.CameraIntrinsics,
                  timeout: float) -> None:
         self.stub = perception_pb2_grpc.PerceptionStub(channel)
-        self.camera = camera
+        self.working = WorkingFrames(camera)
         self.timeout = timeout
         self.backend = ""
 
     def perceive(self, frame: NDArray[np.uint8]) -> Percept:
-        request = perception_pb2.PerceiveRequest(image=wire.encode_image(frame, "raw"),
-                                                 camera=self.camera)
+        f = self.working.factor
+        request = perception_pb2.PerceiveRequest(image=self.working.image(frame),
+                                                 camera=self.working.camera)
         try:
             res = self.stub.Perceive(request, timeout=self.timeout, wait_for_ready=True)
         except grpc.RpcError as e:
             raise _stage_error("perception", e) from None
         self.backend = res.depth_backend
+        lumens = tuple(wire.lumen_from_proto(m) for m in res.lumens)
+        found = tuple(wire.landmark_from_proto(m) for m in res.landmarks)
         return Percept(depth=wire.depth_from_proto(res.depth),
                        response=wire.response_from_proto(res.depth_response),
-                       lumens=tuple(wire.lumen_from_proto(m) for m in res.lumens),
-                       landmarks=tuple(wire.landmark_from_proto(m) for m in res.landmarks))
+                       lumens=lumens_to_frame(lumens, f), landmarks=landmarks_to_frame(found, f))
 
 
 class RemoteRegistrar:
     """Registration by the registration service on one patient's map version, as
-    ``options`` say (the rolls sent: :attr:`RegistrationOptions.registrar_rolls`)."""
+    ``options`` say (the rolls sent: :attr:`RegistrationOptions.registrar_rolls`).
+
+    The depth map goes as the grid the registrar samples (:func:`depth_grid` at
+    ``render_width``: the same resampling the registrar does itself, so the same
+    result), not at the frame's size."""
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
                  camera: common_pb2.CameraIntrinsics, weights: CostWeights, timeout: float,
@@ -102,6 +138,7 @@ class RemoteRegistrar:
         self.timeout = timeout
         self.options = options
         self.render_width = options.render_width
+        self.grid = grid_shape(wire.intrinsics_from_proto(camera), self.render_width)
         self.optimizer = options.optimizer
         self.max_evaluations = options.max_evaluations
         self.reorient_rolls = options.registrar_rolls
@@ -128,7 +165,8 @@ class RemoteRegistrar:
                  landmarks: Sequence[LandmarkDetection], start: Pose,
                  reorient: bool) -> Registered:
         request = registration_pb2.RegisterRequest(
-            map=self.map_ref, camera=self.camera, depth=wire.depth_to_proto(depth),
+            map=self.map_ref, camera=self.camera,
+            depth=wire.depth_to_proto(depth_grid(depth, self.grid)),
             depth_response=wire.response_to_proto(response),
             landmarks=[wire.landmark_to_proto(d) for d in landmarks],
             initial=wire.pose_to_proto(start), reorient=reorient, weights=self.weights,
@@ -147,10 +185,11 @@ class RemoteRegistrar:
         :meth:`LocalRegistrar.register_hypotheses` on the same map and camera);
         StageUnavailable when it does not answer or refuses the call."""
         request = registration_pb2.RegisterHypothesesRequest(
-            map=self.map_ref, camera=self.camera, depth=wire.depth_to_proto(depth),
+            map=self.map_ref, camera=self.camera,
+            depth=wire.depth_to_proto(depth_grid(depth, self.grid)),
             depth_response=wire.response_to_proto(response),
             landmarks=[wire.landmark_to_proto(d) for d in landmarks],
-            poses=[wire.pose_to_proto(p) for p in poses],
+            poses=wire.poses_to_proto(poses),
             prior_cost=[] if prior_cost is None else [float(c) for c in prior_cost],
             refine=max(0, int(refine)), max_evaluations=max(0, int(max_evaluations)),
             weights=self.weights, render_width=self.render_width)
@@ -165,7 +204,9 @@ class RemoteRegistrar:
 
 
 class RemoteSemanticBackend:
-    """Semantic proposals from the vlm service; never raises for a dead service."""
+    """Semantic proposals from the vlm service; never raises for a dead service.
+    Frames go at the working resolution with the working camera (the service's
+    backend is built for that camera; at the bench's 200×200 both are the frame's)."""
 
     name = "vlm-service"
 
@@ -174,7 +215,8 @@ class RemoteSemanticBackend:
                  self_context: bool = False) -> None:
         self.stub = semantic_pb2_grpc.SemanticStub(channel)
         self.map_ref = map_ref
-        self.camera = camera
+        self.working = WorkingFrames(camera)
+        self.camera = self.working.camera
         self.timeout = timeout
         self.self_context = self_context
         self._lock = threading.Lock()
@@ -194,7 +236,7 @@ class RemoteSemanticBackend:
     def propose(self, frame: NDArray[np.uint8], frame_index: int,
                 context: MotionContext | None) -> SemanticProposal:
         request = semantic_pb2.ProposeRequest(
-            map=self.map_ref, camera=self.camera, image=wire.encode_image(frame, "raw"),
+            map=self.map_ref, camera=self.camera, image=self.working.image(frame),
             frame=frame_index, has_context=context is not None,
             context=wire.context_to_proto(context or MotionContext()),
             self_context=self.self_context)

@@ -29,9 +29,26 @@ from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.tracking.tracker import FrameUpdate
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from services.common.metrics import ERRORS, FRAMES, PROPOSALS, SESSIONS, STAGE_LATENCY
+from services.common.metrics import (
+    CHECKPOINTS,
+    ERRORS,
+    FRAMES,
+    PROPOSALS,
+    SESSIONS,
+    STAGE_LATENCY,
+)
 from services.common.patients import InvalidPatientId, UnknownPatient, patient_tag
-from services.gateway.session import Downstream, InvalidSession, Session, open_session
+from services.gateway.checkpoints import CheckpointStore
+from services.gateway.recordings import Recording, RecordingQuota, RecordingRefused
+from services.gateway.session import (
+    Downstream,
+    InvalidSession,
+    MapVersionGone,
+    Session,
+    SessionNotFound,
+    open_session,
+    resume_session,
+)
 from services.gateway.stages import SemanticUnavailable
 
 SERVICE = "gateway"
@@ -95,26 +112,127 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
         **wire.quality_fields(u.quality))
 
 
+def recording_summary(session: Session) -> dict[str, Any]:
+    """The recording's ``track.json``: the session's counts."""
+    return {"session_id": session.id, "method": session.method.name,
+            "schedule": session.schedule, "map_version": session.version,
+            "frames_tracked": session.frames_tracked, "frames_dropped": session.frames_dropped,
+            "frames_rejected": session.frames_rejected, "proposals": session.proposals}
+
+
 class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
+    """The ``Track`` stream. With ``checkpoints``, every session is checkpointed
+    when it opens, every ``checkpoint_every`` tracked frames and when its stream
+    ends abnormally (deleted when the client closes it normally), and
+    ``OpenSession.resume_session_id`` resumes one; without, resume is refused
+    (FAILED_PRECONDITION). With ``recordings`` (the quota of the recordings'
+    folder), a session that asks (``options.record``) is recorded
+    (:mod:`services.gateway.recordings`); without, it is told it is not."""
+
     def __init__(self, downstream: Downstream, max_sessions: int,
-                 open_timeout_s: float = 10.0) -> None:
+                 open_timeout_s: float = 10.0, checkpoints: CheckpointStore | None = None,
+                 checkpoint_every: int = 5, recordings: RecordingQuota | None = None
+                 ) -> None:
         self.downstream = downstream
+        self.recordings = recordings
         self.max_sessions = max_sessions
         self.open_timeout_s = open_timeout_s
+        self.checkpoints = checkpoints
+        self.checkpoint_every = max(1, int(checkpoint_every))
         self._slots = threading.BoundedSemaphore(max_sessions)
+        self._draining = threading.Event()
+        self._open_streams = 0
+        self._streams_lock = threading.Condition()
+
+    def drain(self, timeout_s: float) -> int:
+        """Shut down without losing a session: every open stream checkpoints its
+        session and ends with UNAVAILABLE (the client resumes it, here after a
+        restart or on another gateway); new streams are refused. Waits up to
+        ``timeout_s`` s; returns how many streams were still open then."""
+        self._draining.set()
+        deadline = time.monotonic() + timeout_s
+        with self._streams_lock:
+            while self._open_streams and time.monotonic() < deadline:
+                self._streams_lock.wait(max(0.0, min(0.2, deadline - time.monotonic())))
+            return self._open_streams
+
+    def _save(self, session: Session, why: str) -> bool:
+        """Checkpoint ``session``; False when another stream has resumed it since
+        (this one must stop). A Redis failure is logged and tracking goes on."""
+        if self.checkpoints is None:
+            return True
+        try:
+            ok = self.checkpoints.save(session.id, session.lease, session.checkpoint())
+        except redis.RedisError as e:
+            ERRORS.labels(SERVICE, "checkpoint").inc()
+            log.warning("session checkpoint failed", extra={"session": session.id,
+                                                            "reason": str(e), "when": why})
+            return True
+        CHECKPOINTS.labels(SERVICE, why).inc()
+        return ok
+
+    def _start_recording(self, session: Session) -> str | None:
+        """Start (or, resumed, continue) the session's recording when it asks for
+        one; a message for the stream when it cannot be recorded."""
+        if session.resumed:
+            if session.recording_state is None:
+                return None
+            if self.recordings is None:
+                return "this gateway keeps no recordings: the rest of the session is not recorded"
+            try:
+                session.recording = Recording.resume(self.recordings.root, self.recordings,
+                                                     session.recording_state)
+            except (RecordingRefused, OSError) as e:
+                return str(e)
+            return None
+        opened = tracking_pb2.OpenSession.FromString(session.opened_with)
+        if not opened.options.record:
+            return None
+        if self.recordings is None:
+            return "this gateway keeps no recordings: the session is not recorded"
+        try:
+            session.recording = Recording.start(
+                self.recordings.root, self.recordings, session_id=session.id,
+                patient_id=session.patient_id, version=session.version,
+                method=session.method.name, schedule=session.schedule,
+                amap=self.downstream.map(session.patient_id, session.version),
+                open_msg=opened)
+        except RecordingRefused as e:
+            ERRORS.labels(SERVICE, "recording").inc()
+            return str(e)
+        return None
+
+    def _forget(self, session: Session) -> None:
+        if self.checkpoints is None:
+            return
+        try:
+            self.checkpoints.delete(session.id, session.lease)
+        except redis.RedisError as e:
+            ERRORS.labels(SERVICE, "checkpoint").inc()
+            log.warning("session checkpoint not deleted (it expires with its TTL)",
+                        extra={"session": session.id, "reason": str(e)})
 
     def Track(self, request_iterator: Iterator[Request],  # noqa: N802
               context: grpc.ServicerContext) -> Iterator[tracking_pb2.TrackResponse]:
+        if self._draining.is_set():
+            ERRORS.labels(SERVICE, "draining").inc()
+            context.abort(grpc.StatusCode.UNAVAILABLE,
+                          "the gateway is shutting down: open the session on another gateway")
         if not self._slots.acquire(blocking=False):
             ERRORS.labels(SERVICE, "too_many_sessions").inc()
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"too many open Track sessions: the gateway holds at most "
                           f"{self.max_sessions} (BREATHVL_MAX_SESSIONS={self.max_sessions}); "
                           "try again when one has closed")
+        with self._streams_lock:
+            self._open_streams += 1
         try:
             yield from self._track(request_iterator, context)
         finally:
             self._slots.release()
+            with self._streams_lock:
+                self._open_streams -= 1
+                self._streams_lock.notify_all()
 
     def _cancel_idle(self, context: grpc.ServicerContext) -> None:
         ERRORS.labels(SERVICE, "open_timeout").inc()
@@ -142,7 +260,20 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                           "the first request of a Track stream must be OpenSession")
         try:
+            if first.open.resume_session_id:
+                if self.checkpoints is None:
+                    context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                  "this gateway keeps no session checkpoints: sessions "
+                                  "cannot be resumed")
+                assert self.checkpoints is not None
+                return resume_session(first.open, self.downstream, self.checkpoints)
             return open_session(first.open, self.downstream)
+        except SessionNotFound as e:
+            ERRORS.labels(SERVICE, "resume_not_found").inc()
+            context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+        except MapVersionGone as e:
+            ERRORS.labels(SERVICE, "resume_map_gone").inc()
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
         except UnknownPatient as e:
             ERRORS.labels(SERVICE, "unknown_patient").inc()
             context.abort(grpc.StatusCode.NOT_FOUND, str(e))
@@ -158,14 +289,14 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                context: grpc.ServicerContext) -> Iterator[tracking_pb2.TrackResponse]:
         session = self._open(request_iterator, context)
         SESSIONS.labels(SERVICE).inc()
-        log.info("session opened", extra={"session": session.id,
-                                          "patient": patient_tag(session.patient_id),
-                                          "version": session.version,
-                                          "method": session.method.name,
-                                          "schedule": session.schedule})
+        log.info("session resumed" if session.resumed else "session opened",
+                 extra={"session": session.id, "patient": patient_tag(session.patient_id),
+                        "version": session.version, "method": session.method.name,
+                        "schedule": session.schedule, "last_frame": session.last_index})
         events: queue.Queue[tuple[Any, ...]] = queue.Queue()
         slots = threading.Semaphore(session.max_pending)  # frames received, not yet tracked
         closing = threading.Event()
+        closed_by_client = threading.Event()  # the client half-closed: a normal end
 
         def read() -> None:
             try:
@@ -189,6 +320,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                         taken = slots.acquire(blocking=False)
                     events.put(("frame", req.frame, time.perf_counter()) if taken
                                else ("drop", req.frame.index))
+                closed_by_client.set()
             except Exception:  # the client went away; the loop below ends the stream
                 pass
             finally:
@@ -196,10 +328,26 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
 
         reader = threading.Thread(target=read, name=f"track-reader-{session.id[:8]}",
                                   daemon=True)
+        normal_end = False
+        lost_lease = False  # another stream resumed the session: its recording too
         try:
-            yield tracking_pb2.TrackResponse(status=session.status("ready"))
+            note = self._start_recording(session)  # before the first checkpoint, which names it
+            if not self._save(session, "open"):
+                lost_lease = True
+                context.abort(grpc.StatusCode.ABORTED,
+                              f"session {session.id} was resumed by another stream")
+            yield tracking_pb2.TrackResponse(status=session.status(
+                "resumed" if session.resumed else "ready"))
+            if note:
+                yield tracking_pb2.TrackResponse(status=session.status("tracking", note))
             reader.start()
             while True:
+                if self._draining.is_set():
+                    self._save(session, "drain")
+                    log.info("session checkpointed for shutdown", extra={"session": session.id})
+                    context.abort(grpc.StatusCode.UNAVAILABLE,
+                                  f"the gateway is shutting down: resume session {session.id} "
+                                  "(OpenSession.resume_session_id)")
                 try:
                     event = events.get(timeout=0.5)
                 except queue.Empty:
@@ -208,6 +356,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     continue
                 kind = event[0]
                 if kind == "end":
+                    normal_end = closed_by_client.is_set() and context.is_active()
                     break
                 if kind == "drop":
                     session.frames_dropped += 1
@@ -224,9 +373,24 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     continue
                 slots.release()
                 yield from self._frame(session, event[1], event[2])
+                if session.frames_tracked % self.checkpoint_every == 0 and \
+                        session.frames_tracked and not self._save(session, "frames"):
+                    lost_lease = True
+                    context.abort(grpc.StatusCode.ABORTED,
+                                  f"session {session.id} was resumed by another stream")
             yield tracking_pb2.TrackResponse(status=session.status("closed"))
         finally:
             closing.set()
+            if normal_end:
+                self._forget(session)
+            elif not lost_lease:
+                self._save(session, "end")
+            if session.recording is not None:
+                if lost_lease:
+                    session.recording.detach()
+                else:
+                    session.recording.close("complete" if normal_end else "interrupted",
+                                            recording_summary(session))
             session.close()
             SESSIONS.labels(SERVICE).dec()
             log.info("session closed", extra={"session": session.id,
@@ -266,14 +430,20 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                 yield tracking_pb2.TrackResponse(status=session.status(
                     "tracking", why or "semantic service is available again"))
         p = update.proposal
+        proposal = None
         if p is not None and not isinstance(p, SemanticUnavailable):
             session.proposals += 1
             PROPOSALS.labels(SERVICE, "rejected" if p.rejected else "received").inc()
             if update.semantic_valid:
                 PROPOSALS.labels(SERVICE, "used").inc()
-            yield tracking_pb2.TrackResponse(proposal=wire.proposal_to_proto(p))
+            proposal = wire.proposal_to_proto(p)
+            yield tracking_pb2.TrackResponse(proposal=proposal)
         for stage, ms in update.timing_ms.items():
             STAGE_LATENCY.labels(SERVICE, stage).observe(ms / 1000.0)
         gateway_ms = (time.perf_counter() - received) * 1000.0
         STAGE_LATENCY.labels(SERVICE, "gateway").observe(gateway_ms / 1000.0)
-        yield tracking_pb2.TrackResponse(pose=pose_update(update, gateway_ms))
+        pose = pose_update(update, gateway_ms)
+        note = None if session.recording is None else session.recording.add(msg, pose, proposal)
+        yield tracking_pb2.TrackResponse(pose=pose)
+        if note:
+            yield tracking_pb2.TrackResponse(status=session.status("tracking", note))

@@ -34,7 +34,7 @@ from breathvl.v1 import common_pb2, registration_pb2, registration_pb2_grpc
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
-from services.common.maps import MapStore
+from services.common.maps import MapStore, RecentVersions
 from services.common.metrics import FRAMES, MAPS_CACHED, STAGE_LATENCY
 from services.common.patients import check_patient_id, patient_tag
 from services.registration.settings import RegistrationSettings
@@ -99,6 +99,7 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
     def __init__(self, settings: RegistrationSettings, store: MapStore) -> None:
         self.settings = settings
         self.store = store
+        self.versions = RecentVersions(store)
         self.maps: BuildCache[AirwayMap] = BuildCache(settings.map_cache_size)
         self.registrars: BuildCache[_Slot] = BuildCache(4 * settings.map_cache_size)
 
@@ -144,7 +145,7 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
         t0 = time.perf_counter()
         try:
             patient_id = check_patient_id(request.map.patient_id)
-            version = self.store.resolve(patient_id, request.map.version)
+            version = self.versions.resolve(patient_id, request.map.version)
             k = wire.intrinsics_from_proto(request.camera)
             depth = wire.depth_from_proto(request.depth)
             weights = wire.weights_from_proto(request.weights)
@@ -172,12 +173,12 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
         t0 = time.perf_counter()
         try:
             patient_id = check_patient_id(request.map.patient_id)
-            version = self.store.resolve(patient_id, request.map.version)
+            version = self.versions.resolve(patient_id, request.map.version)
             k = wire.intrinsics_from_proto(request.camera)
             depth = wire.depth_from_proto(request.depth)
             weights = wire.weights_from_proto(request.weights)
             check_hypotheses(request)
-            poses = [wire.pose_from_proto(m) for m in request.poses]
+            poses = wire.poses_from_proto(request.poses)
             prior = np.asarray(request.prior_cost, dtype=np.float64) if request.prior_cost \
                 else None
             slot = self._slot(patient_id, version, k, weights,
@@ -197,8 +198,10 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
         return registration_pb2.RegisterHypothesesResponse(
             costs=[float(c) for c in result.costs], refined_index=list(result.refined_index),
             refined=[registration_pb2.RegisteredPose(
-                pose=wire.pose_to_proto(r.pose), cost=r.cost, initial_cost=r.initial_cost,
-                evaluations=r.evaluations) for r in result.refined],
+                pose=pose, cost=r.cost, initial_cost=r.initial_cost,
+                evaluations=r.evaluations) for r, pose in zip(
+                    result.refined, wire.poses_to_proto([r.pose for r in result.refined]),
+                    strict=True)],
             latency_ms=elapsed * 1000.0, map_version=version,
             landmarks=[wire.landmark_to_proto(d) for d in landmarks])
 

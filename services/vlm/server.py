@@ -2,8 +2,10 @@
 
 The backend is chosen by configuration (``BREATHVL_SEMANTIC_BACKEND``, default the
 embedded ``atlas``); one backend per (map version, camera, context source), built
-on first use from the map in Redis and kept in an LRU (the atlas takes seconds to
-build per map). With ``openai`` every patient's backend shares one
+on first use from the map in Redis and kept in an LRU. The atlas's rendered views
+(seconds per map and camera) come from the map's cache in Redis, rendered when the
+map was stored (:mod:`services.common.map_caches`), or are rendered here on a miss
+and stored there. With ``openai`` every patient's backend shares one
 :class:`~breathvl.semantic.openai.client.OpenAIClient` (one connection pool, one
 circuit breaker for the one model server), configured by the ``vlm_*`` fields of the
 settings (``BREATHVL_VLM_*``), whose counters are exported as the ``breathvl_vlm_*``
@@ -15,13 +17,21 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import grpc
 import redis
 
 from breathvl import wire
+from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
+from breathvl.semantic.atlas import AtlasBackend, AtlasSettings
+from breathvl.semantic.atlas_cache import (
+    atlas_digest,
+    atlas_from_descriptors,
+    descriptors_from_bytes,
+    descriptors_to_bytes,
+)
 from breathvl.semantic.backend import (
     SemanticBackend,
     backend_names,
@@ -32,7 +42,8 @@ from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
-from services.common.maps import MapStore
+from services.common.map_caches import MapCaches
+from services.common.maps import MapStore, RecentVersions
 from services.common.metrics import PROPOSALS, STAGE_LATENCY, VLM_STATS
 from services.common.patients import check_patient_id, patient_tag
 from services.vlm.settings import VlmSettings
@@ -56,6 +67,8 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
                 f"backend; known: {', '.join(backend_names())}")
         self.settings = settings
         self.store = store
+        self.caches = MapCaches(store.redis, store.prefix)
+        self.versions = RecentVersions(store)
         self.backends: BuildCache[SemanticBackend] = BuildCache(settings.backend_cache_size)
         self._client: OpenAIClient | None = None
         self._client_lock = threading.Lock()
@@ -82,15 +95,48 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
             t0 = time.perf_counter()
             amap, _ = self.store.get(patient_id, version)
             options = semantic_backend_options(name, self_context)
+            cached = False
             if name == "openai":
                 options["client"] = self.openai_client()
-            backend = make_backend(name, amap, k, **options)
+            if name == "atlas":
+                backend, cached = self._atlas(patient_id, version, amap, k, options)
+            else:
+                backend = make_backend(name, amap, k, **options)
             log.info("backend built", extra={"backend": name, "patient": patient_tag(patient_id),
-                                             "version": version,
+                                             "version": version, "from_cache": cached,
                                              "build_ms": round((time.perf_counter() - t0) * 1e3)})
             return backend
 
         return self.backends.get((patient_id, version, k, self_context), build)
+
+    def _atlas(self, patient_id: str, version: int, amap: AirwayMap, k: Intrinsics,
+               options: dict[str, Any]) -> tuple[SemanticBackend, bool]:
+        """The atlas backend from the map's cache in Redis (rendered when the map was
+        stored, :mod:`services.common.map_caches`), or rendered here and stored there
+        for the next replica; (backend, whether it came from the cache). The camera is
+        remembered, so that the next map's cache job renders for it too."""
+        caches = self.caches
+        digest = atlas_digest(k, options)
+        data = None
+        try:
+            caches.remember_camera(k)
+            data = caches.atlas(patient_id, version, digest) if digest else None
+        except redis.RedisError as e:
+            log.warning("map cache unreadable", extra={"error": str(e)})
+        if data is not None:
+            settings = options.get("settings") or AtlasSettings()
+            try:
+                desc = descriptors_from_bytes(data, settings.rings * settings.angles)
+                return atlas_from_descriptors(amap, k, desc, **options), True
+            except ValueError as e:
+                log.warning("map cache entry ignored", extra={"error": str(e)})
+        backend = make_backend("atlas", amap, k, **options)
+        if digest is not None and isinstance(backend, AtlasBackend):
+            try:
+                caches.put_atlas(patient_id, version, digest, descriptors_to_bytes(backend))
+            except redis.RedisError as e:
+                log.warning("map cache not stored", extra={"error": str(e)})
+        return backend, False
 
     def Prepare(self, request: semantic_pb2.PrepareRequest,  # noqa: N802
                 context: grpc.ServicerContext) -> semantic_pb2.PrepareResponse:
@@ -113,7 +159,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
         t0 = time.perf_counter()
         try:
             patient_id = check_patient_id(request.map.patient_id)
-            version = self.store.resolve(patient_id, request.map.version)
+            version = self.versions.resolve(patient_id, request.map.version)
             k = wire.intrinsics_from_proto(request.camera)
             backend = self._backend(patient_id, version, k, request.self_context)
             frame = wire.decode_image(request.image)

@@ -1,7 +1,8 @@
 """``python -m services.worker``: an RQ worker running the gateway's QA jobs.
 
 Reads ``BREATHVL_REDIS_URL`` and ``BREATHVL_DATA_DIR`` (:class:`WorkerSettings`: the
-worker shares the gateway's Redis and data folder) and works on the ``breathvl-jobs``
+worker shares the gateway's Redis and data folder) and works on the ``breathvl-maps``
+queue (the map cache jobs, :mod:`services.worker.map_caches`) and the ``breathvl-jobs``
 queue until SIGTERM or SIGINT (RQ's warm shutdown: a running job is finished first;
 a second signal stops it at once). Each job runs in a forked work horse, killed
 after ``BREATHVL_JOB_TIMEOUT_S`` (which the gateway sets on each job), and killed with
@@ -28,6 +29,7 @@ from services.common.jobs import (
     WORKER_TTL_S,
 )
 from services.common.logs import configure_logging
+from services.common.map_caches import CACHE_QUEUE
 from services.common.settings import load_settings
 from services.worker.jobs import remove_expired_jobs
 from services.worker.recovery import recover_abandoned_jobs
@@ -106,11 +108,16 @@ def main() -> int:
         return 2
     # imported once here, before the work horses fork, instead of once per job
     import breathvl.evaluation.report  # noqa: F401
+    import breathvl.semantic.atlas_cache  # noqa: F401
     import breathvl.tracking.run  # noqa: F401
+    import services.worker.map_caches  # noqa: F401
 
     removed = remove_expired_jobs(settings.data_dir, connection, settings.job_ttl_s)
-    worker = JobWorker([Queue(QUEUE_NAME, connection=connection)], connection=connection)
-    log.info("working", extra={"queue": QUEUE_NAME, "worker": worker.name,
+    # the map cache jobs first: they are short, and a session's first frame waits for them
+    worker = JobWorker([Queue(CACHE_QUEUE, connection=connection),
+                        Queue(QUEUE_NAME, connection=connection)], connection=connection)
+    log.info("working", extra={"queue": QUEUE_NAME, "cache_queue": CACHE_QUEUE,
+                               "worker": worker.name,
                                "expired_jobs_removed": removed})
     worker.work(logging_level=settings.log_level.upper())
     return 0

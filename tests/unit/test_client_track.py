@@ -14,7 +14,6 @@ import queue
 import threading
 import time
 from collections.abc import Iterator
-from concurrent import futures
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +69,7 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
     def __init__(self, delay_s: float = 0.0, proposals_before: tuple[int, ...] = (),
                  error_frames: tuple[int, ...] = (), abort_open: grpc.StatusCode | None = None,
                  abort_after: int | None = None, semantic_off_at: int | None = None,
-                 with_quality: bool = False) -> None:
+                 with_quality: bool = False, orientation: str = "RAS") -> None:
         self.delay_s = delay_s
         self.proposals_before = proposals_before
         self.error_frames = error_frames
@@ -78,6 +77,7 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
         self.abort_after = abort_after
         self.semantic_off_at = semantic_off_at
         self.with_quality = with_quality
+        self.orientation = orientation
         self.open: tracking_pb2.OpenSession | None = None
         self.metadata: dict[str, Any] = {}
         self.frames: list[tuple[int, float, np.ndarray, float]] = []
@@ -94,16 +94,22 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
         if self.abort_open is not None:
             context.abort(self.abort_open, f"unknown patient {first.open.patient_id}")
         yield tracking_pb2.TrackResponse(status=tracking_pb2.SessionStatus(
-            session_id="s-1", state="ready", semantic_available=True, method="breath-vl"))
+            session_id="s-1", state="ready", semantic_available=True, method="breath-vl",
+            map_orientation=self.orientation))
         inbox: queue.Queue[tracking_pb2.TrackRequest | None] = queue.Queue()
 
         def read() -> None:
-            for req in request_iterator:
-                with self._lock:
-                    self._received += 1
-                    self.max_pending = max(self.max_pending, self._received - self._answered)
-                inbox.put(req)
-            inbox.put(None)
+            try:
+                for req in request_iterator:
+                    with self._lock:
+                        self._received += 1
+                        self.max_pending = max(self.max_pending,
+                                               self._received - self._answered)
+                    inbox.put(req)
+            except grpc.RpcError:
+                pass  # the client cancelled
+            finally:
+                inbox.put(None)
 
         threading.Thread(target=read, daemon=True).start()
         n = 0
@@ -144,23 +150,6 @@ class EchoTracker(tracking_pb2_grpc.TrackerServicer):
         yield tracking_pb2.TrackResponse(status=tracking_pb2.SessionStatus(
             session_id="s-1", state="closed", semantic_available=True,
             frames_tracked=n - len(self.error_frames)))
-
-
-@pytest.fixture
-def tracker_server() -> Iterator[Any]:
-    servers: list[grpc.Server] = []
-
-    def start(servicer: EchoTracker) -> str:
-        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-        tracking_pb2_grpc.add_TrackerServicer_to_server(servicer, server)
-        port = server.add_insecure_port("127.0.0.1:0")
-        server.start()
-        servers.append(server)
-        return f"127.0.0.1:{port}"
-
-    yield start
-    for s in servers:
-        s.stop(0).wait()
 
 
 def frames(n: int) -> list[np.ndarray]:

@@ -8,8 +8,12 @@
         track --patient P --video V --camera C --out DIR [--method M] [--fast]
               [--format jpeg|png|raw] [--schedule live|replay] [--frames N]
               [--start-branch NAME [--start-depth P]]
-        jobs submit --patient P --video V --camera C [--poses-gt F] [--labels F] [--method M]
+              [--record]
+        jobs submit (--patient P --video V --camera C [--poses-gt F] [--labels F]
+              | --recording DIR) [--method M]
         jobs status ID | wait ID | fetch ID --out DIR
+        recordings list | fetch ID --out DIR | delete ID
+        replay --recording DIR [--out DIR]
 
 The connection options may come before or after the subcommand. Errors are one line
 on stderr; exit code 2 for bad input and refused requests (4xx), 1 for server and
@@ -162,15 +166,67 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--start-depth", metavar="P", type=unit_interval, default=None,
                     help="with --start-branch: the insertion depth along it, in [0, 1] "
                          "(default 0)")
+    tr.add_argument("--no-resume", dest="resume", action="store_false",
+                    help="do not resume the session when the stream breaks (default: "
+                         "reconnect with backoff and resume it from the gateway's "
+                         "checkpoint, sending again the frames after it)")
+    tr.add_argument("--resume-timeout", metavar="S", type=float, default=60.0,
+                    help="give up resuming after S seconds without success (default 60)")
+    tr.add_argument("--igtl", metavar="HOST:PORT", default=None,
+                    help="also send every pose over OpenIGTLink to this server (3D Slicer's "
+                         "OpenIGTLinkIF listens on port 18944): TRANSFORM 'Scope' "
+                         "(camera-to-RAS, mm; an LPS map's poses are converted) and STRING "
+                         "'Branch'; tracking never waits for it, and it reconnects with "
+                         "backoff")
+    tr.add_argument("--record", action="store_true",
+                    help="ask the gateway to record the session (the frames as sent, the "
+                         "poses, the proposals and the settings, within its disk quota): "
+                         "see `recordings` and `replay`")
     tr.set_defaults(func=cmd_track)
+
+    # recordings
+    rec = sub.add_parser("recordings", help="recorded Track sessions on the gateway (REST)")
+    rec_sub = rec.add_subparsers(dest="action", required=True, metavar="ACTION")
+    rl = leaf(rec_sub, "list", "list the recordings (prints JSON)")
+    rl.set_defaults(func=cmd_recordings_list)
+    rf = leaf(rec_sub, "fetch", "download a recording into a folder",
+              "Download a recording and write its files into --out: a case folder "
+              "(airway.ply, centerline.json, camera.json, video.mp4) plus the results "
+              "(poses.tum, frames.jsonl, proposals.jsonl, track.json), frames.bin and "
+              "recording.json.")
+    rf.add_argument("recording_id", metavar="ID", help="recording id")
+    rf.add_argument("--out", type=Path, required=True, help="folder for the files")
+    rf.set_defaults(func=cmd_recordings_fetch)
+    rd = leaf(rec_sub, "delete", "delete a recording on the gateway")
+    rd.add_argument("recording_id", metavar="ID", help="recording id")
+    rd.set_defaults(func=cmd_recordings_delete)
+
+    # replay
+    rp = leaf(sub, "replay", "stream a recording through Track again",
+              "Send a fetched recording's frames (frames.bin, as recorded) through Track "
+              "with the recorded settings (method, schedule, camera, fps, options, map "
+              "version), as fast as the gateway answers, write the result folder and "
+              "report the largest pose difference to the recording's poses.tum (none "
+              "with the replay schedule).")
+    rp.add_argument("--recording", type=Path, required=True, metavar="DIR",
+                    help="the recording folder (recordings fetch)")
+    rp.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="result folder (default DIR/replay)")
+    rp.add_argument("--max-pending", type=positive_int, default=4, metavar="N",
+                    help="frames in flight at most (default 4)")
+    rp.set_defaults(func=cmd_replay)
 
     # jobs
     jobs = sub.add_parser("jobs", help="QA jobs: track a recorded video on the workers (REST)")
     jobs_sub = jobs.add_subparsers(dest="action", required=True, metavar="ACTION")
     sb = leaf(jobs_sub, "submit", "queue a job (prints its id)")
-    sb.add_argument("--patient", type=patient_id, required=True, help="patient id")
-    sb.add_argument("--video", type=existing_file, required=True, help="video (mp4)")
-    sb.add_argument("--camera", type=existing_file, required=True, help="camera.json")
+    sb.add_argument("--patient", type=patient_id, help="patient id")
+    sb.add_argument("--video", type=existing_file, help="video (mp4)")
+    sb.add_argument("--camera", type=existing_file, help="camera.json")
+    sb.add_argument("--recording", type=Path, metavar="DIR", default=None,
+                    help="a fetched recording instead of --patient, --video and --camera: "
+                         "its video.mp4 and camera.json, its patient, method and map "
+                         "version")
     sb.add_argument("--poses-gt", type=existing_file, help="ground truth poses_gt.tum")
     sb.add_argument("--labels", type=existing_file, help="ground truth labels.jsonl")
     sb.add_argument("--method", choices=METHODS, default=None, help="tracking method")
@@ -308,7 +364,15 @@ def cmd_track(args: argparse.Namespace) -> int:
                       map_version=args.map_version, schedule=args.schedule,
                       image_format=args.image_format, fast=args.fast,
                       max_pending_frames=args.max_pending, start_branch=args.start_branch,
-                      start_depth=args.start_depth or 0.0)
+                      start_depth=args.start_depth or 0.0, resume=args.resume,
+                      resume_timeout_s=args.resume_timeout, record=args.record)
+    igtl = None
+    if args.igtl is not None:
+        from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
+
+        host, port = parse_igtl_target(args.igtl)
+        igtl = IgtlPoses(IgtlSender(host, port, warn=lambda m: print(m, file=sys.stderr)))
+        igtl.sender.wait_connected(2.0)  # the first poses go out when it is there at once
     frames = _frames(args.video, intrinsics.width, intrinsics.height, args.frames)
     total = count_frames(args.video)
     if args.frames is not None:
@@ -316,18 +380,23 @@ def cmd_track(args: argparse.Namespace) -> int:
     bar = TrackBar(total, desc=f"track {args.method}", enabled=not args.no_progress)
     with grpc_channel(target, tls) as channel:
         stream = TrackStream(channel, cfg, frames, auth_metadata(token), progress=bar,
-                             target=target)
+                             target=target, listener=igtl)
         try:
             outcome = stream.run()
         finally:
             bar.close()
+            igtl_stats = igtl.sender.close() if igtl is not None else None
     c = outcome.collector
     error = outcome.error
     summary = c.summary(
         outcome.wall_s, outcome.frames_sent, patient_id=args.patient, method=args.method,
         schedule=args.schedule, fast=bool(args.fast), format=args.image_format,
         fps_video=fps, gateway=target,
-        stream_error=None if error is None else {"code": error.code, "message": error.details})
+        stream_error=None if error is None else {"code": error.code, "message": error.details},
+        resume={"reconnects": outcome.reconnects, "frames_retracked": outcome.frames_retracked,
+                "frames_lost": outcome.frames_lost},
+        igtl=None if igtl_stats is None else {"target": args.igtl, **vars(igtl_stats)},
+        recording_id=stream.recording_id)
     if c.poses or c.statuses:
         write_track_result(args.out, c, summary)
     if error is not None:
@@ -342,20 +411,48 @@ def cmd_track(args: argparse.Namespace) -> int:
           f"frames tracked at {fps_txt} frames/s; {summary['frames_dropped']} dropped, "
           f"{summary['frames_rejected']} rejected; {summary['proposals']} proposals, "
           f"semantic init on {summary['semantic_valid']}")
+    if outcome.reconnects:
+        print(f"session resumed after {outcome.reconnects} reconnect(s): "
+              f"{outcome.frames_retracked} frames tracked again, {outcome.frames_lost} lost")
+    if igtl_stats is not None:
+        print(f"OpenIGTLink {args.igtl}: {igtl_stats.sent} poses sent, {igtl_stats.skipped} "
+              f"skipped while no server was there, {igtl_stats.disconnects} disconnects")
     states = summary["tracking_states"]
     if states is not None:
         print("frames per tracking state: " + ", ".join(f"{k} {v}" for k, v in states.items()))
     if stages:
         print(f"latency ms p50/p95: {stages}")
+    if stream.recording_id:
+        print(f"recorded as {stream.recording_id} (recordings fetch {stream.recording_id} "
+              "--out DIR)")
     print(f"result -> {args.out}")
     return 0
 
 
 # -- jobs --------------------------------------------------------------------------
 def cmd_jobs_submit(args: argparse.Namespace) -> int:
+    patient, video, camera = args.patient, args.video, args.camera
+    method, version = args.method, args.map_version
+    if args.recording is not None:
+        if patient is not None or video is not None or camera is not None:
+            raise UsageError("jobs submit takes --recording or --patient/--video/--camera, "
+                             "not both")
+        from breathvl.io.recording import CAMERA_JSON, VIDEO_MP4
+        from breathvl_client.replay import read_recording
+
+        info = read_recording(args.recording)
+        video, camera = args.recording / VIDEO_MP4, args.recording / CAMERA_JSON
+        if not video.is_file():
+            raise UsageError(f"{video}: no such file (fetch the recording again: the "
+                             "gateway builds it)")
+        patient = info.patient_id
+        method = method or info.method
+        version = info.map_version if version is None else version
+    elif patient is None or video is None or camera is None:
+        raise UsageError("jobs submit needs --patient, --video and --camera, or --recording")
     with _rest(args) as api:
-        body = api.submit_job(args.patient, args.video, args.camera, args.poses_gt,
-                              args.labels, args.method, args.map_version)
+        body = api.submit_job(patient, video, camera, args.poses_gt, args.labels, method,
+                              version)
     job_id = body.get("job_id") if isinstance(body, dict) else None
     if not job_id:
         from breathvl_client.errors import ServerError
@@ -408,6 +505,80 @@ def cmd_jobs_fetch(args: argparse.Namespace) -> int:
         paths = api.fetch_results(args.job_id, args.out)
     for p in paths:
         print(p)
+    return 0
+
+
+# -- recordings --------------------------------------------------------------------
+def cmd_recordings_list(args: argparse.Namespace) -> int:
+    with _rest(args) as api:
+        print(json.dumps(api.list_recordings(), indent=2))
+    return 0
+
+
+def cmd_recordings_fetch(args: argparse.Namespace) -> int:
+    with _rest(args) as api:
+        paths = api.fetch_recording(args.recording_id, args.out)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_recordings_delete(args: argparse.Namespace) -> int:
+    with _rest(args) as api:
+        body = api.delete_recording(args.recording_id)
+    _print(args, body, f"recording {args.recording_id}: deleted")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from breathvl.io.recording import FRAMES_BIN, read_frames_bin
+    from breathvl_client.connection import (
+        auth_metadata,
+        default_gateway,
+        grpc_channel,
+        resolve_token,
+    )
+    from breathvl_client.grpc_track import TrackStream
+    from breathvl_client.progress import TrackBar
+    from breathvl_client.replay import compare_poses, read_recording, replay_config
+    from breathvl_client.results import write_track_result
+
+    folder: Path = args.recording
+    info = read_recording(folder)
+    cfg = replay_config(folder, info, args.max_pending)
+    out = args.out if args.out is not None else folder / "replay"
+    token = resolve_token(args.token)
+    tls = _tls(args)
+    target = args.gateway or default_gateway()
+    bar = TrackBar(info.frames, desc=f"replay {info.method}", enabled=not args.no_progress)
+    with grpc_channel(target, tls) as channel:
+        stream = TrackStream(channel, cfg, read_frames_bin(folder / FRAMES_BIN),
+                             auth_metadata(token), progress=bar, target=target)
+        try:
+            outcome = stream.run()
+        finally:
+            bar.close()
+    c = outcome.collector
+    diff = compare_poses(folder, [f.frame for f in c.frames], c.poses)
+    error = outcome.error
+    summary = c.summary(
+        outcome.wall_s, outcome.frames_sent, patient_id=info.patient_id, method=info.method,
+        schedule=info.schedule, fast=True, gateway=target, replay_of=info.recording_id,
+        pose_difference=diff.to_dict(),
+        stream_error=None if error is None else {"code": error.code, "message": error.details})
+    if c.poses or c.statuses:
+        write_track_result(out, c, summary)
+    if error is not None:
+        raise error
+    print(f"replay of {info.recording_id} via {target}: {summary['frames']} of "
+          f"{summary['frames_sent']} frames tracked")
+    if diff.position_mm is None or diff.rotation_deg is None:
+        print("no frame to compare with the recording's poses")
+    else:
+        print(f"largest pose difference to the recording over {diff.frames} frames: "
+              f"{diff.position_mm:.3g} mm, {diff.rotation_deg:.3g} deg"
+              + (f" ({diff.missing} recorded frames without a pose)" if diff.missing else ""))
+    print(f"result -> {out}")
     return 0
 
 

@@ -11,15 +11,21 @@ Shapes (the gateway's contract): ``POST /v1/patients/{id}/map`` (multipart ``mes
 ``method``, ``map_version``, files ``video``, ``camera``, ``poses_gt``, ``labels``)
 -> 202 ``{"job_id", "status"}``; ``GET /v1/jobs/{id}`` -> ``{"job_id", "status",
 "progress": {"frames_done", "frames_total"}, "error", "results", "metrics"}``;
-``GET /v1/jobs/{id}/results/{name}``.
+``GET /v1/jobs/{id}/results/{name}``; ``GET /v1/recordings``,
+``GET|DELETE /v1/recordings/{id}``, ``GET /v1/recordings/{id}/archive`` (a tar.gz
+of the folder ``<id>/``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import ssl
+import tarfile
+import tempfile
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path, PurePosixPath
 from typing import IO, Any
@@ -208,6 +214,58 @@ class RestClient:
                               if state not in FINAL_STATES else f"job {job_id} has no results")
         return [self.download_result(job_id, str(n), out / safe_result_name(str(n)))
                 for n in names]
+
+    # -- recordings ----------------------------------------------------------------
+    def list_recordings(self) -> Any:
+        """``{"recordings": [{recording_id, created, state, frames, bytes, method,
+        map_version, patient_id, ...}]}``."""
+        return self._json(self._request("GET", "/v1/recordings"))
+
+    def recording(self, recording_id: str) -> Any:
+        return self._json(self._request("GET", f"/v1/recordings/{quote(recording_id)}"))
+
+    def delete_recording(self, recording_id: str) -> Any:
+        return self._json(self._request("DELETE", f"/v1/recordings/{quote(recording_id)}"))
+
+    def fetch_recording(self, recording_id: str, out: Path) -> list[Path]:
+        """Download the recording's archive and unpack its files into ``out`` (the
+        folder itself, not a subfolder); returns the files written. A file is
+        written whole (into a temporary folder first) or not at all."""
+        url = f"/v1/recordings/{quote(recording_id)}/archive"
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=out, prefix=".fetch-") as tmp:
+            archive = Path(tmp) / "recording.tar.gz"
+            try:
+                with self._client.stream("GET", url) as response:
+                    if response.status_code >= 400:
+                        response.read()
+                        self._check(response)
+                    with archive.open("wb") as f:
+                        for chunk in response.iter_bytes():
+                            f.write(chunk)
+            except httpx.HTTPError as e:
+                raise ServerError(f"downloading recording {recording_id} from "
+                                  f"{self.base_url} failed: {e}") from None
+            written = []
+            try:
+                with tarfile.open(archive, "r:gz") as tar:
+                    for member in tar.getmembers():
+                        parts = PurePosixPath(member.name).parts
+                        if not member.isfile() or len(parts) != 2 or parts[1] in ("..", "."):
+                            raise ServerError(f"the recording archive holds an unexpected "
+                                              f"entry {member.name!r}")
+                        src = tar.extractfile(member)
+                        assert src is not None
+                        dest = Path(tmp) / parts[1]
+                        with src, dest.open("wb") as f:
+                            shutil.copyfileobj(src, f)
+                        written.append(parts[1])
+            except (tarfile.TarError, EOFError, zlib.error) as e:
+                raise ServerError(f"the recording archive of {recording_id} is not a "
+                                  f"readable tar.gz ({e})") from None
+            for name in written:
+                os.replace(Path(tmp) / name, out / name)
+        return [out / n for n in written]
 
     def wait_job(self, job_id: str, interval_s: float = 1.0, timeout_s: float | None = None,
                  on_update: Callable[[dict[str, Any]], None] | None = None,

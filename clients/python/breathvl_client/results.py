@@ -152,6 +152,19 @@ class TrackCollector:
             **quality))
         return True
 
+    def forget_after(self, frame: int) -> int:
+        """Forget the poses and frame errors of the frames after ``frame`` (a resumed
+        session tracks them again); returns how many poses were forgotten."""
+        keep = [i for i, f in enumerate(self.frames) if f.frame <= frame]
+        dropped = len(self.frames) - len(keep)
+        self.timestamps = [self.timestamps[i] for i in keep]
+        self.poses = [self.poses[i] for i in keep]
+        self.frames = [self.frames[i] for i in keep]
+        self.received_at = [self.received_at[i] for i in keep if i < len(self.received_at)]
+        self.errors = [e for e in self.errors if e.frame <= frame]
+        self.pending_proposal = None
+        return dropped
+
     # -- the result folder -----------------------------------------------------------
     def records(self) -> tuple[list[float], list[Pose], list[FrameEstimate]]:
         """Timestamps (s), poses and ``frames.jsonl`` records in frame order, with
@@ -256,7 +269,9 @@ def status_to_dict(s: tracking_pb2.SessionStatus) -> dict[str, Any]:
             "semantic_available": bool(s.semantic_available), "message": s.message,
             "frames_tracked": int(s.frames_tracked), "frames_dropped": int(s.frames_dropped),
             "frames_rejected": int(s.frames_rejected), "proposals": int(s.proposals),
-            "map_version": int(s.map_version), "method": s.method}
+            "map_version": int(s.map_version), "method": s.method,
+            "last_frame": int(s.last_frame) if s.HasField("last_frame") else None,
+            "map_orientation": s.map_orientation or None}
 
 
 def write_track_result(out: str | Path, collector: TrackCollector,

@@ -33,7 +33,7 @@ from services.common.jobs import QUEUE_NAME
 from services.common.maps import MapStore
 from services.common.metrics import ERRORS
 from services.common.patients import InvalidPatientId, UnknownPatient
-from services.gateway.rest import health, jobs, patients
+from services.gateway.rest import health, jobs, patients, recordings
 from services.gateway.rest.deps import (
     AUTH_DETAIL,
     AUTH_HEADERS,
@@ -209,6 +209,7 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     app.include_router(health.router)
     app.include_router(patients.router)
     app.include_router(jobs.router)
+    app.include_router(recordings.router)
     _install_error_handlers(app)
     app.add_middleware(UploadGuard, token=token, limit_mb=settings.max_upload_mb)
     app.add_middleware(RequestMetrics)  # outermost: counts the guard's 401 and 413 too

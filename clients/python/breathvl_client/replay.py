@@ -1,0 +1,89 @@
+"""Replaying a recording (:mod:`breathvl.io.recording`) through the ``Track`` stream.
+
+The recorded frames (``frames.bin``, as the client sent them) go out as they are,
+with their own indices and timestamps, as fast as the gateway answers
+(``backpressure: "wait"``, so that none is dropped), in a session opened with the
+recorded ``OpenSession`` (method, schedule, camera, fps, options, start; the map
+version the recording used; not recorded again). With the ``replay`` schedule the
+poses equal the recorded ones; :func:`compare_poses` says by how much they differ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from google.protobuf import json_format
+
+from breathvl.geometry import Pose
+from breathvl.io.case import read_camera
+from breathvl.io.recording import (
+    CAMERA_JSON,
+    RecordingInfo,
+    read_recorded_poses,
+    read_recording_info,
+)
+from breathvl.v1 import tracking_pb2
+from breathvl_client.errors import UsageError
+from breathvl_client.grpc_track import TrackConfig
+
+
+def replay_config(folder: Path, info: RecordingInfo, max_pending_frames: int = 4
+                  ) -> TrackConfig:
+    """The session to replay ``folder`` in: its recorded OpenSession at its map
+    version, not recorded, fast, ``backpressure: "wait"``."""
+    try:
+        opened = json_format.ParseDict(info.open, tracking_pb2.OpenSession())
+    except json_format.ParseError as e:
+        raise UsageError(f"{folder}: recording.json's open is not an OpenSession ({e})"
+                         ) from None
+    opened.map_version = info.map_version
+    opened.resume_session_id = ""
+    opened.options.record = False
+    opened.options.backpressure = "wait"
+    opened.options.max_pending_frames = max_pending_frames
+    camera, fps = read_camera(folder / CAMERA_JSON)
+    return TrackConfig(patient_id=info.patient_id, camera=camera, fps=fps,
+                       method=info.method, map_version=info.map_version,
+                       schedule=info.schedule, fast=True,
+                       max_pending_frames=max_pending_frames, open_session=opened)
+
+
+def read_recording(folder: Path) -> RecordingInfo:
+    if not folder.is_dir():
+        raise UsageError(f"{folder}: no such recording folder")
+    return read_recording_info(folder)
+
+
+@dataclass(frozen=True)
+class PoseDifference:
+    """The replay's poses against the recording's, over the frames both have.
+
+    Attributes:
+        frames: frames compared; missing: recorded frames the replay has no pose for.
+        position_mm: the largest distance between the two camera centres, mm.
+        rotation_deg: the largest angle between the two rotations, degrees.
+    """
+
+    frames: int
+    missing: int
+    position_mm: float | None
+    rotation_deg: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def compare_poses(folder: Path, frames: list[int], poses: list[Pose]) -> PoseDifference:
+    recorded = read_recorded_poses(folder)
+    got = dict(zip(frames, poses, strict=True))
+    common = sorted(set(recorded) & set(got))
+    if not common:
+        return PoseDifference(0, len(recorded), None, None)
+    dp = max(float(np.linalg.norm(got[k].position - recorded[k][1].position)) for k in common)
+    cosines = [(np.trace(got[k].rotation.T @ recorded[k][1].rotation) - 1.0) / 2.0
+               for k in common]
+    dr = max(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))) for c in cosines)
+    return PoseDifference(len(common), len(set(recorded) - set(got)), dp, dr)

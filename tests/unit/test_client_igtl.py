@@ -1,0 +1,198 @@
+"""OpenIGTLink out (breathvl_client.igtl): a real OpenIGTLink server (sockets, every
+message decoded by pyigtl) receives one TRANSFORM ``Scope`` and one STRING
+``Branch`` per tracked frame from the client's Track loop (the fake tracker of
+test_client_track), the transforms converted to RAS for an LPS map and unchanged
+for a RAS map; a server that closes mid-stream or is not there never stops
+tracking."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from typing import Any
+
+import grpc
+import numpy as np
+import pyigtl
+import pytest
+from breathvl_client.errors import UsageError
+from breathvl_client.grpc_track import TrackConfig, TrackStream
+from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
+
+from breathvl.geometry import LPS_TO_RAS, points_to_ras, to_ras
+from tests.unit.test_client_track import TOKEN, EchoTracker, camera, echo_pose, frames
+
+
+class IgtlReceiver:
+    """An OpenIGTLink server on 127.0.0.1 that keeps every message it receives, in
+    order; with ``close_after`` it closes its first connection after that many
+    messages (and accepts the next)."""
+
+    def __init__(self, close_after: int | None = None) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.close_after = close_after
+        self.messages: list[Any] = []
+        self.connections = 0
+        self._stop = False
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _read(self, conn: socket.socket, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            chunk = conn.recv(n - len(data))
+            if not chunk:
+                raise ConnectionError("closed")
+            data += chunk
+        return data
+
+    def _serve(self) -> None:
+        while not self._stop:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self.connections += 1
+            first = self.connections == 1
+            with conn:
+                try:
+                    while True:
+                        if first and self.close_after is not None and \
+                                len(self.messages) >= self.close_after:
+                            break
+                        header = pyigtl.MessageBase.parse_header(
+                            self._read(conn, pyigtl.MessageBase.IGTL_HEADER_SIZE))
+                        body = self._read(conn, header["body_size"])
+                        msg = pyigtl.MessageBase.create_message(header["message_type"])
+                        msg.unpack(header, body)
+                        self.messages.append(msg)
+                except (ConnectionError, OSError):
+                    pass
+
+    def of(self, device: str) -> list[Any]:
+        return [m for m in self.messages if m.device_name == device]
+
+    def wait_for(self, count: int, timeout: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.messages) < count and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self._stop = True
+        self.sock.close()
+
+
+def _track(target: str, n: int, sender: IgtlSender) -> Any:
+    cfg = TrackConfig(patient_id="P", camera=camera(), fps=10.0, image_format="raw", fast=True)
+    with grpc.insecure_channel(target) as ch:
+        out = TrackStream(ch, cfg, frames(n), [("authorization", f"Bearer {TOKEN}")],
+                          listener=IgtlPoses(sender)).run()
+    sender.close()
+    return out
+
+
+def test_to_ras_flips_x_and_y_of_an_lps_transform_and_keeps_ras() -> None:
+    m = np.eye(4)
+    m[:3, 3] = [1.0, 2.0, 3.0]
+    np.testing.assert_array_equal(to_ras(m, "LPS")[:3, 3], [-1.0, -2.0, 3.0])
+    np.testing.assert_array_equal(to_ras(m, "RAS"), m)
+    np.testing.assert_array_equal(to_ras(to_ras(m, "LPS"), "LPS"), m)  # its own inverse
+    np.testing.assert_array_equal(points_to_ras(np.array([[1.0, 2.0, 3.0]]), "LPS"),
+                                  [[-1.0, -2.0, 3.0]])
+    with pytest.raises(ValueError, match="orientation"):
+        to_ras(m, None)
+
+
+def test_igtl_targets_parse_with_slicers_default_port() -> None:
+    assert parse_igtl_target("slicer.local") == ("slicer.local", 18944)
+    assert parse_igtl_target("10.0.0.2:18945") == ("10.0.0.2", 18945)
+    for bad in ("", ":18944", "host:port", "host:0", "host:70000"):
+        with pytest.raises(UsageError, match="HOST:PORT"):
+            parse_igtl_target(bad)
+
+
+@pytest.mark.parametrize("orientation", ["LPS", "RAS"])
+def test_one_transform_per_tracked_frame_in_ras(tracker_server: Any, orientation: str) -> None:
+    n = 12
+    receiver = IgtlReceiver()
+    try:
+        sender = IgtlSender("127.0.0.1", receiver.port, warn=lambda m: None)
+        assert sender.wait_connected(5.0)
+        out = _track(tracker_server(EchoTracker(orientation=orientation)), n, sender)
+        receiver.wait_for(2 * n)
+    finally:
+        receiver.close()
+    assert out.error is None and len(out.collector.poses) == n
+    transforms = receiver.of("Scope")
+    strings = receiver.of("Branch")
+    assert [m.message_type for m in transforms] == ["TRANSFORM"] * n
+    assert len(strings) == n and sender.stats.sent == n and sender.stats.skipped == 0
+    flip = LPS_TO_RAS if orientation == "LPS" else np.eye(4)
+    for k, (t, s) in enumerate(zip(transforms, strings, strict=True)):
+        expected = flip @ echo_pose(k).matrix
+        np.testing.assert_allclose(t.matrix, expected, atol=1e-5)
+        fields = dict(kv.split("=", 1) for kv in s.string.split(";"))
+        assert fields["frame"] == str(k)
+        assert fields["branch"] == ("Trachea" if k < 3 else "RMB")
+        assert float(fields["insertion_depth"]) == pytest.approx(0.1 * k, abs=1e-4)
+    if orientation == "LPS":  # x and y flipped: the position (k, 2k, 3) becomes (-k, -2k, 3)
+        np.testing.assert_allclose(transforms[5].matrix[:3, 3], [-5.0, -10.0, 3.0], atol=1e-5)
+
+
+def test_a_server_that_closes_mid_stream_does_not_stop_tracking(tracker_server: Any) -> None:
+    n = 40
+    receiver = IgtlReceiver(close_after=10)  # 5 poses, then the connection closes
+    warnings: list[str] = []
+    try:
+        sender = IgtlSender("127.0.0.1", receiver.port, warn=warnings.append)
+        assert sender.wait_connected(5.0)
+        out = _track(tracker_server(EchoTracker(delay_s=0.02)), n, sender)
+    finally:
+        receiver.close()
+    assert out.error is None and len(out.collector.poses) == n  # every frame tracked
+    assert sender.stats.disconnects >= 1 and receiver.connections >= 2
+    assert any("closed the connection" in w for w in warnings)
+    frames_seen = [int(dict(kv.split("=", 1) for kv in m.string.split(";"))["frame"])
+                   for m in receiver.of("Branch")]
+    assert frames_seen == sorted(frames_seen) and frames_seen[-1] == n - 1  # in frame order
+    assert sender.stats.sent + sender.stats.skipped == n
+
+
+def test_no_server_no_pose_waits(tracker_server: Any) -> None:
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    warnings: list[str] = []
+    sender = IgtlSender("127.0.0.1", port, warn=warnings.append)
+    out = _track(tracker_server(EchoTracker()), 8, sender)
+    assert out.error is None and len(out.collector.poses) == 8
+    assert sender.stats.sent == 0 and sender.stats.skipped == 8
+    assert len([w for w in warnings if "not reachable" in w]) == 1  # said once
+
+
+def test_a_map_without_orientation_is_refused_with_igtl(tracker_server: Any) -> None:
+    sender = IgtlSender("127.0.0.1", 9, warn=lambda m: None)
+    with pytest.raises(UsageError, match="orientation"):
+        _track(tracker_server(EchoTracker(orientation="")), 3, sender)
+    sender.close()
+
+
+def test_pyigtls_own_server_receives_the_scope_and_branch(tracker_server: Any) -> None:
+    """Interoperability with pyigtl's OpenIGTLinkServer (it keeps the newest message
+    per device): after the stream, the newest Scope transform is the last pose in RAS."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
+    try:
+        sender = IgtlSender("127.0.0.1", port, warn=lambda m: None)
+        assert sender.wait_connected(5.0)
+        out = _track(tracker_server(EchoTracker(orientation="LPS")), 6, sender)
+        scope = server.wait_for_message("Scope", timeout=5)
+        branch = server.wait_for_message("Branch", timeout=5)
+    finally:
+        server.stop()
+    assert out.error is None and scope is not None and branch is not None
+    np.testing.assert_allclose(scope.matrix, LPS_TO_RAS @ echo_pose(5).matrix, atol=1e-5)
+    assert branch.string.startswith("branch=RMB;") and branch.string.endswith("frame=5")
