@@ -44,6 +44,8 @@ x-env: &env
   BREATHVL_REDIS_URL: redis://redis:6379/0
   BREATHVL_REDIS_PASSWORD_FILE: /run/secrets/redis_password
   BREATHVL_LOG_LEVEL: ${BREATHVL_LOG_LEVEL:-INFO}
+  # OpenBLAS threads sleep at once after a call instead of spinning (docs/configuration.md)
+  OPENBLAS_THREAD_TIMEOUT: "4"
 
 x-healthcheck: &healthcheck
   interval: 10s

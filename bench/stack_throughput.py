@@ -11,7 +11,8 @@ truth; ``--hd ''`` = none). Starts the stack as local processes (scripts/stack.p
 its own ports and OUT/stack-run), uploads each case's map, and per case and method
 runs, back to back:
 
-- ``breathvl track --method M`` (the library in one process);
+- ``breathvl track --method M`` (the library in one process), on the case and on its
+  high-resolution copy (``library_hd``);
 - ``breathvl-client track --method M --fast --schedule replay`` with ``--format png``
   (lossless frames: the poses should equal the library's), ``--format jpeg``, and
   ``--format jpeg`` on the high-resolution copy (``hd``).
@@ -27,7 +28,10 @@ Writes OUT/stack/throughput.json and .md: fps of each run (the client's
 stack / library, registration p50 in process and through the stack (and their
 ratio), the hd / png frame-rate ratio, whether the poses are identical to the
 library's, and the mean position error of each run against the ground truth.
-Nothing is asserted: it measures this machine.
+Also, per stack run, the CPU time each stack process used per frame (from /proc)
+and the mean time of each stage as the services time it themselves (their
+Prometheus ``breathvl_stage_latency_seconds``), against the gateway's p50 of the
+same call: where the time goes. Nothing is asserted: it measures this machine.
 """
 
 from __future__ import annotations
@@ -35,15 +39,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 import time
+import urllib.request
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import cv2
+import grpc
 import numpy as np
+import redis
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -51,12 +60,20 @@ sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 from tracking import cached_case  # noqa: E402
 
+from breathvl import wire  # noqa: E402
 from breathvl.io.case import read_camera, write_camera  # noqa: E402
 from breathvl.io.tum import read_tum  # noqa: E402
+from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from services.common.map_caches import caches_done  # noqa: E402
 
 PORTS = {"BREATHVL_GRPC_PORT": "50161", "BREATHVL_REST_PORT": "8181",
          "BREATHVL_PERCEPTION_PORT": "50162", "BREATHVL_REGISTRATION_PORT": "50163",
-         "BREATHVL_VLM_PORT": "50164", "BREATHVL_STACK_REDIS_PORT": "6391"}
+         "BREATHVL_VLM_PORT": "50164", "BREATHVL_STACK_REDIS_PORT": "6391",
+         "BREATHVL_STACK_METRICS_PORT": "9470"}
+SERVICES = ("gateway", "perception", "registration", "vlm", "redis")
+METRICS_PORTS = {"perception": 9470, "registration": 9471, "vlm": 9472}
+"""scripts/stack.py's metrics ports: BREATHVL_STACK_METRICS_PORT + 0, 1, 2."""
+CLK_TCK = os.sysconf("SC_CLK_TCK")
 CASE_FILES = ("airway.ply", "centerline.json", "poses_gt.tum", "labels.jsonl")
 
 
@@ -80,14 +97,17 @@ def same_poses(a: Path, b: Path) -> bool:
 
 
 def hd_case(case: Path, root: Path, width: int, height: int) -> Path:
-    """``case`` at ``width`` x ``height``: every frame resized (bilinear), the
-    camera's focal lengths and principal point scaled (distortion kept), the same
-    map and ground truth; cached in ``root/<case name>``."""
+    """``case`` at ``width`` x ``height``: every frame scaled up by one factor (bilinear,
+    square pixels kept) until it covers ``width`` x ``height``, and cropped to it about
+    its centre, the camera's focal lengths and principal point scaled and shifted to
+    match (distortion kept), the same map and ground truth; cached in
+    ``root/<case name>``. (A non-uniform scale would squash the image, which the
+    perception models were not trained on.)"""
     out = root / case.name
     k, fps = read_camera(case / "camera.json")
     stamp = out / "source.json"
     want = {"source": str(case.resolve()), "mtime": (case / "video.mp4").stat().st_mtime,
-            "width": width, "height": height}
+            "width": width, "height": height, "resize": "scale-crop"}
     if stamp.is_file() and json.loads(stamp.read_text()) == want:
         return out
     out.mkdir(parents=True, exist_ok=True)
@@ -96,11 +116,11 @@ def hd_case(case: Path, root: Path, width: int, height: int) -> Path:
             shutil.copyfile(case / name, out / name)
     info = json.loads((case / "case.json").read_text())
     (out / "case.json").write_text(json.dumps(info, indent=2) + "\n")
-    sx, sy = width / k.width, height / k.height
-    from dataclasses import replace
-
-    write_camera(out / "camera.json", replace(k, fx=k.fx * sx, fy=k.fy * sy, cx=k.cx * sx,
-                                              cy=k.cy * sy, width=width, height=height), fps)
+    s = max(width / k.width, height / k.height)
+    sw, sh = round(k.width * s), round(k.height * s)
+    x0, y0 = (sw - width) // 2, (sh - height) // 2
+    write_camera(out / "camera.json", replace(k, fx=k.fx * s, fy=k.fy * s, cx=k.cx * s - x0,
+                                              cy=k.cy * s - y0, width=width, height=height), fps)
     cap = cv2.VideoCapture(str(case / "video.mp4"))
     writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), fps,
                              (width, height))
@@ -108,11 +128,60 @@ def hd_case(case: Path, root: Path, width: int, height: int) -> Path:
         ok, frame = cap.read()
         if not ok:
             break
-        writer.write(cv2.resize(frame, (width, height), interpolation=cv2.INTER_LINEAR))
+        big = cv2.resize(frame, (sw, sh), interpolation=cv2.INTER_LINEAR)
+        writer.write(np.ascontiguousarray(big[y0:y0 + height, x0:x0 + width]))
     cap.release()
     writer.release()
     stamp.write_text(json.dumps(want) + "\n")
     return out
+
+
+def cpu_seconds(pids: Path) -> dict[str, float]:
+    """CPU seconds (user + system) each stack process has used so far, from /proc."""
+    out = {}
+    for name in SERVICES:
+        try:
+            pid = int((pids / f"{name}.pid").read_text().split()[0])
+            fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        except (OSError, ValueError, IndexError):
+            continue
+        out[name] = (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return out
+
+
+def service_latency() -> dict[str, tuple[float, float]]:
+    """(sum s, count) of every stage the services time themselves
+    (``breathvl_stage_latency_seconds``), from their Prometheus endpoints."""
+    out: dict[str, tuple[float, float]] = {}
+    for port in METRICS_PORTS.values():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+                text = r.read().decode()
+        except OSError:
+            continue
+        for m in re.finditer(r'breathvl_stage_latency_seconds_(sum|count)\{service="(\w+)",'
+                             r'stage="(\w+)"\} (\S+)', text):
+            key = f"{m.group(2)}.{m.group(3)}"
+            total, count = out.get(key, (0.0, 0.0))
+            if m.group(1) == "sum":
+                out[key] = (float(m.group(4)), count)
+            else:
+                out[key] = (total, float(m.group(4)))
+    return out
+
+
+def accounting(cpu0: dict[str, float], cpu1: dict[str, float],
+               lat0: dict[str, tuple[float, float]], lat1: dict[str, tuple[float, float]],
+               frames: int) -> dict[str, Any]:
+    """Per frame: each process's CPU ms, and each service stage's mean ms (timed by
+    the service itself, without the call's transport)."""
+    cpu = {k: (cpu1[k] - cpu0.get(k, 0.0)) * 1000.0 / max(1, frames) for k in cpu1}
+    stages = {}
+    for k, (total, count) in lat1.items():
+        t0, c0 = lat0.get(k, (0.0, 0.0))
+        if count > c0:
+            stages[k] = {"mean_ms": (total - t0) * 1000.0 / (count - c0), "calls": count - c0}
+    return {"cpu_ms_per_frame": cpu, "service_stage": stages}
 
 
 def summary_row(s: dict[str, Any], result: Path, case: Path) -> dict[str, Any]:
@@ -122,27 +191,16 @@ def summary_row(s: dict[str, Any], result: Path, case: Path) -> dict[str, Any]:
 
 
 def upload(patient: str, case: Path, env: dict[str, str]) -> int:
-    out = run([str(BIN / "breathvl-client"), "patients", "upload", "--id", patient,
+    """Upload ``case``'s map for ``patient``; the version stored."""
+    out = run([str(BIN / "breathvl-client"), "--json", "patients", "upload", "--id", patient,
                "--mesh", str(case / "airway.ply"), "--centerline", str(case / "centerline.json")],
               env)
-    try:
-        return int(json.loads(out)["version"])
-    except (ValueError, KeyError, TypeError):
-        import re
-
-        m = re.search(r"version\D*(\d+)", out)
-        return int(m.group(1)) if m else 0
+    return int(json.loads(out)["version"])
 
 
 def caches_ready_s(redis_port: str, patient: str, version: int, timeout: float = 120.0) -> float:
     """Seconds until the map version's cache job is done (``services.common.map_caches``),
-    or -1 when the stack has no such job (or it did not finish in ``timeout``)."""
-    import redis
-
-    try:
-        from services.common.map_caches import caches_done
-    except ImportError:
-        return -1.0
+    or -1 when it did not finish in ``timeout``."""
     client = redis.Redis(host="127.0.0.1", port=int(redis_port))
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < timeout:
@@ -156,11 +214,6 @@ def first_pose_ms(gateway: str, token: str, patient: str, version: int, case: Pa
                   method: str) -> dict[str, float]:
     """ms from the open request to the first PoseUpdate, the first frame sent with
     the open request; and to the session's ``ready`` status."""
-    import grpc
-
-    from breathvl import wire
-    from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-
     k, fps = read_camera(case / "camera.json")
     cap = cv2.VideoCapture(str(case / "video.mp4"))
     ok, bgr = cap.read()
@@ -215,6 +268,7 @@ def main() -> None:
     env.pop("BREATHVL_API_TOKEN", None)
     stack_out = args.out / "stack-run"
     token_file = stack_out / "stack" / "api-token"
+    pids = stack_out / "stack" / "pids"
     gateway = f"127.0.0.1:{PORTS['BREATHVL_GRPC_PORT']}"
     env.update(BREATHVL_GATEWAY=gateway, BREATHVL_REST=f"http://127.0.0.1:{PORTS['BREATHVL_REST_PORT']}",
                BREATHVL_API_TOKEN_FILE=str(token_file))
@@ -241,14 +295,24 @@ def main() -> None:
                 runs = [("png", "png", case), ("jpeg", "jpeg", case)]
                 if hd:
                     runs.append(("hd", "jpeg", hd_cases[seed]))
+                    lib_hd = out / f"seed-{seed}" / method / "library-hd"
+                    run([str(BIN / "breathvl"), "track", "--case", str(hd_cases[seed]),
+                         "--method", method, "--out", str(lib_hd)], env)
+                    hd_summary = json.loads((lib_hd / "track.json").read_text())
+                    row["library_hd"] = {"fps": hd_summary["fps"],
+                                         "error_mm": mean_error(lib_hd, hd_cases[seed])}
                 for name, fmt, c in runs:
                     res = out / f"seed-{seed}" / method / f"stack-{name}"
+                    cpu0, lat0 = cpu_seconds(pids), service_latency()
                     run([str(BIN / "breathvl-client"), "track", "--patient", patient,
                          "--video", str(c / "video.mp4"), "--camera", str(c / "camera.json"),
                          "--out", str(res), "--fast", "--schedule", "replay", "--format", fmt,
                          "--method", method], env)
-                    row[f"stack_{name}"] = summary_row(
-                        json.loads((res / "track.json").read_text()), res, c)
+                    summary = json.loads((res / "track.json").read_text())
+                    row[f"stack_{name}"] = {
+                        **summary_row(summary, res, c),
+                        **accounting(cpu0, cpu_seconds(pids), lat0, service_latency(),
+                                     summary["frames"])}
                 row["stack_png"]["same_poses"] = same_poses(lib, out / f"seed-{seed}" / method
                                                             / "stack-png")
                 fresh = f"bench-{seed}-first"
@@ -269,9 +333,10 @@ def main() -> None:
                                cwd=REPO, env=env, capture_output=True)
         run([str(BIN / "python"), "scripts/stack.py", "down", "--out", str(stack_out)], env)
     lines = ["| seed | method | library fps | stack png fps (steady) | ratio | same poses "
-             "| stack jpeg (steady) | ratio | hd jpeg (steady) | hd / png | registration p50 "
-             "lib / stack ms | first pose ms (caches s) | error mm lib / png / jpeg / hd |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| stack jpeg (steady) | ratio | hd jpeg (steady) | hd / png | library hd fps "
+             "| registration p50 lib / stack ms | first pose ms (caches s) "
+             "| error mm lib / png / jpeg / hd / lib hd |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lib_fps = r["library"]["fps"]
         p, j = r["stack_png"], r["stack_jpeg"]
@@ -281,13 +346,36 @@ def main() -> None:
         hd_txt = (f"{h['fps']:.1f} ({h['fps_steady']:.1f}) | {h['fps_steady'] / p['fps_steady']:.2f}"
                   if h else "- | -")
         fp = r["first_pose"]
+        lh = r.get("library_hd")
+        lh_fps = f"{lh['fps']:.1f}" if lh else "-"
+        lh_err = lh["error_mm"] if lh else float("nan")
         lines.append(
             f"| {r['seed']} | {r['method']} | {lib_fps:.1f} | {p['fps']:.1f} ({p['fps_steady']:.1f}) "
             f"| {p['fps_steady'] / lib_fps:.2f} | {'yes' if p['same_poses'] else 'no'} "
             f"| {j['fps']:.1f} ({j['fps_steady']:.1f}) | {j['fps_steady'] / lib_fps:.2f} "
-            f"| {hd_txt} | {reg_lib:.1f} / {reg_stack:.1f} ({reg_stack / reg_lib:.2f}) "
+            f"| {hd_txt} | {lh_fps} | {reg_lib:.1f} / {reg_stack:.1f} ({reg_stack / reg_lib:.2f}) "
             f"| {fp['ms']:.0f} ({fp['caches_s']:.1f}) | {r['library']['error_mm']:.1f} / "
-            f"{p['error_mm']:.1f} / {j['error_mm']:.1f} / {h['error_mm'] if h else float('nan'):.1f} |")
+            f"{p['error_mm']:.1f} / {j['error_mm']:.1f} / {h['error_mm'] if h else float('nan'):.1f} "
+            f"/ {lh_err:.1f} |")
+    lines += ["", "Per frame, JPEG runs: CPU ms of each process (the client is not counted) "
+              "and the services' own stage times (ms, without the call's transport):", "",
+              "| seed | method | run | " + " | ".join(f"cpu {n}" for n in SERVICES)
+              + " | registration service | vlm service | gateway registration p50 |",
+              "|---|---|---|" + "---|" * (len(SERVICES) + 3)]
+    for r in rows:
+        for name in ("jpeg", "hd"):
+            a = r.get(f"stack_{name}")
+            if a is None:
+                continue
+            cpu = a["cpu_ms_per_frame"]
+            st = a["service_stage"]
+            reg = next((v["mean_ms"] for k, v in st.items() if k.startswith("registration.")),
+                       float("nan"))
+            vlm = st.get("vlm.propose", {}).get("mean_ms", float("nan"))
+            lines.append(f"| {r['seed']} | {r['method']} | {name} | "
+                         + " | ".join(f"{cpu.get(n, float('nan')):.1f}" for n in SERVICES)
+                         + f" | {reg:.1f} | {vlm:.1f} | "
+                         f"{a['timing_p50_ms'].get('registration', float('nan')):.1f} |")
     (out / "throughput.json").write_text(json.dumps(rows, indent=2) + "\n")
     (out / "throughput.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

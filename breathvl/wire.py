@@ -25,6 +25,7 @@ from breathvl.errors import BadFrame
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
+from breathvl.perception.working import reduce_frame
 from breathvl.registration.cost import CostWeights
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
@@ -272,17 +273,55 @@ def decode_image(msg: pb.Image, width: int | None = None,
     raise BadFrame("frame has no image data (set encoded or raw)")
 
 
+_JPEG_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def decode_image_reduced(msg: pb.Image, width: int, height: int,
+                         factor: int) -> NDArray[np.uint8]:
+    """The frame of an Image of ``width`` x ``height`` reduced by ``factor`` (1, 2, 4
+    or 8): (height // factor, width // factor, 3) uint8 RGB. A JPEG is decoded at
+    that scale directly (libjpeg's scaled decoding: at 1280×720 and factor 4 about a
+    quarter of the full decoding's time; its pixels differ slightly from
+    :func:`~breathvl.perception.working.reduce_frame` of the full decoding); any
+    other image is decoded and reduced. BadFrame as :func:`decode_image` (the size
+    is checked from the header first)."""
+    if factor == 1:
+        return decode_image(msg, width, height)
+    data = msg.encoded if msg.WhichOneof("data") == "encoded" else b""
+    if data[:2] != b"\xff\xd8" or factor not in _JPEG_REDUCED:
+        return reduce_frame(decode_image(msg, width, height), factor)
+    _check_size(*encoded_size(data), width, height, "encoded frame")
+    try:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _JPEG_REDUCED[factor])
+    except cv2.error:
+        img = None
+    h, w = height // factor, width // factor
+    if img is None or img.shape[0] < h or img.shape[1] < w:
+        raise BadFrame(f"{_NOT_DECODABLE} (truncated or corrupt)")
+    return np.asarray(cv2.cvtColor(np.ascontiguousarray(img[:h, :w]), cv2.COLOR_BGR2RGB),
+                      dtype=np.uint8)
+
+
 def frame_from_proto(msg: tracking_pb2.Frame, width: int | None = None,
-                     height: int | None = None) -> tuple[NDArray[np.uint8], int, float]:
+                     height: int | None = None, factor: int = 1
+                     ) -> tuple[NDArray[np.uint8], int, float]:
     """(the (H, W, 3) uint8 RGB image, the index, the timestamp in s) of a ``Frame``;
     raises BadFrame for an index beyond MAX_FRAME_INDEX, a timestamp that is not a
-    finite number, or an image :func:`decode_image` refuses."""
+    finite number, or an image :func:`decode_image` refuses. With ``factor`` > 1
+    (and the camera's ``width`` and ``height``) the image is reduced by it
+    (:func:`decode_image_reduced`)."""
     index = int(msg.index)
     if index > MAX_FRAME_INDEX:
         raise BadFrame(f"frame index {index} is too large (at most {MAX_FRAME_INDEX})")
     if not math.isfinite(msg.timestamp):
         raise BadFrame(f"frame timestamp must be a finite number of seconds, got "
                        f"{msg.timestamp}")
+    if factor > 1:
+        if width is None or height is None:
+            raise ValueError("a reduced frame needs the camera's width and height")
+        return decode_image_reduced(msg.image, width, height, factor), index, \
+            float(msg.timestamp)
     return decode_image(msg.image, width, height), index, float(msg.timestamp)
 
 

@@ -8,7 +8,8 @@
 #      (--fast --schedule replay: every frame tracked, deterministic), with a
 #      progress bar -> $OUT/demo/result (poses.tum, frames.jsonl, track.json);
 #   5. evaluate (metrics.json) and write $OUT/demo/report.html;
-#   6. print "demo: open <report>" and the metrics table.
+#   6. print the map upload's time, the first pose's (from the open request) and the
+#      frame rate, "demo: open <report>" and the metrics table.
 # The stack is stopped at exit, success or not, unless it was running before.
 #
 # Environment: OUT (default out), the ports of scripts/stack.py
@@ -43,11 +44,24 @@ export BREATHVL_REST="http://127.0.0.1:${BREATHVL_REST_PORT:-8080}"
 export BREATHVL_API_TOKEN_FILE="$OUT/stack/api-token"
 unset BREATHVL_API_TOKEN
 
+t_upload=$(date +%s.%N)
 "$BIN/breathvl-client" patients upload --id "$PATIENT" \
     --mesh "$CASE/airway.ply" --centerline "$CASE/centerline.json"
 rm -rf "$RESULT"
+# straight after the upload, as a procedure that starts at once: the first pose waits
+# for the map's cache job only if it is not done yet (the vlm service renders then)
+t_track=$(date +%s.%N)
 "$BIN/breathvl-client" track --patient "$PATIENT" --video "$CASE/video.mp4" \
     --camera "$CASE/camera.json" --out "$RESULT" --fast --schedule replay --format png
+"$BIN/python" - "$RESULT/track.json" "$t_upload" "$t_track" <<'PY'
+import json, sys
+t = json.load(open(sys.argv[1]))
+upload_s = float(sys.argv[3]) - float(sys.argv[2])
+first = t.get("first_pose_s")
+first_txt = "-" if first is None else f"{first:.2f} s after the open request"
+print(f"demo: map upload {upload_s:.1f} s; first pose {first_txt}; "
+      f"{t['fps']:.1f} frames/s ({t['fps_steady'] or 0:.1f} after the first pose)")
+PY
 
 table=$("$BIN/breathvl" eval --case "$CASE" --result "$RESULT")
 "$BIN/breathvl" report --case "$CASE" --result "$RESULT" --out "$REPORT"

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-shot, idempotent set-up of a fresh Debian machine for BREATH-VL navigator:
 #   1. Debian packages: Mesa's offscreen OpenGL (EGL + OSMesa), redis-server,
-#      docker-compose (to validate the compose file; no Docker engine needed).
+#      docker-compose (to validate the compose file; no Docker engine needed),
+#      chromium and chromium-driver (the viewer's browser test).
 #   2. A virtual environment in .venv with the pinned Python packages.
 # Re-running it does nothing when nothing changed (stamp files in .venv/).
 #
@@ -13,8 +14,11 @@ cd "$(dirname "$0")/.."
 
 PYTHON=${PYTHON:-python3}
 # Mesa's offscreen OpenGL for the renderer; redis-server for the stack (make up,
-# the integration tests); docker-compose (v1) only to validate docker-compose.yml.
-DEB_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 redis-server docker-compose)
+# the integration tests); docker-compose (v1) only to validate docker-compose.yml;
+# chromium and chromium-driver for the live viewer's browser test (selenium drives
+# them; nothing downloads a browser).
+DEB_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 redis-server docker-compose
+              chromium chromium-driver)
 
 LOG=.venv/setup.log
 log_started=""

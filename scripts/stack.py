@@ -152,6 +152,9 @@ class Layout:
             "BREATHVL_VLM_TARGET": self.grpc_target("vlm"),
             "PYTHONUNBUFFERED": "1",
         })
+        # OpenBLAS threads sleep at once after a call instead of spinning for ~0.1 s:
+        # the spinning vlm took the cores registration needed (docs/configuration.md)
+        env.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
         for var in PORT_DEFAULTS:
             if var != "BREATHVL_STACK_REDIS_PORT":
                 env[var] = str(self.port(var))

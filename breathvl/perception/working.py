@@ -7,6 +7,11 @@ OpenCV), as often as the frame stays above :data:`WORKING_PIXELS`; a frame of at
 most that many pixels (the 200×200 bench cases) is used as it is, so results there
 are unchanged. Pixel coordinates found at the working size (corner origin) are
 multiplied by the factor to give frame pixels.
+
+The library (:class:`WorkingPerception`, and
+:class:`breathvl.semantic.working.WorkingBackend` for the slow loop) and the stack's
+gateway (which sends the perception and vlm services the reduced frame with the
+working camera) reduce the same way, so both give the same poses at any resolution.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from numpy.typing import NDArray
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import LandmarkDetection
 from breathvl.perception.lumens import Lumen
+from breathvl.perception.stage import Percept, Perception
 
 WORKING_PIXELS = 80_000
 """Most pixels of a frame perceived at its own size (twice a 200×200 frame)."""
@@ -33,6 +39,12 @@ def working_factor(width: int, height: int, max_pixels: int = WORKING_PIXELS) ->
     while (width // f) * (height // f) > max_pixels and min(width, height) // (2 * f) >= 16:
         f *= 2
     return f
+
+
+def working_size(width: int, height: int) -> tuple[int, int]:
+    """(width, height) of a ``width`` x ``height`` frame at its working resolution."""
+    f = working_factor(width, height)
+    return width // f, height // f
 
 
 def working_intrinsics(k: Intrinsics, factor: int) -> Intrinsics:
@@ -72,3 +84,26 @@ def landmarks_to_frame(found: tuple[LandmarkDetection, ...], factor: int
     if factor == 1:
         return found
     return tuple(replace(d, x=d.x * factor, y=d.y * factor) for d in found)
+
+
+class WorkingPerception:
+    """A perception stage at the working resolution of ``camera``: a frame at the
+    camera's size is reduced (:func:`reduce_frame`) before ``inner`` (built for the
+    working camera, :func:`working_intrinsics`) perceives it, a frame already at the
+    working size is perceived as it is; lumens and landmarks come back in the camera's
+    pixels, the depth map at the working size (registration resamples it to its
+    grid). A camera of at most :data:`WORKING_PIXELS` is ``inner`` itself."""
+
+    def __init__(self, inner: Perception, camera: Intrinsics) -> None:
+        self.inner = inner
+        self.factor = working_factor(camera.width, camera.height)
+        self.full_size = (camera.height, camera.width)
+
+    def perceive(self, frame: NDArray[np.uint8]) -> Percept:
+        f = self.factor
+        if f == 1:
+            return self.inner.perceive(frame)
+        small = reduce_frame(frame, f) if frame.shape[:2] == self.full_size else frame
+        p = self.inner.perceive(small)
+        return replace(p, lumens=lumens_to_frame(p.lumens, f),
+                       landmarks=landmarks_to_frame(p.landmarks, f))

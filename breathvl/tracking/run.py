@@ -29,7 +29,9 @@ from breathvl.metrics.summary import summarize_values
 from breathvl.perception.base import DepthEstimator, LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
+from breathvl.perception.working import working_factor, working_intrinsics
 from breathvl.semantic.backend import SemanticBackend
+from breathvl.semantic.working import WorkingBackend
 from breathvl.tracking.methods import (
     DEFAULT_METHOD,
     Method,
@@ -129,18 +131,21 @@ TIMING_STATS = ("p50", "p95", "mean")
 
 
 def semantic_schedule(backend: SemanticBackend, method: Method, fps: float, live: bool,
-                      every: int | None = None, delay: int | None = None) -> SemanticSchedule:
+                      every: int | None = None, delay: int | None = None,
+                      overlap: bool = False) -> SemanticSchedule:
     """The semantic loop of a session: live (a worker thread, latest frame wins, at
     most one request per the method's ``semantic_interval_s``) or replay every
     ``every`` frames with ``delay`` frames of lag; None = the method's interval and
     latency at ``fps`` (the paper's 240 ms for its methods; ``semantic-only``: every
-    frame, no lag, so that every frame gets its own proposal)."""
+    frame, no lag, so that every frame gets its own proposal). ``overlap``: a replay
+    schedule's backend runs while the next frames are tracked (the same proposals,
+    :class:`ReplaySchedule`), for a backend in another process."""
     if live:
         return LiveSchedule(backend, min_interval_s=method.semantic_interval_s)
     default_every = 1 if not method.registers else frames_spanned(method.semantic_interval_s, fps)
     default_delay = 0 if not method.registers else frames_spanned(method.semantic_latency_s, fps)
     return ReplaySchedule(backend, every=every if every is not None else default_every,
-                          delay=delay if delay is not None else default_delay)
+                          delay=delay if delay is not None else default_delay, overlap=overlap)
 
 
 def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float]:
@@ -148,7 +153,11 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     method = get_method(options.method)
     intrinsics, fps = read_camera(case_dir / "camera.json")
     amap = load_map(case_dir / "airway.ply", case_dir / "centerline.json", validate=False)
-    depth: DepthEstimator = make_depth_estimator(options.depth_backend, intrinsics,
+    # perception and the slow loop at the working resolution, with the working
+    # camera (:mod:`breathvl.perception.working`; a 200x200 case is used as it is)
+    factor = working_factor(intrinsics.width, intrinsics.height)
+    working = working_intrinsics(intrinsics, factor)
+    depth: DepthEstimator = make_depth_estimator(options.depth_backend, working,
                                                  options.depth_model, options.providers)
     landmarks: LandmarkDetector | None = None
     landmark_model = resolve_landmark_model(options.landmark_model)
@@ -162,12 +171,14 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
 
         backend_options = semantic_backend_options(options.backend, method.self_context,
                                                    options.backend_options)
-        backend = make_backend(options.backend, amap, intrinsics, **backend_options)
+        backend = WorkingBackend(make_backend(options.backend, amap, working,
+                                              **backend_options), factor)
         schedule = semantic_schedule(backend, method, fps, options.live, options.every,
                                      options.delay)
     tracker = local_tracker(amap, intrinsics, method, depth, schedule=schedule,
                             landmark_detector=landmarks, settings=options.settings,
-                            start=options.start, render_threads=options.render_threads)
+                            start=options.start, render_threads=options.render_threads,
+                            working_resolution=True)
     return tracker, fps
 
 

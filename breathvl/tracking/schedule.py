@@ -6,7 +6,10 @@ Two schedules with one interface (:class:`SemanticSchedule`):
   on every ``every``-th frame and becomes available ``delay`` frames later, as if
   the backend needed ``delay`` frame intervals to answer. Defaults come from the
   paper's timings (BREA-VL answers in 240 ms): ``every = delay = ceil(0.240 · fps)``,
-  i.e. 4 frames at 15 fps. The backend itself runs synchronously at request time.
+  i.e. 4 frames at 15 fps. The backend runs synchronously at request time or, with
+  ``overlap`` (the gateway, whose backend is another process), in one worker thread
+  while the next frames are tracked, its answer awaited on the frame it is due:
+  the same proposals on the same frames, so the same poses.
 - :class:`LiveSchedule` (a session with a real clock): the backend runs in its own
   thread on the latest frame submitted while it was idle; frames that arrive while
   it is busy are not queued (latest frame wins, nothing grows). It starts at most
@@ -25,6 +28,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -72,19 +76,34 @@ class SemanticSchedule(Protocol):
         malformed)."""
         ...
 
+    def busy(self) -> bool:
+        """Whether a request :meth:`pending` would wait for is still running (an
+        overlapped replay schedule's; a live schedule's request in flight is never
+        checkpointed, so it is never busy)."""
+        ...
+
     def close(self) -> None: ...
 
 
 @dataclass
 class _Pending:
     arrival: int
-    proposal: SemanticProposal
+    proposal: SemanticProposal | Future[SemanticProposal]
 
 
 class ReplaySchedule:
-    """Deterministic schedule: request every ``every`` frames, arrive ``delay`` later."""
+    """Deterministic schedule: request every ``every`` frames, arrive ``delay`` later.
 
-    def __init__(self, backend: SemanticBackend, every: int, delay: int) -> None:
+    With ``overlap`` and ``delay >= 1`` the backend runs in one worker thread (requests
+    in order, one at a time), so that the frames until the answer is due are tracked
+    meanwhile; the answer is awaited when it is due (:meth:`poll`) or checkpointed
+    (:meth:`pending`). The proposals, and the frames they arrive on, are those of the
+    synchronous schedule. A backend's exception is raised where it would have been
+    handed out.
+    """
+
+    def __init__(self, backend: SemanticBackend, every: int, delay: int,
+                 overlap: bool = False) -> None:
         if every < 1 or delay < 0:
             raise ValueError(f"need every >= 1 and delay >= 0, got every={every}, delay={delay}")
         self.backend = backend
@@ -92,24 +111,44 @@ class ReplaySchedule:
         self.delay = delay
         self._pending: list[_Pending] = []
         self.latencies_ms: list[float] = []
+        self._worker = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="semantic-replay")
+                        if overlap and delay >= 1 else None)
 
     def submit(self, frame: NDArray[np.uint8], index: int, context: MotionContext | None) -> bool:
         if index % self.every != 0:
             return False
+        if self._worker is not None:
+            future = self._worker.submit(self.backend.propose, np.array(frame, copy=True),
+                                         index, context)
+            self._pending.append(_Pending(index + self.delay, future))
+            return True
         proposal = self.backend.propose(frame, index, context)
         self.latencies_ms.append(proposal.latency_ms)
         self._pending.append(_Pending(index + self.delay, proposal))
         return True
+
+    def _resolve(self, p: _Pending) -> SemanticProposal:
+        if isinstance(p.proposal, Future):
+            p.proposal = p.proposal.result()
+            self.latencies_ms.append(p.proposal.latency_ms)
+        return p.proposal
 
     def poll(self, index: int) -> SemanticProposal | None:
         arrived = [p for p in self._pending if p.arrival <= index]
         if not arrived:
             return None
         self._pending = [p for p in self._pending if p.arrival > index]
-        return arrived[-1].proposal
+        return [self._resolve(p) for p in arrived][-1]
 
     def pending(self) -> list[dict[str, Any]]:
-        return [{"arrival": p.arrival, "proposal": p.proposal.to_dict()} for p in self._pending]
+        """As :meth:`SemanticSchedule.pending`; waits for a request still running
+        (see :meth:`busy`)."""
+        return [{"arrival": p.arrival, "proposal": self._resolve(p).to_dict()}
+                for p in self._pending]
+
+    def busy(self) -> bool:
+        return any(isinstance(p.proposal, Future) and not p.proposal.done()
+                   for p in self._pending)
 
     def restore_pending(self, pending: list[dict[str, Any]]) -> None:
         self._pending = [_Pending(int(p["arrival"]), SemanticProposal.from_dict(p["proposal"]))
@@ -117,6 +156,8 @@ class ReplaySchedule:
 
     def close(self) -> None:
         self._pending.clear()
+        if self._worker is not None:
+            self._worker.shutdown(wait=True, cancel_futures=True)
 
 
 class LiveSchedule:
@@ -179,6 +220,9 @@ class LiveSchedule:
         with self._lock:
             ready = self._ready
         return [] if ready is None else [{"arrival": None, "proposal": ready.to_dict()}]
+
+    def busy(self) -> bool:
+        return False
 
     def restore_pending(self, pending: list[dict[str, Any]]) -> None:
         proposals = [SemanticProposal.from_dict(p["proposal"]) for p in pending]

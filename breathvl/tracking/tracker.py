@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.airway.tree import CenterlineTree
-from breathvl.errors import InvalidCheckpoint, StageUnavailable
+from breathvl.errors import BadFrame, InvalidCheckpoint, StageUnavailable
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import (
     DepthEstimator,
@@ -57,6 +57,7 @@ from breathvl.perception.base import (
 from breathvl.perception.lumen_naming import assign_branches
 from breathvl.perception.lumens import LumenDetector
 from breathvl.perception.stage import LocalPerception, Perception
+from breathvl.perception.working import WorkingPerception, working_size
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.stage import LocalRegistrar, Registrar
@@ -252,6 +253,12 @@ class Tracker:
             "semantic_pending": [] if self.schedule is None else self.schedule.pending(),
         }
 
+    def settled(self) -> bool:
+        """Whether :meth:`checkpoint` can be taken now without waiting for the
+        semantic backend (an overlapped replay request still running,
+        :meth:`~breathvl.tracking.schedule.SemanticSchedule.busy`)."""
+        return self.schedule is None or not self.schedule.busy()
+
     def restore(self, checkpoint: dict[str, Any]) -> None:
         """Continue from :meth:`checkpoint`'s state. Raises InvalidCheckpoint (and
         changes nothing) when it was taken with another format, method or map, or
@@ -333,10 +340,17 @@ class Tracker:
 
     # -- the loop ----------------------------------------------------------------
     def process(self, frame: NDArray[np.uint8], index: int, timestamp: float) -> FrameUpdate:
-        """Track one frame. Raises BadFrame (and changes nothing) for an unusable frame."""
+        """Track one frame: (H, W, 3) uint8 RGB at the camera's size, or already
+        reduced to its working size (:func:`breathvl.perception.working.working_size`:
+        what the stack's gateway decodes a large JPEG to, for perception stages that
+        take it as it is). Raises BadFrame (and changes nothing) for an unusable frame."""
         t_frame = time.perf_counter()
         k = self.intrinsics
-        frame = check_frame(frame, k.width, k.height)
+        frame = check_frame(frame)
+        if frame.shape[:2] != (k.height, k.width) and \
+                frame.shape[:2] != working_size(k.width, k.height)[::-1]:
+            raise BadFrame(f"frame is {frame.shape[1]}x{frame.shape[0]} px but the camera is "
+                           f"{k.width}x{k.height} px")
         s = self.settings
         state = self.state
         timing: dict[str, float] = {}
@@ -393,7 +407,8 @@ class Tracker:
             status = FrameStatus.stage_unavailable(e.stage)
         lumens = []
         if percept is not None:
-            lumens = self.lumens.track(percept.lumens, frame.shape[:2])
+            k = self.intrinsics  # lumens are in the camera's pixels
+            lumens = self.lumens.track(percept.lumens, (k.height, k.width))
         timing["perception"] = (time.perf_counter() - t0) * 1000.0
         t1 = time.perf_counter()
         cost: float | None = None
@@ -453,10 +468,11 @@ class Tracker:
         except StageUnavailable as e:
             return self._held(index, timestamp, start, semantic_valid, proposal, timing,
                               t_frame, FrameStatus.stage_unavailable(e.stage), ())
-        lumens = self.lumens.track(percept.lumens, frame.shape[:2])
+        k = self.intrinsics  # lumens and landmarks are in the camera's pixels
+        lumens = self.lumens.track(percept.lumens, (k.height, k.width))
         detections: list[LandmarkDetection] = []
         if percept.landmarks:
-            scale = min(frame.shape[:2]) / 200.0
+            scale = min(k.height, k.width) / 200.0
             mask = landmark_consistency_mask(list(percept.landmarks), self.state.last_proposal,
                                              max_distance_px=s.landmark_match_px * scale)
             detections.extend(keep_landmarks(list(percept.landmarks), mask,
@@ -464,8 +480,7 @@ class Tracker:
         named = {d.name for d in detections}
         candidates = [c for c in self._lumen_candidates(start) if c.name not in named]
         if candidates and lumens:
-            detections.extend(assign_branches(lumens, candidates,
-                                              (frame.shape[1], frame.shape[0])))
+            detections.extend(assign_branches(lumens, candidates, (k.width, k.height)))
         timing["perception"] = (time.perf_counter() - t0) * 1000.0
 
         if not self._has_structure(percept.depth):
@@ -522,14 +537,21 @@ def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                   depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
                   landmark_detector: LandmarkDetector | None = None,
                   settings: TrackerSettings | None = None,
-                  start: StartHint | None = None, render_threads: int = 1) -> Tracker:
+                  start: StartHint | None = None, render_threads: int = 1,
+                  working_resolution: bool = False) -> Tracker:
     """A tracker whose perception and registration run in this process; the
     registration as ``settings.registration`` says, its render calls split over
-    ``render_threads`` threads (the same depth maps, sooner on several cores)."""
+    ``render_threads`` threads (the same depth maps, sooner on several cores).
+    With ``working_resolution`` perception runs at the camera's working resolution
+    (:class:`~breathvl.perception.working.WorkingPerception`): ``depth_estimator``
+    and ``landmark_detector`` are then those of the working camera."""
     settings = settings or TrackerSettings()
     registrar = None
     if method.registers:
         weights, options = registration_for(method, settings)
         registrar = LocalRegistrar(amap, intrinsics, weights, options, threads=render_threads)
-    return Tracker(amap, intrinsics, method, LocalPerception(depth_estimator, landmark_detector),
+    perception: Perception = LocalPerception(depth_estimator, landmark_detector)
+    if working_resolution:
+        perception = WorkingPerception(perception, intrinsics)
+    return Tracker(amap, intrinsics, method, perception,
                    registrar=registrar, schedule=schedule, settings=settings, start=start)

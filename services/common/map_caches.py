@@ -2,7 +2,8 @@
 
 A session's first frame used to wait for the vlm service to render the patient's
 atlas (seconds per map and camera). Now :meth:`MapStore.put` enqueues a job on the
-:data:`CACHE_QUEUE` queue (id ``map-caches-<patient>-v<n>``: one per map version);
+:data:`CACHE_QUEUE` queue (id ``map-caches-<patient tag>-v<n>``: one per map version; no patient id in a
+job id or description, which RQ logs);
 a worker runs :func:`services.worker.map_caches.build_map_caches`, which renders the
 atlas for every camera a session has used (:meth:`MapCaches.cameras`, and the
 default bronchoscope) and stores the descriptors here, where every vlm replica
@@ -32,6 +33,7 @@ from typing import Any
 import redis
 
 from breathvl.geometry import Intrinsics
+from services.common.patients import patient_tag
 
 CACHE_QUEUE = "breathvl-maps"
 """The RQ queue of the cache jobs (workers take it before the QA jobs' queue)."""
@@ -53,7 +55,9 @@ def camera_digest(k: Intrinsics) -> str:
 
 
 def cache_job_id(patient_id: str, version: int) -> str:
-    return f"map-caches-{patient_id}-v{version}"
+    """The version's cache job id: the patient by its tag, since RQ logs job ids (and
+    a patient id never goes into a log line)."""
+    return f"map-caches-{patient_tag(patient_id)}-v{version}"
 
 
 class MapCaches:
@@ -118,6 +122,7 @@ class MapCaches:
             Queue(CACHE_QUEUE, connection=self.redis).enqueue(
                 CACHE_JOB, patient_id, version, self.prefix,
                 job_id=cache_job_id(patient_id, version), job_timeout=CACHE_JOB_TIMEOUT_S,
+                description=f"map caches {patient_tag(patient_id)} v{version}",
                 result_ttl=3600, failure_ttl=24 * 3600)
         except Exception as e:  # noqa: BLE001 - the upload succeeded; say why no job
             log.warning("map cache job not enqueued", extra={"error": str(e)})

@@ -8,6 +8,8 @@
   ``unknown_patient``, ``stage_unavailable``, ...);
 - ``breathvl_sessions_active{service}``: open ``Track`` sessions;
 - ``breathvl_maps_cached{service}``: airway maps held in memory;
+- ``breathvl_viewer_events_total{service,outcome}``: the live viewer's events
+  (``published``, ``dropped`` when its queue is full, ``failed`` when Redis erred);
 - the ``openai`` semantic backend's counters (:data:`VLM_STATS`, read from its
   clients at scrape time): ``breathvl_vlm_requests_total{service}`` (HTTP requests,
   retries included), ``breathvl_vlm_retries_total{service}``,
@@ -52,6 +54,8 @@ SESSIONS = Gauge("breathvl_sessions_active", "Open Track sessions", ["service"])
 CHECKPOINTS = Counter("breathvl_checkpoints_total", "Session checkpoints written, by occasion",
                       ["service", "occasion"])
 MAPS_CACHED = Gauge("breathvl_maps_cached", "Airway maps held in memory", ["service"])
+VIEWER_EVENTS = Counter("breathvl_viewer_events_total", "Live viewer events by outcome",
+                        ["service", "outcome"])
 
 
 def serve_metrics(port: int, bind: str) -> None:

@@ -8,6 +8,9 @@ stopped.
 
 from __future__ import annotations
 
+import signal
+from types import FrameType
+
 import redis
 import uvicorn
 
@@ -16,17 +19,22 @@ from services.common.auth import BearerTokenInterceptor, MissingToken, load_toke
 from services.common.grpc_server import Server, start_server
 from services.common.logs import configure_logging
 from services.common.maps import MapStore
-from services.common.settings import load_settings
+from services.common.settings import ConfigError, load_settings
 from services.gateway.checkpoints import CheckpointStore
 from services.gateway.recordings import MIB, RecordingQuota, recordings_root
 from services.gateway.session import Downstream
 from services.gateway.settings import GatewaySettings
 from services.gateway.track import TrackerServicer, add_tracker_to_server
+from services.gateway.viewer.publisher import ViewerPublisher
 
 
 def serve_grpc(settings: GatewaySettings, token: str
                ) -> tuple[Server, Downstream, TrackerServicer]:
     client = redis.Redis.from_url(settings.redis_url, socket_timeout=5.0)
+    # the live viewer's events: a slow Redis drops them, never holds a frame
+    viewer = ViewerPublisher(redis.Redis.from_url(settings.redis_url, socket_timeout=1.0,
+                                                  socket_connect_timeout=1.0),
+                             settings.viewer_frame_fps)
     store = MapStore(client)
     downstream = Downstream(settings, store)
     servicer = TrackerServicer(downstream, settings.max_sessions, settings.open_timeout_s,
@@ -34,7 +42,8 @@ def serve_grpc(settings: GatewaySettings, token: str
                                checkpoint_every=settings.checkpoint_every_frames,
                                recordings=RecordingQuota(
                                    recordings_root(settings.data_dir),
-                                   int(settings.recording_quota_mb * MIB)))
+                                   int(settings.recording_quota_mb * MIB)),
+                               viewer=viewer)
     server = start_server(
         settings.bind, settings.grpc_port,
         lambda s: add_tracker_to_server(servicer, s),  # malformed requests: FrameError
@@ -44,6 +53,11 @@ def serve_grpc(settings: GatewaySettings, token: str
         interceptors=[BearerTokenInterceptor(token)],
         tls_cert=settings.tls_cert, tls_key=settings.tls_key)
     return server, downstream, servicer
+
+
+def _drain_follows(signum: int, frame: FrameType | None) -> None:
+    """The handler of the signal uvicorn raises again after its shutdown: nothing to
+    do, :func:`main` drains the sessions next."""
 
 
 def main() -> None:
@@ -56,10 +70,19 @@ def main() -> None:
         raise SystemExit(f"gateway: {e}") from None
     from services.gateway.rest.app import create_app
 
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except ConfigError as e:
+        log.error("refusing to start", extra={"reason": str(e)})
+        raise SystemExit(f"gateway: {e}") from None
     server, downstream, servicer = serve_grpc(settings, token)
     log.info("serving", extra={"grpc_port": server.port, "rest_port": settings.rest_port,
                                "tls": settings.tls_cert is not None})
+    # uvicorn handles SIGTERM/SIGINT while it serves, then restores these handlers and
+    # raises the signal again: with the default handlers the process would die there,
+    # before the drain below
+    signal.signal(signal.SIGTERM, _drain_follows)
+    signal.signal(signal.SIGINT, _drain_follows)
     try:
         uvicorn.run(app, host=settings.bind, port=settings.rest_port, log_config=None,
                     access_log=False,  # access lines hold paths, paths hold patient ids
@@ -71,6 +94,8 @@ def main() -> None:
         if left:
             log.warning("sessions still open after the drain", extra={"sessions": left})
         server.stop()
+        if servicer.viewer is not None:
+            servicer.viewer.close()
         downstream.close()
         log.info("stopped")
 

@@ -47,6 +47,7 @@ from services.gateway.checkpoints import CheckpointStore
 from services.gateway.recordings import Recording
 from services.gateway.settings import GatewaySettings
 from services.gateway.stages import (
+    PerceptionAhead,
     RemotePerception,
     RemoteRegistrar,
     RemoteSemanticBackend,
@@ -121,6 +122,7 @@ class Session:
     max_pending: int
     backpressure: str
     tracker: Tracker
+    perception: PerceptionAhead
     semantic: RemoteSemanticBackend | None
     frames_tracked: int = 0
     frames_dropped: int = 0
@@ -133,6 +135,7 @@ class Session:
     opened_with: bytes = b""  # the OpenSession it was opened with, serialized
     lease: str = ""  # this stream's hold on the session's checkpoint
     resumed: bool = False
+    checkpointed_at: int = 0  # frames_tracked at the last checkpoint
     recording: Recording | None = None  # options.record: the session's recording
     recording_state: dict[str, Any] | None = None  # a resumed session's, from its checkpoint
 
@@ -163,6 +166,7 @@ class Session:
 
     def close(self) -> None:
         self.tracker.close()
+        self.perception.close()
 
 
 @dataclass(frozen=True)
@@ -276,17 +280,20 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
                                          self_context=method.self_context)
+        # replay: the vlm service answers while the next frames are tracked
         loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
-                                 every=options.every, delay=options.delay)
+                                 every=options.every, delay=options.delay, overlap=True)
     downstream.prepare(map_ref, camera, registers=method.registers,
                        semantic=method.semantic, self_context=method.self_context)
-    perception = RemotePerception(downstream.perception, camera, settings.stage_timeout_s)
+    perception = PerceptionAhead(
+        RemotePerception(downstream.perception, camera, settings.stage_timeout_s),
+        limit=options.max_pending)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
     return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,
                    method=method, intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,
-                   tracker=tracker, semantic=semantic, opened_with=msg.SerializeToString(),
+                   tracker=tracker, perception=perception, semantic=semantic, opened_with=msg.SerializeToString(),
                    lease=CheckpointStore.new_lease())
 
 

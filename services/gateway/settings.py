@@ -39,6 +39,15 @@ class GatewaySettings(JobSettings):
         recording_quota_mb: the recordings under ``{data_dir}/recordings`` take at
             most this much disk together, MiB; a recording that reaches it stops
             (tracking goes on).
+        viewer_frame_fps: the live viewer (``/viewer``) gets a watched session's frame
+            thumbnails at most this often, per s (0 = no thumbnails); poses are
+            published every frame.
+        viewer_render_fps: a viewer page renders the virtual view of its session at
+            most this often, per s (0 = no virtual view).
+        viewer_cookie_key_file: a file holding the secret that signs the viewer's
+            login cookie; replicas behind one address need the same file. Unset: a
+            random key per process (a restart logs the viewers out).
+        viewer_login_s: how long a viewer login lasts, s.
     """
 
     grpc_port: int = Field(default=50051, ge=0, le=65535)
@@ -59,3 +68,7 @@ class GatewaySettings(JobSettings):
     checkpoint_ttl_s: int = Field(default=900, ge=1, le=7 * 24 * 3600)
     drain_timeout_s: float = Field(default=5.0, ge=0, le=600)
     recording_quota_mb: float = Field(default=10240.0, gt=0)
+    viewer_frame_fps: float = Field(default=5.0, ge=0, le=30)
+    viewer_render_fps: float = Field(default=5.0, ge=0, le=30)
+    viewer_cookie_key_file: Path | None = None
+    viewer_login_s: int = Field(default=12 * 3600, ge=60, le=30 * 24 * 3600)

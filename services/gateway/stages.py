@@ -18,7 +18,9 @@ Failure policy:
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import grpc
@@ -49,6 +51,7 @@ from breathvl.registration.stage import (
 )
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
+from breathvl.semantic.working import proposal_to_frame
 from breathvl.v1 import (
     common_pb2,
     perception_pb2,
@@ -85,11 +88,15 @@ class WorkingFrames:
     def __init__(self, camera: common_pb2.CameraIntrinsics) -> None:
         k = wire.intrinsics_from_proto(camera)
         self.factor = working_factor(k.width, k.height)
+        self.full_size = (k.height, k.width)
         self.camera = camera if self.factor == 1 else wire.intrinsics_to_proto(
             working_intrinsics(k, self.factor))
 
     def image(self, frame: NDArray[np.uint8]) -> common_pb2.Image:
-        return wire.encode_image(reduce_frame(frame, self.factor), "raw")
+        """A frame at the camera's size, or already at the working size (the gateway
+        decodes a JPEG reduced), as the raw working-size image."""
+        small = reduce_frame(frame, self.factor) if frame.shape[:2] == self.full_size else frame
+        return wire.encode_image(small, "raw")
 
 
 class RemotePerception:
@@ -118,6 +125,49 @@ class RemotePerception:
         return Percept(depth=wire.depth_from_proto(res.depth),
                        response=wire.response_from_proto(res.depth_response),
                        lumens=lumens_to_frame(lumens, f), landmarks=landmarks_to_frame(found, f))
+
+
+class PerceptionAhead:
+    """A perception stage that starts a frame's perception as soon as the frame is
+    received (:meth:`ahead`), so that it runs while the frames before it are being
+    registered: the stream's stages overlap. :meth:`perceive` of a frame handed to
+    :meth:`ahead` returns that call's result (or raises its StageUnavailable); any
+    other frame is perceived at once. One call at a time, in the order received;
+    at most ``limit`` frames ahead (older ones are forgotten). Perception of a frame
+    depends on that frame alone, so the results are those of the serial stream."""
+
+    def __init__(self, inner: RemotePerception, limit: int) -> None:
+        self.inner = inner
+        self.limit = max(1, int(limit))
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception-ahead")
+        self._lock = threading.Lock()
+        self._ahead: OrderedDict[int, tuple[NDArray[np.uint8], Future[Percept]]] = OrderedDict()
+
+    @property
+    def backend(self) -> str:
+        return self.inner.backend
+
+    def ahead(self, frame: NDArray[np.uint8]) -> None:
+        """Start perceiving ``frame`` (the very array later given to :meth:`perceive`)."""
+        with self._lock:
+            while len(self._ahead) >= self.limit:
+                _, (_, old) = self._ahead.popitem(last=False)
+                old.cancel()
+            self._ahead[id(frame)] = (frame, self._worker.submit(self.inner.perceive, frame))
+
+    def perceive(self, frame: NDArray[np.uint8]) -> Percept:
+        with self._lock:
+            entry = self._ahead.pop(id(frame), None)
+        if entry is not None and entry[0] is frame and not entry[1].cancelled():
+            return entry[1].result()
+        return self.inner.perceive(frame)
+
+    def close(self) -> None:
+        with self._lock:
+            for _, future in self._ahead.values():
+                future.cancel()
+            self._ahead.clear()
+        self._worker.shutdown(wait=True, cancel_futures=True)
 
 
 class RemoteRegistrar:
@@ -206,7 +256,9 @@ class RemoteRegistrar:
 class RemoteSemanticBackend:
     """Semantic proposals from the vlm service; never raises for a dead service.
     Frames go at the working resolution with the working camera (the service's
-    backend is built for that camera; at the bench's 200×200 both are the frame's)."""
+    backend is built for that camera; at the bench's 200×200 both are the frame's);
+    the proposed landmarks come back in frame pixels, as the library's
+    :class:`~breathvl.semantic.working.WorkingBackend` gives them."""
 
     name = "vlm-service"
 
@@ -250,4 +302,4 @@ class RemoteSemanticBackend:
                                                    backend=self.name)
             return SemanticUnavailable(**vars(rejection))
         self._set(True, "")
-        return wire.proposal_from_proto(res)
+        return proposal_to_frame(wire.proposal_from_proto(res), self.working.factor)

@@ -22,11 +22,14 @@ from collections.abc import Iterator
 from typing import Any
 
 import grpc
+import numpy as np
 import redis
 from google.protobuf.message import DecodeError
+from numpy.typing import NDArray
 
 from breathvl import wire
 from breathvl.errors import BadFrame
+from breathvl.perception.working import working_factor
 from breathvl.tracking.tracker import FrameUpdate
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
 from services.common.metrics import (
@@ -50,6 +53,7 @@ from services.gateway.session import (
     resume_session,
 )
 from services.gateway.stages import SemanticUnavailable
+from services.gateway.viewer.publisher import ViewerPublisher
 
 SERVICE = "gateway"
 log = logging.getLogger("breathvl.gateway")
@@ -112,6 +116,31 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
         **wire.quality_fields(u.quality))
 
 
+Decoded = tuple[NDArray[np.uint8], int, float] | BadFrame
+"""A received frame decoded (image, index, timestamp), or why it cannot be."""
+
+
+def decode_ahead(session: Session, msg: tracking_pb2.Frame) -> Decoded:
+    """Decode a frame as it is received (the stream's reader thread, while earlier
+    frames are tracked), at the camera's working resolution
+    (:func:`~breathvl.wire.decode_image_reduced`: a large JPEG decodes at a fraction
+    of the cost), and, for a method that registers, start its perception
+    (:class:`~services.gateway.stages.PerceptionAhead`); the frame's BadFrame when it
+    cannot be decoded. A frame whose index does not follow the last tracked one is
+    not perceived ahead (it is refused when its turn comes)."""
+    k = session.intrinsics
+    try:
+        # straight to the working size: the perception and vlm services are sent it
+        decoded = wire.frame_from_proto(msg, k.width, k.height,
+                                        working_factor(k.width, k.height))
+    except BadFrame as e:
+        return e
+    last = session.last_index
+    if session.method.registers and (last is None or decoded[1] > last):
+        session.perception.ahead(decoded[0])
+    return decoded
+
+
 def recording_summary(session: Session) -> dict[str, Any]:
     """The recording's ``track.json``: the session's counts."""
     return {"session_id": session.id, "method": session.method.name,
@@ -127,13 +156,16 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
     ``OpenSession.resume_session_id`` resumes one; without, resume is refused
     (FAILED_PRECONDITION). With ``recordings`` (the quota of the recordings'
     folder), a session that asks (``options.record``) is recorded
-    (:mod:`services.gateway.recordings`); without, it is told it is not."""
+    (:mod:`services.gateway.recordings`); without, it is told it is not. With
+    ``viewer``, every session's open, tracked frames and close go to the live
+    viewer (:mod:`services.gateway.viewer.publisher`: never blocks, never fails)."""
 
     def __init__(self, downstream: Downstream, max_sessions: int,
                  open_timeout_s: float = 10.0, checkpoints: CheckpointStore | None = None,
-                 checkpoint_every: int = 5, recordings: RecordingQuota | None = None
-                 ) -> None:
+                 checkpoint_every: int = 5, recordings: RecordingQuota | None = None,
+                 viewer: ViewerPublisher | None = None) -> None:
         self.downstream = downstream
+        self.viewer = viewer
         self.recordings = recordings
         self.max_sessions = max_sessions
         self.open_timeout_s = open_timeout_s
@@ -159,6 +191,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
     def _save(self, session: Session, why: str) -> bool:
         """Checkpoint ``session``; False when another stream has resumed it since
         (this one must stop). A Redis failure is logged and tracking goes on."""
+        session.checkpointed_at = session.frames_tracked
         if self.checkpoints is None:
             return True
         try:
@@ -170,6 +203,16 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
             return True
         CHECKPOINTS.labels(SERVICE, why).inc()
         return ok
+
+    def _checkpoint_due(self, session: Session) -> bool:
+        """Every ``checkpoint_every`` tracked frames, at the first frame after which
+        the tracker is settled (no overlapped vlm request running that the checkpoint
+        would wait for: :meth:`Tracker.settled`), at the latest ``checkpoint_every``
+        frames after that."""
+        since = session.frames_tracked - session.checkpointed_at
+        if since < self.checkpoint_every:
+            return False
+        return session.tracker.settled() or since >= 2 * self.checkpoint_every
 
     def _start_recording(self, session: Session) -> str | None:
         """Start (or, resumed, continue) the session's recording when it asks for
@@ -293,6 +336,8 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                  extra={"session": session.id, "patient": patient_tag(session.patient_id),
                         "version": session.version, "method": session.method.name,
                         "schedule": session.schedule, "last_frame": session.last_index})
+        if self.viewer is not None:
+            self.viewer.opened(session)
         events: queue.Queue[tuple[Any, ...]] = queue.Queue()
         slots = threading.Semaphore(session.max_pending)  # frames received, not yet tracked
         closing = threading.Event()
@@ -318,8 +363,11 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                         taken = True
                     else:
                         taken = slots.acquire(blocking=False)
-                    events.put(("frame", req.frame, time.perf_counter()) if taken
-                               else ("drop", req.frame.index))
+                    if taken:
+                        received = time.perf_counter()
+                        events.put(("frame", req.frame, received, decode_ahead(session, req.frame)))
+                    else:
+                        events.put(("drop", req.frame.index))
                 closed_by_client.set()
             except Exception:  # the client went away; the loop below ends the stream
                 pass
@@ -372,9 +420,8 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     yield _error(event[1], event[2], event[3])
                     continue
                 slots.release()
-                yield from self._frame(session, event[1], event[2])
-                if session.frames_tracked % self.checkpoint_every == 0 and \
-                        session.frames_tracked and not self._save(session, "frames"):
+                yield from self._frame(session, event[1], event[2], event[3])
+                if self._checkpoint_due(session) and not self._save(session, "frames"):
                     lost_lease = True
                     context.abort(grpc.StatusCode.ABORTED,
                                   f"session {session.id} was resumed by another stream")
@@ -392,6 +439,8 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     session.recording.close("complete" if normal_end else "interrupted",
                                             recording_summary(session))
             session.close()
+            if self.viewer is not None:
+                self.viewer.closed(session)
             SESSIONS.labels(SERVICE).dec()
             log.info("session closed", extra={"session": session.id,
                                               "frames": session.frames_tracked,
@@ -399,8 +448,8 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                                               "rejected": session.frames_rejected,
                                               "proposals": session.proposals})
 
-    def _frame(self, session: Session, msg: tracking_pb2.Frame, received: float
-               ) -> Iterator[tracking_pb2.TrackResponse]:
+    def _frame(self, session: Session, msg: tracking_pb2.Frame, received: float,
+               decoded: Decoded) -> Iterator[tracking_pb2.TrackResponse]:
         index = int(msg.index)
         if session.last_index is not None and index <= session.last_index:
             session.frames_rejected += 1
@@ -409,8 +458,9 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                                              f"previous frame's {session.last_index}")
             return
         try:
-            k = session.intrinsics
-            frame, index, timestamp = wire.frame_from_proto(msg, k.width, k.height)
+            if isinstance(decoded, BadFrame):
+                raise decoded
+            frame, index, timestamp = decoded
             update = session.tracker.process(frame, index, timestamp)
         except BadFrame as e:
             session.frames_rejected += 1
@@ -444,6 +494,8 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
         STAGE_LATENCY.labels(SERVICE, "gateway").observe(gateway_ms / 1000.0)
         pose = pose_update(update, gateway_ms)
         note = None if session.recording is None else session.recording.add(msg, pose, proposal)
+        if self.viewer is not None:
+            self.viewer.tracked(session, frame, pose)
         yield tracking_pb2.TrackResponse(pose=pose)
         if note:
             yield tracking_pb2.TrackResponse(status=session.status("tracking", note))

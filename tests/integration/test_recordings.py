@@ -21,13 +21,11 @@ import grpc
 import httpx
 import numpy as np
 import pytest
-import redis
 from breathvl_client.cli import main
 from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
 from breathvl_client.replay import replay_config
 
 from breathvl import wire
-from breathvl.airway.io import load_map
 from breathvl.io.case import read_camera
 from breathvl.io.recording import (
     FRAMES_BIN,
@@ -36,9 +34,8 @@ from breathvl.io.recording import (
     read_recording_info,
 )
 from breathvl.io.video import read_frames
-from services.common.maps import MapStore
 from tests.stack.processes import ServiceProcess, free_port
-from tests.stack.services import TOKEN, Stack, start_stack
+from tests.stack.services import TOKEN, Stack, running_stack
 
 pytestmark = pytest.mark.slow
 FRAMES = 20
@@ -49,13 +46,8 @@ HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture(scope="module")
 def stack(tracking_case: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    s = start_stack(tmp_path_factory.mktemp("recordings-stack"))
-    try:
-        amap = load_map(tracking_case / "airway.ply", tracking_case / "centerline.json")
-        MapStore(redis.Redis.from_url(s.redis.url)).put(PATIENT, amap, "mesh+centerline")
+    with running_stack(tmp_path_factory.mktemp("recordings-stack"), {PATIENT: tracking_case}) as s:
         yield s
-    finally:
-        s.stop()
 
 
 @pytest.fixture(scope="module")

@@ -18,14 +18,11 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-import redis
 
 from breathvl import wire
-from breathvl.airway.io import load_map
 from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from services.common.maps import MapStore
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow
@@ -43,8 +40,7 @@ def stack(tracking_case: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         gateway.env = dict(gateway.env, BREATHVL_MAX_SESSIONS=str(LIMIT),
                            BREATHVL_OPEN_TIMEOUT_S=str(OPEN_TIMEOUT_S))
         gateway.start()
-        amap = load_map(tracking_case / "airway.ply", tracking_case / "centerline.json")
-        MapStore(redis.Redis.from_url(s.redis.url)).put(PATIENT, amap, "mesh+centerline")
+        s.put_case_map(PATIENT, tracking_case)
         yield s
     finally:
         s.stop()

@@ -11,6 +11,7 @@ again).
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -128,8 +129,9 @@ def test_the_session_resumes_after_the_gateway_is_killed(
     states = [s["state"] for s in out.collector.statuses]
     assert states[0] == "ready" and "resumed" in states and states[-1] == "closed"
     resumed = next(s for s in out.collector.statuses if s["state"] == "resumed")
-    # checkpoints every 5 frames: the resumed session starts at a multiple of 5
-    assert (resumed["last_frame"] + 1) % 5 == 0 and resumed["last_frame"] < KILL_AT
+    # periodic checkpoints (every 5 frames, at most 5 later while a vlm request runs):
+    # the resumed session starts at the last one before the kill
+    assert 4 <= resumed["last_frame"] < KILL_AT
     assert checkpoint_keys(stack) == []  # closed normally after the resume
 
 
@@ -152,8 +154,11 @@ def test_the_session_resumes_on_a_second_gateway(
         assert out.reconnects >= 1 and out.frames_lost == 0
         assert_same_poses(out, uninterrupted)
         resumed = next(s for s in out.collector.statuses if s["state"] == "resumed")
-        # the drain checkpointed the last frame tracked, not only the last multiple of 5
-        assert resumed["last_frame"] >= KILL_AT - 5
+        # the drain checkpointed the session at the last frame it tracked
+        assert 4 <= resumed["last_frame"] < KILL_AT
+        drained = [json.loads(line) for line in first.log.read_text().splitlines()
+                   if "checkpointed for shutdown" in line]
+        assert [d["session"] for d in drained] == [resumed["session_id"]]
         assert "session resumed" in second.log.read_text()
     finally:
         second.stop()

@@ -15,10 +15,8 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-import redis
 
 from breathvl import wire
-from breathvl.airway.io import load_map
 from breathvl.io.case import read_camera
 from breathvl.io.tum import read_tum
 from breathvl.io.video import read_frames
@@ -26,8 +24,7 @@ from breathvl.tracking.run import TrackOptions, track_case
 from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import FrameState, FrameStatus
 from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
-from services.common.maps import MapStore
-from tests.stack.services import TOKEN, Stack, start_stack
+from tests.stack.services import TOKEN, Stack, running_stack
 
 pytestmark = pytest.mark.slow
 FRAMES = 45
@@ -42,13 +39,8 @@ def case_dir(tracking_case: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def stack(case_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    s = start_stack(tmp_path_factory.mktemp("stack"))
-    try:
-        amap = load_map(case_dir / "airway.ply", case_dir / "centerline.json")
-        MapStore(redis.Redis.from_url(s.redis.url)).put(PATIENT, amap, "mesh+centerline")
+    with running_stack(tmp_path_factory.mktemp("stack"), {PATIENT: case_dir}) as s:
         yield s
-    finally:
-        s.stop()
 
 
 @pytest.fixture(scope="module")

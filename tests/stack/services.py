@@ -4,9 +4,15 @@ ports, with a known API token. Each service can be stopped and started again."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import redis
+
+from breathvl.airway.io import load_map
+from services.common.maps import MapStore
 from tests.stack.processes import RedisServer, ServiceProcess, free_port
 
 TOKEN = "integration-test-token-0123456789"
@@ -26,6 +32,13 @@ class Stack:
     @property
     def rest(self) -> str:
         return f"http://127.0.0.1:{self.ports['rest']}"
+
+    def put_case_map(self, patient_id: str, case: Path) -> int:
+        """Store a case folder's airway map for ``patient_id`` in the stack's Redis;
+        the version stored."""
+        amap = load_map(case / "airway.ply", case / "centerline.json")
+        return MapStore(redis.Redis.from_url(self.redis.url)).put(
+            patient_id, amap, "mesh+centerline").version
 
     def env(self) -> dict[str, str]:
         p = self.ports
@@ -73,3 +86,16 @@ def start_stack(workdir: Path, names: tuple[str, ...] = ("perception", "registra
         stack.stop()
         raise
     return stack
+
+
+@contextmanager
+def running_stack(workdir: Path, maps: dict[str, Path]) -> Iterator[Stack]:
+    """The whole stack (:func:`start_stack`) with each case folder's map stored for
+    its patient id (``maps``: patient id -> case folder); stopped at exit."""
+    s = start_stack(workdir)
+    try:
+        for patient_id, case in maps.items():
+            s.put_case_map(patient_id, case)
+        yield s
+    finally:
+        s.stop()

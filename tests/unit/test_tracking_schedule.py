@@ -60,6 +60,53 @@ def test_replay_hands_out_only_the_newest_of_several_arrivals() -> None:
     assert sched.poll(11) is None
 
 
+@pytest.mark.parametrize("overlap", [False, True])
+def test_replay_with_overlap_hands_out_the_same_proposals_on_the_same_frames(
+        overlap: bool) -> None:
+    backend = FakeBackend()
+    sched = ReplaySchedule(backend, every=2, delay=3, overlap=overlap)
+    got = {}
+    for i in range(14):
+        p = sched.poll(i)
+        if p is not None:
+            got[i] = p.frame
+        sched.submit(FRAME, i, MotionContext(("Trachea",)))
+    assert got == {3: 0, 5: 2, 7: 4, 9: 6, 11: 8, 13: 10}
+    assert [c[0] for c in backend.calls] == [0, 2, 4, 6, 8, 10, 12]
+    # overlapped, the answer for frame 12 is never awaited: its latency is not known
+    assert len(sched.latencies_ms) == (6 if overlap else 7)
+    sched.close()
+
+
+def test_replay_with_overlap_tracks_on_while_the_backend_answers() -> None:
+    release = threading.Event()
+    sched = ReplaySchedule(FakeBackend(wait=release), every=4, delay=2, overlap=True)
+    t0 = time.perf_counter()
+    assert sched.submit(FRAME, 0, None)
+    assert sched.poll(1) is None  # not due yet: nothing waits for the backend
+    assert time.perf_counter() - t0 < 1.0
+    # checkpointing waits for the answer, then holds it
+    threading.Timer(0.1, release.set).start()
+    pending = sched.pending()
+    assert [p["arrival"] for p in pending] == [2] and pending[0]["proposal"]["frame"] == 0
+    p = sched.poll(2)
+    assert p is not None and p.frame == 0
+    sched.close()
+
+
+def test_replay_with_overlap_raises_a_backend_error_when_the_answer_is_due() -> None:
+    class Broken(FakeBackend):
+        def propose(self, frame: np.ndarray, frame_index: int,
+                    context: MotionContext | None) -> SemanticProposal:
+            raise RuntimeError("backend down")
+
+    sched = ReplaySchedule(Broken(), every=1, delay=1, overlap=True)
+    sched.submit(FRAME, 0, None)
+    with pytest.raises(RuntimeError, match="backend down"):
+        sched.poll(1)
+    sched.close()
+
+
 def test_live_keeps_one_frame_in_flight_and_drops_the_rest() -> None:
     gate = threading.Event()
     backend = FakeBackend(wait=gate)

@@ -323,3 +323,44 @@ def test_start_round_trips_as_a_branch_or_a_pose() -> None:
 def test_start_from_proto_names_the_bad_field(kwargs: dict[str, object], words: str) -> None:
     with pytest.raises(ValueError, match=words):
         wire.start_from_proto(tracking_pb2.TrackStart(**kwargs))  # type: ignore[arg-type]
+
+
+def _hd_frame() -> np.ndarray:
+    """A 1280x720 frame with structure at every scale (gradients and a dark disc)."""
+    y, x = np.mgrid[0:720, 0:1280]
+    r = np.hypot(x - 640, y - 360)
+    base = np.clip(220 - 180 * np.exp(-(r / 120) ** 2), 0, 255)
+    return np.stack([base, base * 0.7 + x % 37, base * 0.6 + y % 23], axis=2).astype(np.uint8)
+
+
+def test_a_jpeg_decoded_reduced_is_close_to_the_full_decoding_reduced() -> None:
+    from breathvl.perception.working import reduce_frame
+
+    img = wire.encode_image(_hd_frame(), "jpeg")
+    small = wire.decode_image_reduced(img, 1280, 720, 4)
+    assert small.shape == (180, 320, 3) and small.dtype == np.uint8
+    ref = reduce_frame(wire.decode_image(img, 1280, 720), 4)
+    assert float(np.abs(small.astype(float) - ref.astype(float)).mean()) < 3.0
+    assert np.array_equal(wire.decode_image_reduced(img, 1280, 720, 1),
+                          wire.decode_image(img, 1280, 720))
+
+
+def test_a_png_or_raw_frame_is_decoded_and_reduced_exactly() -> None:
+    from breathvl.perception.working import reduce_frame
+
+    frame = _hd_frame()
+    for fmt in ("png", "raw"):
+        small = wire.decode_image_reduced(wire.encode_image(frame, fmt), 1280, 720, 4)
+        assert np.array_equal(small, reduce_frame(frame, 4)), fmt
+
+
+def test_a_reduced_decoding_refuses_a_frame_of_another_size_or_corrupt_bytes() -> None:
+    img = wire.encode_image(_hd_frame(), "jpeg")
+    with pytest.raises(BadFrame, match="1280x720 px but the camera is 640x360"):
+        wire.decode_image_reduced(img, 640, 360, 2)
+    cut = common_pb2.Image(encoded=img.encoded[: len(img.encoded) // 3])
+    with pytest.raises(BadFrame):
+        wire.decode_image_reduced(cut, 1280, 720, 4)
+    msg = tracking_pb2.Frame(index=3, timestamp=0.2, image=img)
+    frame, index, t = wire.frame_from_proto(msg, 1280, 720, factor=4)
+    assert frame.shape == (180, 320, 3) and (index, t) == (3, 0.2)

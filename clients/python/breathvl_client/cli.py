@@ -396,7 +396,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         resume={"reconnects": outcome.reconnects, "frames_retracked": outcome.frames_retracked,
                 "frames_lost": outcome.frames_lost},
         igtl=None if igtl_stats is None else {"target": args.igtl, **vars(igtl_stats)},
-        recording_id=stream.recording_id)
+        recording_id=stream.recording_id, first_pose_s=outcome.first_pose_s)
     if c.poses or c.statuses:
         write_track_result(args.out, c, summary)
     if error is not None:
@@ -411,6 +411,8 @@ def cmd_track(args: argparse.Namespace) -> int:
           f"frames tracked at {fps_txt} frames/s; {summary['frames_dropped']} dropped, "
           f"{summary['frames_rejected']} rejected; {summary['proposals']} proposals, "
           f"semantic init on {summary['semantic_valid']}")
+    if outcome.first_pose_s is not None:
+        print(f"first pose {outcome.first_pose_s:.2f} s after the open request")
     if outcome.reconnects:
         print(f"session resumed after {outcome.reconnects} reconnect(s): "
               f"{outcome.frames_retracked} frames tracked again, {outcome.frames_lost} lost")

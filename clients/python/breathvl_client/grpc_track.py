@@ -178,6 +178,8 @@ class TrackOutcome:
             resume (their first answers forgotten).
         frames_lost: frames sent that got no answer (no longer in the resume
             buffer, or the stream ended with an error before their answer).
+        first_pose_s: s from the open request to the first pose (the session's
+            start-up: the map, the per-map caches), None without a pose.
     """
 
     collector: TrackCollector
@@ -187,6 +189,7 @@ class TrackOutcome:
     reconnects: int = 0
     frames_retracked: int = 0
     frames_lost: int = 0
+    first_pose_s: float | None = None
 
 
 class TrackStream:
@@ -240,6 +243,7 @@ class TrackStream:
         self.session_id: str | None = None
         self.recording_id: str | None = None  # SessionStatus.recording_id (record)
         self._attempt = 0
+        self._opened_at: float | None = None  # the first call's open request
         self._next_index = 0  # the next frame taken from the video
         self._sent: OrderedDict[int, tracking_pb2.TrackRequest] = OrderedDict()
         self._resend: deque[tracking_pb2.TrackRequest] = deque()
@@ -372,9 +376,12 @@ class TrackStream:
         with self._lock:
             self.frames_lost += len(self._outstanding) if error is not None else 0
         t0 = self.t_start if self.t_start is not None else t_end
+        received = self.collector.received_at
+        first_pose = (received[0] - self._opened_at
+                      if received and self._opened_at is not None else None)
         return TrackOutcome(self.collector, self.frames_sent, max(t_end - t0, 0.0), error,
                             reconnects=self.reconnects, frames_retracked=self.frames_retracked,
-                            frames_lost=self.frames_lost)
+                            frames_lost=self.frames_lost, first_pose_s=first_pose)
 
     def _resumable(self, error: TrackStreamError) -> bool:
         return (self.cfg.resume and self.session_id is not None
@@ -388,6 +395,8 @@ class TrackStream:
             self._ready.set()  # the previous attempt's request thread stops waiting
             self._ready = threading.Event()
             self._lock.notify_all()
+        if self._opened_at is None:
+            self._opened_at = self._clock()
         call = self._stub.Track(self._requests(attempt, resume_id), metadata=self._metadata)
         self._call = call
         try:

@@ -2,7 +2,9 @@
 errors to HTTP status codes (here, once), guards uploads and counts requests.
 
 Every ``/v1/...`` route needs ``Authorization: Bearer <token>``; ``/healthz``,
-``/readyz``, ``/metrics``, ``/docs`` and ``/openapi.json`` do not.
+``/readyz``, ``/metrics``, ``/docs`` and ``/openapi.json`` do not. The live viewer
+(``/viewer...``, :mod:`services.gateway.rest.viewer`) has its own login cookie,
+which ``/v1`` never takes.
 
 Error bodies are FastAPI's ``{"detail": "<message>"}``, except for an airway map that
 fails validation: ``{"detail": {"message": "...", "problems": ["...", ...]}}``. Missing
@@ -33,7 +35,7 @@ from services.common.jobs import QUEUE_NAME
 from services.common.maps import MapStore
 from services.common.metrics import ERRORS
 from services.common.patients import InvalidPatientId, UnknownPatient
-from services.gateway.rest import health, jobs, patients, recordings
+from services.gateway.rest import health, jobs, patients, recordings, viewer
 from services.gateway.rest.deps import (
     AUTH_DETAIL,
     AUTH_HEADERS,
@@ -189,16 +191,19 @@ def create_app(settings: GatewaySettings) -> FastAPI:
 
     Raises:
         MissingToken: no API token is configured (the gateway must not start).
+        ConfigError: BREATHVL_VIEWER_COOKIE_KEY_FILE cannot be used.
     """
     token = load_token(settings.api_token, settings.api_token_file)
     client = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=2.0,
                                   socket_timeout=30.0, health_check_interval=30)
     state = GatewayState(settings=settings, token=token, redis=client,
                          store=MapStore(client), queue=Queue(QUEUE_NAME, connection=client))
+    viewer_state = viewer.viewer_state(settings, state)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
+        await viewer_state.hub.close()
         client.close()
 
     app = FastAPI(
@@ -210,6 +215,9 @@ def create_app(settings: GatewaySettings) -> FastAPI:
     app.include_router(patients.router)
     app.include_router(jobs.router)
     app.include_router(recordings.router)
+    app.state.viewer = viewer_state
+    app.include_router(viewer.router)
+    app.mount("/viewer/static", viewer.static_files(), name="viewer-static")
     _install_error_handlers(app)
     app.add_middleware(UploadGuard, token=token, limit_mb=settings.max_upload_mb)
     app.add_middleware(RequestMetrics)  # outermost: counts the guard's 401 and 413 too
