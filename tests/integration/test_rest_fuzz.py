@@ -131,10 +131,17 @@ def stored_patient(stack: Stack, y_map_files: dict[str, tuple[str, bytes]]) -> s
     return STORED_PATIENT
 
 
+DERIVED = re.compile(rb"^breathvl:map:.+:v\d+:(atlas:[0-9a-f]+|caches)$")
+"""A map version's caches, which the worker builds in the background after an upload
+(services/common/map_caches.py): not written by the request being checked."""
+
+
 def stored(store: redis.Redis, stack: Stack) -> tuple[frozenset[bytes], frozenset[str]]:
-    """What the stack stores: the Redis keys of maps and jobs, and the job folders."""
+    """What the stack stores: the Redis keys of maps and jobs (not the maps' derived
+    caches, :data:`DERIVED`), and the job folders."""
     keys = frozenset(k for pattern in ("breathvl:*", "rq:job:*")
-                     for k in store.scan_iter(match=pattern, count=1000))
+                     for k in store.scan_iter(match=pattern, count=1000)
+                     if not DERIVED.match(k))
     jobs = Path(stack.env()["BREATHVL_DATA_DIR"]) / "jobs"
     return keys, frozenset(p.name for p in jobs.iterdir()) if jobs.is_dir() else frozenset()
 
