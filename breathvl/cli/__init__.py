@@ -4,7 +4,7 @@ Each subcommand calls one library function. Library errors (BreathVLError) becom
 one-line message on stderr and exit code 2; bad arguments exit 2 through argparse.
 The parser of each command group is in its own module (:mod:`.sim`, :mod:`.maps`,
 :mod:`.evaluation`, :mod:`.tracking`, :mod:`.vqa`, :mod:`.perception`,
-:mod:`.models`); ``python -m breathvl.cli`` runs :func:`main`.
+:mod:`.camera`, :mod:`.models`); ``python -m breathvl.cli`` runs :func:`main`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 
 from breathvl import __version__
-from breathvl.cli import evaluation, maps, models, perception, sim, tracking, vqa
+from breathvl.cli import camera, evaluation, maps, models, perception, sim, tracking, vqa
 from breathvl.errors import BreathVLError
 
 
@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"breathvl {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (sim, maps, evaluation, tracking, vqa, perception, models):
+    for group in (sim, maps, evaluation, tracking, vqa, perception, camera, models):
         group.add_commands(sub)
     return parser
 

@@ -35,6 +35,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                       help="focal length fx = fy, px (default 127 at 200 px, scaled with width)")
     case.add_argument("--depth", action="store_true",
                       help="also write ground-truth depth maps (depth.npz, mm, float16)")
+    case.add_argument("--scope", choices=["renderer", "varied"], default="renderer",
+                      help="renderer: the frames as rendered (default); varied: a scope look "
+                      "drawn from --seed (field-of-view mask, vignetting, white balance and "
+                      "gain, highlights, mucus films, contrast, blur, JPEG) applied to every "
+                      "frame and written to case.json; labels skip landmarks outside the mask")
     case.set_defaults(func=_cmd_sim_case)
 
 
@@ -57,7 +62,7 @@ def _cmd_sim_case(args: argparse.Namespace) -> int:
         return 2
     settings = CaseSettings(seed=args.seed, frames=args.frames, degradations=args.degradations,
                             fps=args.fps, width=args.width, height=args.height,
-                            focal=args.focal, write_depth=args.depth)
+                            focal=args.focal, write_depth=args.depth, scope=args.scope)
     summary = generate_case(args.out, settings, mesh=args.mesh, centerline=args.centerline,
                             progress=True)
     print(summary)

@@ -31,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Intrinsics, Pose
+from breathvl.io.optics import ScopeOptics, read_optics
 from breathvl.io.text import read_utf8
 from breathvl.io.tum import read_tum
 
@@ -148,16 +149,51 @@ def write_camera(path: str | Path, intrinsics: Intrinsics, fps: float) -> None:
     Path(path).write_text(json.dumps(d, indent=2) + "\n")
 
 
-def read_camera(path: str | Path) -> tuple[Intrinsics, float]:
-    """camera.json -> (intrinsics, fps)."""
-    p = Path(path)
+def _camera_model(p: Path) -> CameraModel:
     if not p.is_file():
         raise InvalidCase(f"{p} does not exist")
     try:
-        cam = CameraModel.model_validate_json(p.read_text())
-        return Intrinsics.from_dict(cam.model_dump()), cam.fps
+        return CameraModel.model_validate_json(p.read_text())
     except (ValidationError, ValueError) as e:
         raise InvalidCase(f"{p}: invalid camera description: {e}") from None
+
+
+def _intrinsics(p: Path, cam: CameraModel) -> Intrinsics:
+    try:
+        return Intrinsics.from_dict(cam.model_dump())
+    except (ValidationError, ValueError) as e:
+        raise InvalidCase(f"{p}: invalid camera description: {e}") from None
+
+
+def read_camera(path: str | Path) -> tuple[Intrinsics, float]:
+    """camera.json -> (intrinsics, fps), for the readers that do not apply a real
+    scope's optics (the stack, QA jobs, recordings): a camera.json with an
+    ``optics`` block is refused (InvalidCase), since they would ignore it. The
+    library's tracking reads it with :func:`read_scope`."""
+    p = Path(path)
+    cam = _camera_model(p)
+    if cam.model_extra and cam.model_extra.get("optics"):
+        raise InvalidCase(
+            f"{p} carries scope optics (crop, field of view, vignetting: "
+            f"docs/formats.md), which `breathvl track` and `breathvl perceive` apply but "
+            f"the stack does not yet; it would ignore them, so it refuses: send the "
+            f"cropped frames with a camera.json without the optics block")
+    return _intrinsics(p, cam), cam.fps
+
+
+def read_scope(path: str | Path) -> tuple[Intrinsics, float, ScopeOptics | None]:
+    """camera.json -> (intrinsics, fps, optics or None): the camera describes the
+    scope's view (the cropped frame when the optics have a crop)."""
+    p = Path(path)
+    cam = _camera_model(p)
+    optics = read_optics(p) if cam.model_extra and cam.model_extra.get("optics") else None
+    k = _intrinsics(p, cam)
+    if optics is not None and optics.crop is not None and optics.crop[2:] != (k.width,
+                                                                               k.height):
+        raise InvalidCase(f"{p}: the crop is {optics.crop[2]}x{optics.crop[3]} px but the "
+                          f"camera {k.width}x{k.height}: the camera describes the cropped "
+                          f"frame")
+    return k, cam.fps, optics
 
 
 @dataclass
@@ -186,7 +222,7 @@ def read_case(path: str | Path) -> Case:
     missing = [f for f in ("camera.json", "poses_gt.tum", "labels.jsonl") if not (p / f).exists()]
     if missing:
         raise InvalidCase(f"case folder {p} lacks {', '.join(missing)}")
-    intrinsics, fps = read_camera(p / "camera.json")
+    intrinsics, fps, _ = read_scope(p / "camera.json")  # labels are of the cropped frame
     ts, poses = read_tum(p / "poses_gt.tum")
     labels = read_jsonl(p / "labels.jsonl", FrameLabel)
     if len(labels) != len(poses):

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.geometry import Intrinsics
+from breathvl.io.optics import Vignetting
 from breathvl.perception.base import DepthEstimator, DepthResponse, check_frame
 
 SHADING_RESPONSE = DepthResponse(0.80, -0.32, 0.0)
@@ -67,10 +68,24 @@ class ShadingDepthEstimator:
     response = SHADING_RESPONSE
     undistorts = True
 
-    def __init__(self, intrinsics: Intrinsics, settings: ShadingSettings | None = None) -> None:
+    def __init__(self, intrinsics: Intrinsics, settings: ShadingSettings | None = None,
+                 vignetting: Vignetting | None = None,
+                 vignetting_size: tuple[int, int] | None = None) -> None:
+        """``vignetting``: a real scope's profile calibrated from its video
+        (:class:`~breathvl.io.optics.Vignetting`, on frames of ``vignetting_size``
+        (W, H), default the camera's), used instead of the cos⁴ model: it was
+        measured on display values, so its linear gain is ``gain ** gamma``."""
         self.intrinsics = intrinsics
         self.settings = settings or ShadingSettings()
-        self._vignette = intrinsics.vignetting(self.settings.vignetting)
+        if vignetting is None:
+            self._vignette = intrinsics.vignetting(self.settings.vignetting)
+        else:
+            vw, vh = vignetting_size or (intrinsics.width, intrinsics.height)
+            gain = vignetting.gain_map(vw, vh)
+            if (vw, vh) != (intrinsics.width, intrinsics.height):
+                gain = np.asarray(cv2.resize(gain, (intrinsics.width, intrinsics.height),
+                                             interpolation=cv2.INTER_LINEAR), np.float32)
+            self._vignette = np.power(gain, self.settings.gamma).astype(np.float32)
         self._undistort: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
         if intrinsics.has_distortion:
             k = intrinsics.K
@@ -100,15 +115,20 @@ class ShadingDepthEstimator:
 
 
 def make_depth_estimator(backend: str, intrinsics: Intrinsics, model: str | Path | None = None,
-                         providers: list[str] | None = None) -> DepthEstimator:
+                         providers: list[str] | None = None,
+                         vignetting: Vignetting | None = None,
+                         vignetting_size: tuple[int, int] | None = None) -> DepthEstimator:
     """The depth estimator named ``backend`` (``auto``, ``shading`` or ``onnx``; see
     :func:`breathvl.perception.shipped.resolve_depth` for which model ``auto`` and a
-    model-less ``onnx`` take)."""
+    model-less ``onnx`` take). A calibrated ``vignetting`` (on frames of
+    ``vignetting_size``) replaces the shading model's cos⁴; the learned model was
+    trained on varied vignetting and takes the frame as it is."""
     from breathvl.perception.shipped import resolve_depth
 
     name, path = resolve_depth(backend, model)
     if name == "shading":
-        return ShadingDepthEstimator(intrinsics)
+        return ShadingDepthEstimator(intrinsics, vignetting=vignetting,
+                                     vignetting_size=vignetting_size)
     from breathvl.perception.onnx_models import OnnxDepthEstimator
 
     assert path is not None  # resolve_depth gives onnx only with a model file

@@ -22,9 +22,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
+from breathvl.io.optics import ScopeOptics, flat_field
 from breathvl.perception.base import check_frame
 
 DEFAULT_LEVELS: tuple[float, ...] = (0.60, 0.45, 0.30, 0.20, 0.10)
+#: ``min_darkness`` of :meth:`LumenDetector.for_scope` (a real scope's openings).
+REAL_SCOPE_MIN_DARKNESS = 0.5
+#: ``robust_percentile`` of :meth:`LumenDetector.for_scope` (the wall, not the highlights).
+REAL_SCOPE_ROBUST_PERCENTILE = 80.0
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,7 @@ class _Level:
     of the enclosing region at the level above."""
 
     kept: NDArray[np.bool_]
+    compact: NDArray[np.bool_]
     area: NDArray[np.float64]
     cx: NDArray[np.float64]
     cy: NDArray[np.float64]
@@ -128,6 +134,23 @@ class LumenDetector:
     Frames larger than ``working_size`` (longer side, px) are reduced first
     (cv2.INTER_AREA) for speed; positions and areas are reported in frame pixels.
 
+    ``pass_through``: a region rejected as not compact still holds the lumens inside
+    it (on a real scope the upper levels merge an opening with the vignetted edge
+    and the shading into one large irregular region; the compact opening lies
+    deeper). ``min_darkness``: a top-level region lighter than this (its mean
+    darkness) is not an opening; the regions inside it are looked at instead. Both
+    are off by default (the rendered cases' openings are shallow: at 25-45 % of the
+    wall's red, ``min_darkness`` 0.5 lost a quarter of the lumens matched to
+    ground-truth landmarks on phantom 101); :meth:`for_scope` turns them on for a
+    real scope.
+
+    With the scope's ``optics`` (:class:`~breathvl.perception.optics.ScopeOptics`,
+    defined on frames of ``optics_size`` (W, H) px; frames of another size get its
+    maps resized), the red channel is divided by the vignetting profile first (the
+    edge of a real scope's image is darker than its centre: unflattened, its corners
+    pass for openings), and pixels outside the field of view are ignored: they count
+    as bright, and the robust maximum is taken over the field of view alone.
+
     Tracking: the lumens of a frame are matched to the tracks of the previous frames
     by centroid distance (Hungarian assignment, ``scipy.optimize.
     linear_sum_assignment``), gated at ``gate_fraction`` of the shorter side;
@@ -140,7 +163,11 @@ class LumenDetector:
                  blur_fraction: float = 0.01, opening_fraction: float = 0.035,
                  robust_percentile: float = 99.0, gate_fraction: float = 0.12,
                  max_missed: int = 3, working_size: int = 256, fill_holes: bool = True,
-                 min_solidity: float = 0.75, min_brightness: int = 20) -> None:
+                 min_solidity: float = 0.75, min_brightness: int = 20,
+                 pass_through: bool = False, min_darkness: float = 0.0,
+
+                 optics: ScopeOptics | None = None,
+                 optics_size: tuple[int, int] | None = None) -> None:
         lv = [float(v) for v in levels]
         if not lv or any(not 0.0 < v < 1.0 for v in lv) or any(
                 b >= a for a, b in zip(lv, lv[1:], strict=False)):
@@ -160,9 +187,34 @@ class LumenDetector:
         self.fill_holes = bool(fill_holes)
         self.min_solidity = float(min_solidity)
         self.min_brightness = int(min_brightness)
+        self.pass_through = bool(pass_through)
+        if not 0.0 <= min_darkness < 1.0:
+            raise ValueError(f"min_darkness must be in [0, 1), got {min_darkness}")
+        self.min_darkness = float(min_darkness)
         self._tracks: list[_Track] = []
         self._next_id = 1
         self._kernels: dict[int, NDArray[np.uint8]] = {}
+        if optics is not None and optics_size is None:
+            raise ValueError("optics need optics_size, the (width, height) they describe")
+        self.optics = optics
+        self.optics_size = optics_size
+        self._optics_maps: dict[tuple[int, int],
+                                tuple[NDArray[np.float32] | None, NDArray[np.bool_]]] = {}
+
+    @classmethod
+    def for_scope(cls, optics: ScopeOptics, optics_size: tuple[int, int]) -> LumenDetector:
+        """The detector for a real scope whose ``optics`` were calibrated on frames of
+        ``optics_size`` (W, H): the flat field and field of view of the optics, and
+        the real-scope priors: ``pass_through``; ``min_darkness`` = 0.5 (a real
+        scope's openings are nearly black: the openings labelled by hand on the SDU
+        phantom videos have a mean darkness of 0.52 or more, the vignetted corners
+        that passed for openings 0.41-0.48); and the robust maximum at the 80th
+        percentile instead of the 99th (a real scope over-exposes: the 99th
+        percentile is the clipped highlight, not the wall, so every threshold sat
+        too high). Measured in bench/real_lumens.py and docs/real-scopes.md."""
+        return cls(pass_through=True, min_darkness=REAL_SCOPE_MIN_DARKNESS,
+                   robust_percentile=REAL_SCOPE_ROBUST_PERCENTILE, optics=optics,
+                   optics_size=optics_size)
 
     def reset(self) -> None:
         """Forget every track (a new video, or after a cut); ids start again at 1."""
@@ -185,18 +237,50 @@ class LumenDetector:
 
     # -- single frame ---------------------------------------------------------------
 
+    def _maps(self, h: int, w: int
+              ) -> tuple[NDArray[np.float32] | None, NDArray[np.bool_]] | None:
+        """Vignetting gain (or None) and field-of-view mask for (h, w) frames."""
+        if self.optics is None or self.optics_size is None:
+            return None
+        maps = self._optics_maps.get((h, w))
+        if maps is None:
+            ow, oh = self.optics_size
+            gain = (self.optics.vignetting.gain_map(ow, oh)
+                    if self.optics.vignetting is not None else None)
+            inside = self.optics.fov_mask(ow, oh)
+            if (ow, oh) != (w, h):
+                if gain is not None:
+                    gain = np.asarray(cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR),
+                                      np.float32)
+                inside = np.asarray(cv2.resize(inside.astype(np.uint8), (w, h),
+                                               interpolation=cv2.INTER_NEAREST) > 0)
+            maps = (gain, inside)
+            self._optics_maps[(h, w)] = maps
+        return maps
+
     def _intensity(self, frame: NDArray[np.uint8]
-                   ) -> tuple[NDArray[np.uint8], tuple[float, float]]:
-        """Opened, blurred red channel at working size, and the frame px per working px
-        along x and y."""
+                   ) -> tuple[NDArray[np.uint8], tuple[float, float], NDArray[np.bool_] | None]:
+        """Opened, blurred red channel at working size, the frame px per working px
+        along x and y, and the field of view at working size (None: everywhere)."""
         h, w = frame.shape[:2]
         red = np.ascontiguousarray(frame[..., 0])
+        maps = self._maps(h, w)
+        inside: NDArray[np.bool_] | None = None
+        if maps is not None:
+            gain, inside = maps
+            if gain is not None:
+                red = flat_field(red, gain)
+            red = red.copy() if gain is None else red
+            red[~inside] = 255
         scale = (1.0, 1.0)
         if max(h, w) > self.working_size:
             f = max(h, w) / self.working_size
             size = (max(1, round(w / f)), max(1, round(h / f)))
             red = np.asarray(cv2.resize(red, size, interpolation=cv2.INTER_AREA), np.uint8)
             scale = (w / size[0], h / size[1])
+            if inside is not None:
+                inside = np.asarray(cv2.resize(inside.astype(np.uint8), size,
+                                               interpolation=cv2.INTER_NEAREST) > 0)
         short = min(red.shape)
         k = max(3, 2 * int(self.opening_fraction * short / 2) + 1)  # odd, px
         kernel = self._kernels.get(k)
@@ -207,7 +291,9 @@ class LumenDetector:
         sigma = self.blur_fraction * short
         if sigma > 0.3:
             img = np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), np.uint8)
-        return img, scale
+        if inside is not None:
+            img[~inside] = 255  # the blur must not bring the outside's edge in
+        return img, scale, inside
 
     def detect_regions(self, frame: NDArray[np.uint8]) -> list[Lumen]:
         """Lumens of one frame, without tracking: ``track_id`` is the index in the
@@ -219,8 +305,8 @@ class LumenDetector:
                 for i, r in enumerate(raws)]
 
     def _regions(self, frame: NDArray[np.uint8]) -> list[_Raw]:
-        img, (sx, sy) = self._intensity(frame)
-        hist = np.bincount(img.ravel(), minlength=256)
+        img, (sx, sy), inside = self._intensity(frame)
+        hist = np.bincount(img.ravel() if inside is None else img[inside], minlength=256)
         cdf = np.cumsum(hist)
         top = int(np.searchsorted(cdf, self.robust_percentile / 100.0 * cdf[-1]))
         if top < self.min_brightness:  # nearly black: nothing to tell lumens from walls
@@ -257,18 +343,20 @@ class LumenDetector:
             mean_dark = np.bincount(lab_of, weights=dark_flat[idx], minlength=n) / safe
             kept = area >= min_area
             kept[0] = False
+            compact = np.ones(n, dtype=bool)
             if labels_prev is not None and self.min_solidity > 0:
                 for c in contours:  # one outer contour per component
                     x0, y0 = c[0, 0]
                     cl = int(labels[y0, x0])
                     if kept[cl] and _solidity(np.asarray(c), area[cl]) < self.min_solidity:
-                        kept[cl] = False
+                        compact[cl] = False
+                        kept[cl] = self.pass_through
             if not kept.any():
                 break
             parent = np.zeros(n, dtype=np.int64)
             if labels_prev is not None:
                 parent[lab_of] = labels_prev.ravel()[idx]
-            per_level.append(_Level(kept, area, cx, cy, parent, mean_dark))
+            per_level.append(_Level(kept, compact, area, cx, cy, parent, mean_dark))
             labels_prev, mask_prev = labels, mask
 
         if not per_level:
@@ -281,24 +369,42 @@ class LumenDetector:
 
         raws: list[_Raw] = []
 
+        def kids(k: int, lab: int) -> list[tuple[int, int]]:
+            """The compact regions right inside (k, lab), passing through non-compact
+            ones (kept only with ``pass_through``)."""
+            out: list[tuple[int, int]] = []
+            for c in (children[k].get(lab, []) if k < len(children) else []):
+                if per_level[k + 1].compact[c]:
+                    out.append((k + 1, c))
+                else:
+                    out.extend(kids(k + 1, c))
+            return out
+
         def emit(k: int, lab: int, depth: int, parent_idx: int | None) -> None:
             top_k, top_lab = k, lab
             while True:
-                ch = children[k].get(lab, []) if k < len(children) else []
+                ch = kids(k, lab)
                 if len(ch) != 1:
                     break
-                k, lab = k + 1, ch[0]
+                k, lab = ch[0]
             deep, top = per_level[k], per_level[top_k]
             raws.append(_Raw(x=float(deep.cx[lab] * sx), y=float(deep.cy[lab] * sy),
                              area=float(top.area[top_lab] * sx * sy), level=depth,
                              parent=parent_idx, darkness=float(top.mean_dark[top_lab])))
             idx = len(raws) - 1
             if len(ch) >= 2:
-                for c in ch:
-                    emit(k + 1, c, depth + 1, idx)
+                for kk, c in ch:
+                    emit(kk, c, depth + 1, idx)
 
-        for root in np.flatnonzero(per_level[0].kept):
-            emit(0, int(root), 0, None)
+        def root(k: int, lab: int) -> None:
+            if per_level[k].mean_dark[lab] >= self.min_darkness:
+                emit(k, lab, 0, None)
+                return
+            for kk, c in kids(k, lab):
+                root(kk, c)  # too light for an opening: look inside
+
+        for r0 in np.flatnonzero(per_level[0].kept):
+            root(0, int(r0))
         return raws
 
     # -- tracking -------------------------------------------------------------------

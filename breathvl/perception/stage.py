@@ -9,7 +9,7 @@ over frames is session state, which stays with the tracker.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -78,3 +78,28 @@ class LocalPerception:
         if self.landmark_detector is not None:
             found = tuple(self.landmark_detector.detect(frame))
         return Percept(depth=depth, response=self.response, lumens=lumens, landmarks=found)
+
+
+class FovPerception:
+    """A perception stage restricted to the scope's field of view: ``inner``'s landmark
+    detections outside ``fov`` ((H, W) bool at the camera's size, frame pixels) are
+    dropped (the model sees black corners it was not trained for). The lumens are the
+    lumen detector's, which applies the field of view itself
+    (:meth:`LumenDetector.for_scope`); the depth map is left whole, and registration
+    compares only the grid cells inside the field of view
+    (:class:`~breathvl.registration.fam.FamCost`)."""
+
+    def __init__(self, inner: Perception, fov: NDArray[np.bool_]) -> None:
+        self.inner = inner
+        self.fov = fov
+
+    def perceive(self, frame: NDArray[np.uint8]) -> Percept:
+        p = self.inner.perceive(frame)
+        h, w = self.fov.shape
+
+        def inside(x: float, y: float) -> bool:
+            i, j = int(y), int(x)
+            return 0 <= i < h and 0 <= j < w and bool(self.fov[i, j])
+
+        kept = tuple(d for d in p.landmarks if inside(d.x, d.y))
+        return p if len(kept) == len(p.landmarks) else replace(p, landmarks=kept)

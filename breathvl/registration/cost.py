@@ -55,18 +55,24 @@ def log_depth(depth: NDArray[np.floating], floor: float = 1e-3) -> NDArray[np.fl
     return np.log(np.maximum(np.asarray(depth, dtype=np.float64), floor))
 
 
-def depth_term(estimated: NDArray[np.floating], rendered: NDArray[np.floating]) -> FloatArray:
+def depth_term(estimated: NDArray[np.floating], rendered: NDArray[np.floating],
+               valid: NDArray[np.bool_] | None = None) -> FloatArray:
     """``1 − NCC(log z, log z̄)`` for each rendered map.
 
     Args:
         estimated: (h, w) relative depth from the frame, any positive scale.
         rendered: (N, h, w) depth rendered at N poses, mm.
+        valid: (h, w) the grid cells that count (the scope's field of view); None =
+            all.
     Returns:
         (N,) in [0, 2]; 0 = same shape up to scale. A constant map (no structure)
         gives 1.
     """
     a = log_depth(estimated).ravel()
     b = log_depth(rendered).reshape(len(rendered), -1)
+    if valid is not None:
+        keep = np.asarray(valid, dtype=bool).ravel()
+        a, b = a[keep], b[:, keep]
     a = a - a.mean()
     b = b - b.mean(axis=1, keepdims=True)
     na = np.sqrt((a * a).sum())

@@ -70,17 +70,32 @@ class FamCost:
         render_width: width of the depth grid, px.
         renderer: a ready renderer (then ``render_width`` and ``response`` are unused).
         response: what the depth estimator returns, rendered for the depth term.
+        fov: (H, W) bool at the camera's size, the scope's field of view: the depth
+            term compares only the grid cells that lie wholly inside it (a real
+            scope's black corners carry no depth). None = the whole frame.
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics,
                  weights: CostWeights | None = None, render_width: int = 32,
                  renderer: DepthRenderer | None = None,
-                 response: DepthResponse = Z_DEPTH_RESPONSE) -> None:
+                 response: DepthResponse = Z_DEPTH_RESPONSE,
+                 fov: NDArray[np.bool_] | None = None) -> None:
         self.amap = amap
         self.intrinsics = intrinsics
         self.weights = weights or CostWeights()
         self.renderer = renderer or DepthRenderer(amap, intrinsics, width=render_width,
                                                   response=response)
+        self.valid: NDArray[np.bool_] | None = None
+        if fov is not None:
+            if fov.shape != (intrinsics.height, intrinsics.width):
+                raise ValueError(f"field of view is {fov.shape[1]}x{fov.shape[0]}, the "
+                                 f"camera {intrinsics.width}x{intrinsics.height}")
+            h, w = self.renderer.shape
+            inside = cv2.resize(fov.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+            self.valid = np.asarray(inside >= 0.99)
+            if self.valid.sum() < 4:
+                raise ValueError("the field of view leaves fewer than 4 cells of the "
+                                 "depth grid")
 
     def observe(self, depth_full: NDArray[np.floating],
                 landmarks: Sequence[LandmarkDetection] = (),
@@ -114,7 +129,8 @@ class FamCost:
         zeros = np.zeros(n)
         l_depth = zeros
         if w.depth != 0:
-            l_depth = depth_term(observation.depth, self.renderer.render(rot, pos))
+            l_depth = depth_term(observation.depth, self.renderer.render(rot, pos),
+                                 self.valid)
         l_lmk = zeros
         if w.landmarks != 0 and observation.landmarks:
             l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks,

@@ -156,11 +156,15 @@ class LocalRegistrar:
             tried per view direction when ``reorient`` is asked
             (:attr:`RegistrationOptions.registrar_rolls`).
         threads: threads per render call.
+        fov: (H, W) bool, the scope's field of view at the camera's size
+            (:class:`~breathvl.registration.fam.FamCost`); None = the whole frame.
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, weights: CostWeights,
-                 options: RegistrationOptions = DEFAULT_REGISTRATION, threads: int = 1) -> None:
+                 options: RegistrationOptions = DEFAULT_REGISTRATION, threads: int = 1,
+                 fov: NDArray[np.bool_] | None = None) -> None:
         self.amap = amap
+        self.fov = fov
         self.intrinsics = intrinsics
         self.weights = weights
         self.options = options
@@ -182,7 +186,8 @@ class LocalRegistrar:
 
             renderer = DepthRenderer(self.amap, self.intrinsics, width=self.render_width,
                                      threads=self.threads, response=response)
-            cost = FamCost(self.amap, self.intrinsics, self.weights, renderer=renderer)
+            cost = FamCost(self.amap, self.intrinsics, self.weights, renderer=renderer,
+                           fov=self.fov)
             self._costs[response] = cost
         return cost
 

@@ -25,6 +25,7 @@ from breathvl.progress import progress_bar
 from breathvl.sim.degradations import Degrader, plan_degradations
 from breathvl.sim.labels import label_frame
 from breathvl.sim.render import BronchoscopeRenderer, auto_gain
+from breathvl.sim.scope_variation import apply_scope_look, check_scope, draw_scope_look, fov_mask
 from breathvl.sim.trajectory import generate_trajectory
 
 CASE_FORMAT_VERSION = 1
@@ -42,6 +43,10 @@ class CaseSettings:
         width, height: image size, px.
         focal: fx = fy in px; None = 127 px scaled with the width (a 200x200 scope).
         write_depth: also write ``depth.npz`` (float16 z-depth in mm, one map per frame).
+        scope: ``renderer`` (the frames as rendered) or ``varied`` (a scope look drawn
+            from ``seed``, :mod:`breathvl.sim.scope_variation`, applied to every frame
+            and written to ``case.json`` under ``scope_look``). Another value raises
+            UnknownScope (a ValueError).
     """
 
     seed: int = 0
@@ -52,11 +57,24 @@ class CaseSettings:
     height: int = 200
     focal: float | None = None
     write_depth: bool = False
+    scope: str = "renderer"
+
+    def __post_init__(self) -> None:
+        check_scope(self.scope)
 
     def intrinsics(self) -> Intrinsics:
         f = self.focal if self.focal is not None else 127.0 * self.width / 200.0
         return Intrinsics(fx=f, fy=f, cx=self.width / 2.0, cy=self.height / 2.0,
                           width=self.width, height=self.height)
+
+
+def _settings_record(settings: CaseSettings) -> dict[str, object]:
+    """``settings`` as written to case.json; the default scope is left out, so that a
+    case rendered as before this setting existed is written as before."""
+    d = asdict(settings)
+    if d["scope"] == "renderer":
+        del d["scope"]
+    return d
 
 
 def _map_for(settings: CaseSettings, mesh: Path | None, centerline: Path | None,
@@ -95,6 +113,8 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
     traj = generate_trajectory(amap, settings.frames, settings.fps, settings.seed,
                                contact_episodes=plan.of_kind("wall_contact"))
     degrader = Degrader(plan, k, settings.seed)
+    look = draw_scope_look(settings.seed) if settings.scope == "varied" else None
+    fov = fov_mask(look, k.height, k.width) if look is not None else None
     writer = cv2.VideoWriter(str(out / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"),
                              settings.fps, (k.width, k.height))
     if not writer.isOpened():
@@ -115,9 +135,11 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
             rgb = renderer.expose(rad, gain * degrader.exposure_factor(f))
             prev = traj.poses[f - 1] if f > 0 else None
             rgb, deg = degrader.apply(f, rgb, depth, pose, prev)
+            if look is not None:
+                rgb = apply_scope_look(rgb, depth, look, f)
             writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             labels.append(label_frame(amap, pose, k, float(traj.timestamps[f]), f,
-                                      has_gt=not deg.severe, degradations=deg.kinds))
+                                      has_gt=not deg.severe, degradations=deg.kinds, fov=fov))
             if settings.write_depth:
                 depths.append(depth.astype(np.float16))
     writer.release()
@@ -137,7 +159,7 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
         "format_version": CASE_FORMAT_VERSION,
         "generator": f"breathvl {__version__}",
         "map": amap.meta,
-        "settings": asdict(settings),
+        "settings": _settings_record(settings),
         "frames": settings.frames,
         "frames_with_gt": n_gt,
         "branches": len(amap.tree),
@@ -148,6 +170,8 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
         "timing_s": {"map": round(t_map, 2), "render": round(t_render, 2),
                      "total": round(time.perf_counter() - t0, 2)},
     }
+    if look is not None:
+        info["scope_look"] = asdict(look)
     (out / "case.json").write_text(json.dumps(info, indent=2, default=str) + "\n")
     visited = list(dict.fromkeys(lb.branch for lb in labels if lb.branch))
     return (f"case -> {out}: {settings.frames} frames ({n_gt} with ground truth), "

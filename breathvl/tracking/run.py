@@ -21,7 +21,7 @@ from breathvl.io.case import (
     FrameEstimate,
     LandmarkModel,
     count_tracking_states,
-    read_camera,
+    read_scope,
     write_result,
 )
 from breathvl.io.video import count_frames, read_frames
@@ -149,16 +149,23 @@ def semantic_schedule(backend: SemanticBackend, method: Method, fps: float, live
 
 
 def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float]:
-    """The tracker for a case folder (map, camera, method, backends) and its fps."""
+    """The tracker for a case folder (map, camera, method, backends) and its fps.
+
+    A camera.json with a real scope's optics (``breathvl camera calibrate``) gives a
+    tracker for the cropped frames, with the field of view and the real-scope lumen
+    detector (:func:`~breathvl.tracking.tracker.local_tracker`); :func:`track_case`
+    crops the video's frames."""
     method = get_method(options.method)
-    intrinsics, fps = read_camera(case_dir / "camera.json")
+    intrinsics, fps, optics = read_scope(case_dir / "camera.json")
     amap = load_map(case_dir / "airway.ply", case_dir / "centerline.json", validate=False)
     # perception and the slow loop at the working resolution, with the working
     # camera (:mod:`breathvl.perception.working`; a 200x200 case is used as it is)
     factor = working_factor(intrinsics.width, intrinsics.height)
     working = working_intrinsics(intrinsics, factor)
-    depth: DepthEstimator = make_depth_estimator(options.depth_backend, working,
-                                                 options.depth_model, options.providers)
+    depth: DepthEstimator = make_depth_estimator(
+        options.depth_backend, working, options.depth_model, options.providers,
+        vignetting=optics.vignetting if optics is not None else None,
+        vignetting_size=(intrinsics.width, intrinsics.height))
     landmarks: LandmarkDetector | None = None
     landmark_model = resolve_landmark_model(options.landmark_model)
     if landmark_model is not None:
@@ -178,7 +185,7 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     tracker = local_tracker(amap, intrinsics, method, depth, schedule=schedule,
                             landmark_detector=landmarks, settings=options.settings,
                             start=options.start, render_threads=options.render_threads,
-                            working_resolution=True)
+                            working_resolution=True, optics=optics)
     return tracker, fps
 
 
@@ -214,10 +221,13 @@ def track_case(case_dir: str | Path, out_dir: str | Path,
     if not case.is_dir():
         raise InvalidCase(f"case folder {case} does not exist")
     tracker, fps = build_tracker(case, options)
+    _, _, optics = read_scope(case / "camera.json")
     updates: list[FrameUpdate] = []
     t0 = time.perf_counter()
     try:
         frames = read_frames(case / "video.mp4")
+        if optics is not None:
+            frames = (optics.cropped(f) for f in frames)
         total = count_frames(case / "video.mp4")
         if options.frames is not None:
             total = min(total, options.frames) if total > 0 else options.frames

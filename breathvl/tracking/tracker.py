@@ -48,6 +48,7 @@ from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.airway.tree import CenterlineTree
 from breathvl.errors import BadFrame, InvalidCheckpoint, StageUnavailable
 from breathvl.geometry import Intrinsics, Pose
+from breathvl.io.optics import ScopeOptics
 from breathvl.perception.base import (
     DepthEstimator,
     LandmarkDetection,
@@ -56,7 +57,7 @@ from breathvl.perception.base import (
 )
 from breathvl.perception.lumen_naming import assign_branches
 from breathvl.perception.lumens import LumenDetector
-from breathvl.perception.stage import LocalPerception, Perception
+from breathvl.perception.stage import FovPerception, LocalPerception, Perception
 from breathvl.perception.working import WorkingPerception, working_size
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
@@ -538,20 +539,33 @@ def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
                   landmark_detector: LandmarkDetector | None = None,
                   settings: TrackerSettings | None = None,
                   start: StartHint | None = None, render_threads: int = 1,
-                  working_resolution: bool = False) -> Tracker:
+                  working_resolution: bool = False,
+                  optics: ScopeOptics | None = None) -> Tracker:
     """A tracker whose perception and registration run in this process; the
     registration as ``settings.registration`` says, its render calls split over
     ``render_threads`` threads (the same depth maps, sooner on several cores).
     With ``working_resolution`` perception runs at the camera's working resolution
     (:class:`~breathvl.perception.working.WorkingPerception`): ``depth_estimator``
-    and ``landmark_detector`` are then those of the working camera."""
+    and ``landmark_detector`` are then those of the working camera. With a real
+    scope's ``optics`` (frames already cropped to the camera), the lumens are those of
+    :meth:`LumenDetector.for_scope`, landmarks outside the field of view are dropped
+    and registration compares depth inside it only."""
     settings = settings or TrackerSettings()
+    fov = None
+    if optics is not None:
+        fov = optics.fov_mask(intrinsics.width, intrinsics.height)
     registrar = None
     if method.registers:
         weights, options = registration_for(method, settings)
-        registrar = LocalRegistrar(amap, intrinsics, weights, options, threads=render_threads)
-    perception: Perception = LocalPerception(depth_estimator, landmark_detector)
+        registrar = LocalRegistrar(amap, intrinsics, weights, options, threads=render_threads,
+                                   fov=fov)
+    lumens = None
+    if optics is not None:
+        lumens = LumenDetector.for_scope(optics, (intrinsics.width, intrinsics.height))
+    perception: Perception = LocalPerception(depth_estimator, landmark_detector, lumens)
     if working_resolution:
         perception = WorkingPerception(perception, intrinsics)
+    if fov is not None:
+        perception = FovPerception(perception, fov)
     return Tracker(amap, intrinsics, method, perception,
                    registrar=registrar, schedule=schedule, settings=settings, start=start)

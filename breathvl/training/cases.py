@@ -4,7 +4,9 @@ Training: phantoms (many seeds, every degradation level) and simulated cases thr
 maps built from real airway data (``../shared/data/real``). Evaluation: other
 phantom seeds and other real sources, never seen in training. Every case is written
 with its ground-truth depth (``depth.npz``) by ``breathvl sim case --depth``; a case
-already on disk with the same settings is reused.
+already on disk with the same settings is reused. A case's ``scope`` is ``renderer``
+here; the pipeline (:mod:`breathvl.training.pipeline`) turns the training cases it
+trains on to ``varied`` (:mod:`breathvl.sim.scope_variation`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 from breathvl.airway.real_sources import map_build_arguments, real_data_dir
 from breathvl.errors import BreathVLError
+from breathvl.sim.scope_variation import check_scope
 
 DEGRADATION_CYCLE = ("default", "heavy", "none")
 
@@ -34,6 +37,8 @@ class CaseSpec:
             of the airway (the trajectory moves at real speeds in mm/s).
         degradations: ``none``, ``default`` or ``heavy``.
         source: a real source of :func:`map_build_arguments`, None = a phantom.
+        scope: ``renderer`` (frames as rendered) or ``varied`` (a per-case scope look,
+            ``breathvl sim case --scope varied``).
     """
 
     name: str
@@ -42,6 +47,10 @@ class CaseSpec:
     fps: float
     degradations: str
     source: str | None = None
+    scope: str = "renderer"
+
+    def __post_init__(self) -> None:
+        check_scope(self.scope)
 
 
 @dataclass(frozen=True)
@@ -112,16 +121,27 @@ def real_map(source: str, maps_dir: Path) -> Path:
     return d
 
 
+def _marker(spec: CaseSpec) -> str:
+    """What ``training-spec.json`` holds: the spec, without the default scope (so
+    that cases generated before the setting existed are reused)."""
+    d = asdict(spec)
+    if d["scope"] == "renderer":
+        del d["scope"]
+    return json.dumps(d, sort_keys=True)
+
+
 def generate(spec: CaseSpec, cases_dir: Path, maps_dir: Path) -> Path:
     """Write (or reuse) the case folder of ``spec``; returns it."""
     out = cases_dir / spec.name
     marker = out / "training-spec.json"
-    want = json.dumps(asdict(spec), sort_keys=True)
+    want = _marker(spec)
     if marker.is_file() and marker.read_text() == want and (out / "depth.npz").is_file():
         return out
     cmd = [*_breathvl(), "sim", "case", "--seed", str(spec.seed), "--frames", str(spec.frames),
            "--fps", str(spec.fps), "--degradations", spec.degradations, "--depth",
            "--out", str(out)]
+    if spec.scope != "renderer":
+        cmd += ["--scope", spec.scope]
     if spec.source is not None:
         m = real_map(spec.source, maps_dir)
         cmd += ["--mesh", str(m / "airway.ply"), "--centerline", str(m / "centerline.json")]

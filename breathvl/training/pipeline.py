@@ -32,6 +32,7 @@ from breathvl.errors import BreathVLError
 from breathvl.metrics.landmark_metrics import LandmarkCounts, match_landmarks
 from breathvl.perception.landmarks import decode_heatmaps
 from breathvl.perception.model_card import LandmarkOutputSpec, card_path
+from breathvl.sim.scope_variation import check_scope
 from breathvl.training.cases import CasePlan, default_plan, generate_all
 from breathvl.training.dataset import (
     INPUT_SIZE,
@@ -72,6 +73,10 @@ class ModelsSettings:
         val_every: every ``val_every``-th training case (index ``val_every - 1``,
             ...) is held out of the landmark training to calibrate its visibility.
         workers: cases generated at a time.
+        train_scope: ``scope`` of the training cases the networks learn from
+            (``varied``: each with its own scope look, so that the models cover real
+            bronchoscopes; ``renderer``: as rendered). The landmark validation cases
+            and the held-out evaluation cases keep their own (the plan's ``renderer``).
     """
 
     plan: CasePlan = field(default_factory=default_plan)
@@ -80,18 +85,33 @@ class ModelsSettings:
     min_name_count: int = 20
     val_every: int = 8
     workers: int = 2
+    train_scope: str = "varied"
+
+    def __post_init__(self) -> None:
+        check_scope(self.train_scope)
 
     @classmethod
     def for_run(cls, real: bool = True, depth_epochs: int | None = None,
-                landmark_epochs: int | None = None) -> ModelsSettings:
+                landmark_epochs: int | None = None,
+                train_scope: str = "varied") -> ModelsSettings:
         """The defaults on :func:`default_plan` (``real``: with the real airway
         data), each run's epochs replaced where given (``breathvl models train``)."""
-        cfg = cls(plan=default_plan(real=real))
+        cfg = cls(plan=default_plan(real=real), train_scope=train_scope)
         if depth_epochs is not None:
             cfg = replace(cfg, depth=replace(cfg.depth, epochs=depth_epochs))
         if landmark_epochs is not None:
             cfg = replace(cfg, landmarks=replace(cfg.landmarks, epochs=landmark_epochs))
         return cfg
+
+
+def scoped_plan(plan: CasePlan, train_scope: str, val_every: int) -> CasePlan:
+    """``plan`` with ``train_scope`` on the training cases trained on; the validation
+    cases (every ``val_every``-th training case, as in :func:`build_models`) and the
+    evaluation cases are left as they are."""
+    check_scope(train_scope)
+    train = tuple(s if (i + 1) % val_every == 0 else replace(s, scope=train_scope)
+                  for i, s in enumerate(plan.train))
+    return CasePlan(train, plan.eval)
 
 
 def _log(msg: str, progress: bool) -> None:
@@ -131,11 +151,15 @@ def calibrate_visibility(logits: NDArray[np.float32], truth: NDArray[np.float32]
     return best, {"f1_0.1": best_f1, "f1_0.1_uncalibrated": f1_at_0}
 
 
-def _samples(out: Path, train_dirs: list[Path], names: tuple[str, ...]) -> Samples:
+def _samples(out: Path, train_dirs: list[Path], names: tuple[str, ...],
+             scopes: list[str]) -> Samples:
     path = out / "samples.npz"
     key = out / "samples.json"
-    want = json.dumps({"cases": [d.name for d in train_dirs], "names": names,
-                       "input": INPUT_SIZE, "stride": OUTPUT_STRIDE})
+    what: dict[str, Any] = {"cases": [d.name for d in train_dirs], "names": names,
+                            "input": INPUT_SIZE, "stride": OUTPUT_STRIDE}
+    if any(s != "renderer" for s in scopes):  # same folder names, other frames
+        what["scopes"] = scopes
+    want = json.dumps(what)
     if path.is_file() and key.is_file() and key.read_text() == want:
         return Samples.load(path)
     s = read_samples(train_dirs, names)
@@ -154,6 +178,7 @@ def build_models(out: str | Path, ship: str | Path | None = None,
     when a model is over 10 MB or when its export does not match torch.
     """
     cfg = settings or ModelsSettings()
+    cfg = replace(cfg, plan=scoped_plan(cfg.plan, cfg.train_scope, cfg.val_every))
     sources = {s.source for s in cfg.plan.train if s.source is not None}
     if ship is not None and not all(may_ship_derivatives(s) for s in sources):
         raise BreathVLError(
@@ -180,7 +205,7 @@ def build_models(out: str | Path, ship: str | Path | None = None,
     if not names:
         raise BreathVLError(f"no branch name is labelled {cfg.min_name_count} times in the "
                             "training cases; generate more frames")
-    data = _samples(out, train_dirs, names)
+    data = _samples(out, train_dirs, names, [s.scope for s in cfg.plan.train])
     val_cases = np.arange(len(train_dirs))[cfg.val_every - 1::cfg.val_every]
     is_val = np.isin(data.case, val_cases)
     timing["samples_s"] = time.perf_counter() - t
@@ -227,6 +252,7 @@ def build_models(out: str | Path, ship: str | Path | None = None,
         "generator": f"breathvl {__version__}",
         "train_cases": [asdict(s) for s in cfg.plan.train],
         "eval_cases": [asdict(s) for s in cfg.plan.eval],
+        "train_scope": cfg.train_scope,
         "real_sources": {s: LICENCES.get(s) for s in sorted(sources)},
         "samples": len(data), "validation_samples": int(is_val.sum()),
         "torch": torch.__version__, "python": platform.python_version(),

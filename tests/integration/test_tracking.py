@@ -164,3 +164,37 @@ def test_bench_command_writes_the_documented_json_and_markdown(case_dir: Path,
     assert fam["std"]["ate_trans_mm"] == 0.0
     md = (tmp_path / "b" / "bench.md").read_text()
     assert "| semantic-only/no-context |" in md and "ATE trans (mm)" in md
+
+
+def test_a_side_by_side_recording_with_scope_optics_is_cropped_and_masked(
+        case_dir: Path, tmp_path: Path) -> None:
+    """camera.json's optics (breathvl camera calibrate) reach the tracker: the
+    recording's left half is the scope's view, with black corners outside a circular
+    field of view; the camera describes the crop."""
+    from breathvl.io.optics import FieldOfView, ScopeOptics, write_optics
+    from breathvl.io.video import read_frames, write_video
+
+    case = tmp_path / "side-by-side"
+    shutil.copytree(case_dir, case)
+    fov = FieldOfView("circle", circle=(100.0, 100.0, 98.0))
+    inside = fov.mask(200, 200)
+    frames = []
+    for f in read_frames(case_dir / "video.mp4"):
+        f = f.copy()
+        f[~inside] = 0
+        frames.append(np.hstack([f, np.full_like(f, 128)]))
+    write_video(case / "video.mp4", frames, 15.0, 400, 200)
+    write_optics(case / "camera.json", ScopeOptics(crop=(0, 0, 200, 200), fov=fov))
+    summary = track_case(case, tmp_path / "out", TrackOptions(method="fam", frames=12))
+    assert summary.frames == 12
+    res = read_result(tmp_path / "out")
+    for rec in res.frames:
+        for lm in rec.landmarks:
+            assert inside[int(lm.y), int(lm.x)], "a landmark outside the field of view"
+    assert summary.metrics is not None and np.isfinite(summary.metrics["ate_trans_mm"])
+    # the stack does not apply optics yet: it refuses them by name
+    from breathvl.errors import InvalidCase
+    from breathvl.io.case import read_camera
+
+    with pytest.raises(InvalidCase, match="carries scope optics"):
+        read_camera(case / "camera.json")
