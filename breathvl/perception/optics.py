@@ -150,7 +150,7 @@ def estimate_vignetting(frames: Iterable[NDArray[np.uint8]],
     yy, xx = np.mgrid[0:sh, 0:sw]
     px = ((xx + 0.5) * w / sw)[inside_small]
     py = ((yy + 0.5) * h / sh)[inside_small]
-    vals = wall[inside_small]
+    vals = wall[inside_small].astype(np.float64)
     if fov is not None and fov.kind == "circle":
         assert fov.circle is not None
         cx, cy = fov.circle[0], fov.circle[1]
