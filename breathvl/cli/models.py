@@ -26,6 +26,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                          "breathvl/perception/models)")
     tr.add_argument("--no-real", action="store_true",
                     help="phantoms only (no ../shared/data/real)")
+    tr.add_argument("--scope", choices=("renderer", "varied"), default="renderer",
+                    help="the training cases' look: renderer (default; the shipped "
+                         "models), or varied (a scope look per case: field-of-view mask, "
+                         "vignetting, colour and gain, highlights, films, blur, JPEG; for "
+                         "a real scope, docs/real-scopes.md)")
     tr.add_argument("--depth-epochs", type=int, default=None, help="override the depth epochs")
     tr.add_argument("--landmark-epochs", type=int, default=None,
                     help="override the landmark epochs")
@@ -39,7 +44,8 @@ def _cmd_models_train(args: argparse.Namespace) -> int:
         raise BreathVLError(f"breathvl models needs the train extra ({err}); install it with "
                             "pip install -e '.[train]'") from None
     cfg = ModelsSettings.for_run(real=not args.no_real, depth_epochs=args.depth_epochs,
-                                 landmark_epochs=args.landmark_epochs)
+                                 landmark_epochs=args.landmark_epochs,
+                                 train_scope=args.scope)
     summary = build_models(args.out, args.ship, cfg)
     print(f"models in {summary['total_s']:.0f} s: " + ", ".join(
         f"{k} {v:.0f} s" for k, v in summary["timing_s"].items()))

@@ -74,9 +74,12 @@ class ModelsSettings:
             ...) is held out of the landmark training to calibrate its visibility.
         workers: cases generated at a time.
         train_scope: ``scope`` of the training cases the networks learn from
-            (``varied``: each with its own scope look, so that the models cover real
-            bronchoscopes; ``renderer``: as rendered). The landmark validation cases
-            and the held-out evaluation cases keep their own (the plan's ``renderer``).
+            (``renderer``, the default and the shipped models: as rendered;
+            ``varied``: each with its own scope look, for real bronchoscopes: on the
+            SDU frames its depth agrees with shading and darkness on 30 of 30 frames
+            against 7 of 30, but on rendered cases it tracks worse, docs/real-scopes.md).
+            The landmark validation cases and the held-out evaluation cases keep their
+            own (the plan's ``renderer``).
     """
 
     plan: CasePlan = field(default_factory=default_plan)
@@ -85,7 +88,7 @@ class ModelsSettings:
     min_name_count: int = 20
     val_every: int = 8
     workers: int = 2
-    train_scope: str = "varied"
+    train_scope: str = "renderer"
 
     def __post_init__(self) -> None:
         check_scope(self.train_scope)
@@ -93,7 +96,7 @@ class ModelsSettings:
     @classmethod
     def for_run(cls, real: bool = True, depth_epochs: int | None = None,
                 landmark_epochs: int | None = None,
-                train_scope: str = "varied") -> ModelsSettings:
+                train_scope: str = "renderer") -> ModelsSettings:
         """The defaults on :func:`default_plan` (``real``: with the real airway
         data), each run's epochs replaced where given (``breathvl models train``)."""
         cfg = cls(plan=default_plan(real=real), train_scope=train_scope)

@@ -299,8 +299,8 @@ def test_the_pipeline_varies_only_the_cases_it_trains_on() -> None:
     from breathvl.training.cases import default_plan
     from breathvl.training.pipeline import ModelsSettings, scoped_plan
 
-    cfg = ModelsSettings(plan=default_plan(real=False))
-    assert cfg.train_scope == "varied"
+    assert ModelsSettings(plan=default_plan(real=False)).train_scope == "renderer"  # shipped
+    cfg = ModelsSettings(plan=default_plan(real=False), train_scope="varied")
     plan = scoped_plan(cfg.plan, cfg.train_scope, cfg.val_every)
     for i, s in enumerate(plan.train):
         is_val = (i + 1) % cfg.val_every == 0  # build_models' validation cases
@@ -310,3 +310,14 @@ def test_the_pipeline_varies_only_the_cases_it_trains_on() -> None:
     assert all(s.scope == "renderer" for s in scoped_plan(cfg.plan, "renderer", 8).train)
     with pytest.raises(ValueError, match="scope"):
         ModelsSettings(train_scope="fancy")
+
+
+def test_models_train_takes_the_training_scope_renderer_by_default() -> None:
+    from breathvl.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["models", "train", "--out", "x"]).scope == "renderer"
+    assert parser.parse_args(["models", "train", "--out", "x", "--scope", "varied"]
+                             ).scope == "varied"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["models", "train", "--out", "x", "--scope", "fancy"])
