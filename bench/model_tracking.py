@@ -1,0 +1,54 @@
+"""Tracking on rendered cases with two sets of learned models, side by side.
+
+    python bench/model_tracking.py --models A_DIR --models B_DIR --out out/bench/models
+                                   [--seeds 101,102,103] [--frames 300]
+
+Each DIR holds depth.onnx and landmarks.onnx with their cards (the shipped
+breathvl/perception/models, or `breathvl models train --out W`'s W/onnx). The cases
+are bench/tracking.py's (cached in OUT/cases); `fam`, `breath-vl` and `navigator` run
+with the learned depth (``learned-depth``) and with the learned depth and landmarks
+(``learned-all``), everything else the default. Writes
+OUT/<models dir name>/<config>/bench.json + bench.md and prints each table.
+How docs/real-scopes.md compares the varied-look models with the shipped ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from breathvl.evaluation.bench import run_bench
+from breathvl.tracking.run import TrackOptions
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tracking import cached_case  # noqa: E402
+
+METHODS = ("fam", "breath-vl", "navigator")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", type=Path, action="append", required=True,
+                    help="a folder with depth.onnx and landmarks.onnx (repeat)")
+    ap.add_argument("--out", type=Path, default=Path("out/bench/models"))
+    ap.add_argument("--seeds", default="101,102,103")
+    ap.add_argument("--frames", type=int, default=300)
+    args = ap.parse_args()
+    cases = [cached_case(args.out / "cases", int(s), args.frames)
+             for s in args.seeds.split(",")]
+    for models in args.models:
+        depth, landmarks = str(models / "depth.onnx"), str(models / "landmarks.onnx")
+        configs = {"learned-depth": TrackOptions(depth_backend="onnx", depth_model=depth),
+                   "learned-all": TrackOptions(depth_backend="onnx", depth_model=depth,
+                                               landmark_model=landmarks)}
+        for config, options in configs.items():
+            out = args.out / models.name / config
+            run_bench(cases, list(METHODS), out, options, ablate_context=False)
+            print(f"## {models} {config}\n")
+            print((out / "bench.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
