@@ -6,12 +6,17 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.errors import InvalidCase
+
+if TYPE_CHECKING:
+    from breathvl.io.optics import ScopeOptics
 
 #: What ``camera calibrate`` does not estimate yet, and why (written to camera.json).
 NOT_ESTIMATED = {
@@ -22,9 +27,8 @@ NOT_ESTIMATED = {
 }
 
 
-def _crop(text: str | None) -> tuple[int, int, int, int] | None:
-    if text is None:
-        return None
+def _crop(text: str) -> tuple[int, int, int, int]:
+    """argparse type of --crop."""
     try:
         x, y, w, h = (int(v) for v in text.split(","))
     except ValueError:
@@ -33,9 +37,8 @@ def _crop(text: str | None) -> tuple[int, int, int, int] | None:
     return x, y, w, h
 
 
-def _frames(text: str | None) -> list[int] | None:
-    if text is None:
-        return None
+def _frames(text: str) -> list[int]:
+    """argparse type of --frames."""
     try:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -51,7 +54,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     common.add_argument("--camera", type=Path, default=None,
                         help="camera.json to start from (its K, size, fps and optics are "
                              "kept); default --out when it exists")
-    common.add_argument("--crop", default=None, metavar="X,Y,W,H",
+    common.add_argument("--crop", type=_crop, default=None, metavar="X,Y,W,H",
                         help="the scope's view inside the recording, px (a side-by-side "
                              "video); default the camera's crop, else the whole frame")
     common.add_argument("--out", type=Path, required=True,
@@ -88,7 +91,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     pe.add_argument("--video", type=Path, required=True, help="the video")
     pe.add_argument("--camera", type=Path, default=None,
                     help="camera.json with the scope's optics and, optionally, its K")
-    pe.add_argument("--frames", default=None, metavar="I,J,...",
+    pe.add_argument("--frames", type=_frames, default=None, metavar="I,J,...",
                     help="frame indices to process (default every frame, with a progress "
                          "bar)")
     pe.add_argument("--sheet-frames", type=int, default=12,
@@ -97,19 +100,20 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     pe.set_defaults(func=_cmd_perceive)
 
 
-def _optics_and_base(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _optics_and_base(args: argparse.Namespace) -> tuple[ScopeOptics, Path | None]:
+    """The optics to start from (a new --crop drops the field of view and vignetting
+    measured on another crop) and the camera.json whose other fields are kept."""
     from breathvl.io.optics import ScopeOptics, read_optics
 
     base = args.camera if args.camera is not None else (
         args.out if args.out.is_file() else None)
     optics = read_optics(base) if base is not None else ScopeOptics()
-    crop = _crop(args.crop)
-    if crop is not None:
-        optics = ScopeOptics(crop=crop, fov=None, vignetting=None)
+    if args.crop is not None:
+        optics = ScopeOptics(crop=args.crop)
     return optics, base
 
 
-def _cropped_frames(video: Path, optics, every: int = 1  # type: ignore[no-untyped-def]
+def _cropped_frames(video: Path, optics: ScopeOptics, every: int = 1
                     ) -> Iterator[NDArray[np.uint8]]:
     from breathvl.io.video import read_frames
 
@@ -119,21 +123,19 @@ def _cropped_frames(video: Path, optics, every: int = 1  # type: ignore[no-untyp
 
 
 def _cmd_fov(args: argparse.Namespace) -> int:
-    from breathvl.io.optics import ScopeOptics, write_optics
+    from breathvl.io.optics import write_optics
     from breathvl.perception.optics import estimate_fov
 
     optics, base = _optics_and_base(args)
     fov, figures = estimate_fov(_cropped_frames(args.video, optics))
-    new = ScopeOptics(crop=optics.crop, fov=fov, vignetting=optics.vignetting,
-                      not_estimated=optics.not_estimated)
-    write_optics(args.out, new, base)
+    write_optics(args.out, replace(optics, fov=fov), base)
     print(json.dumps({"fov": fov.to_dict(), **figures}))
     print(f"field of view -> {args.out}")
     return 0
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from breathvl.io.optics import ScopeOptics, write_optics
+    from breathvl.io.optics import write_optics
     from breathvl.io.video import count_frames
     from breathvl.perception.optics import estimate_fov, estimate_vignetting
 
@@ -146,9 +148,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if fov is None:
         fov, figures = estimate_fov(_cropped_frames(args.video, optics))
     vig = estimate_vignetting(_cropped_frames(args.video, optics, every), fov)
-    new = ScopeOptics(crop=optics.crop, fov=fov, vignetting=vig,
-                      not_estimated=dict(NOT_ESTIMATED))
-    write_optics(args.out, new, base)
+    write_optics(args.out, replace(optics, fov=fov, vignetting=vig,
+                                   not_estimated=dict(NOT_ESTIMATED)), base)
     print(json.dumps({"fov": fov.to_dict(), **figures, "vignetting": vig.to_dict(),
                       "not_estimated": NOT_ESTIMATED}))
     print(f"optics -> {args.out}")
@@ -170,7 +171,7 @@ def _cmd_perceive(args: argparse.Namespace) -> int:
                 intrinsics = Intrinsics.from_dict(d)
             except (KeyError, TypeError, ValueError) as e:
                 raise InvalidCase(f"{args.camera}: invalid camera matrix: {e}") from None
-    frames = _frames(args.frames)
+    frames = args.frames
     bar = progress_bar(desc="perceive", unit="frame", disable=frames is not None)
 
     def tick(done: int, total: int) -> None:

@@ -150,12 +150,16 @@ class Vignetting:
         if any(not 0.0 < g <= 1.0 for g in self.gain):
             raise InvalidCase("vignetting gains must be in (0, 1]")
 
-    def gain_map(self, width: int, height: int) -> NDArray[np.float32]:
+    def gain_map(self, width: int, height: int,
+                 reference: tuple[int, int] | None = None) -> NDArray[np.float32]:
         """(height, width) float32: the profile at each pixel's centre (constant
-        beyond the last radius)."""
+        beyond the last radius). ``reference``: the (W, H) of the frames the profile
+        was measured on, when the map is for frames of another size (each pixel's
+        centre is scaled into the reference frame); default (width, height)."""
+        rw, rh = reference or (width, height)
         cx, cy = self.centre
         yy, xx = np.mgrid[0:height, 0:width]
-        r = np.hypot(xx + 0.5 - cx, yy + 0.5 - cy)
+        r = np.hypot((xx + 0.5) * (rw / width) - cx, (yy + 0.5) * (rh / height) - cy)
         return np.interp(r, self.radii, self.gain).astype(np.float32)
 
     def to_dict(self) -> dict[str, Any]:

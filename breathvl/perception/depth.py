@@ -80,11 +80,8 @@ class ShadingDepthEstimator:
         if vignetting is None:
             self._vignette = intrinsics.vignetting(self.settings.vignetting)
         else:
-            vw, vh = vignetting_size or (intrinsics.width, intrinsics.height)
-            gain = vignetting.gain_map(vw, vh)
-            if (vw, vh) != (intrinsics.width, intrinsics.height):
-                gain = np.asarray(cv2.resize(gain, (intrinsics.width, intrinsics.height),
-                                             interpolation=cv2.INTER_LINEAR), np.float32)
+            gain = vignetting.gain_map(intrinsics.width, intrinsics.height,
+                                       reference=vignetting_size)
             self._vignette = np.power(gain, self.settings.gamma).astype(np.float32)
         self._undistort: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
         if intrinsics.has_distortion:
@@ -121,8 +118,8 @@ def make_depth_estimator(backend: str, intrinsics: Intrinsics, model: str | Path
     """The depth estimator named ``backend`` (``auto``, ``shading`` or ``onnx``; see
     :func:`breathvl.perception.shipped.resolve_depth` for which model ``auto`` and a
     model-less ``onnx`` take). A calibrated ``vignetting`` (on frames of
-    ``vignetting_size``) replaces the shading model's cos⁴; the learned model was
-    trained on varied vignetting and takes the frame as it is."""
+    ``vignetting_size``) replaces the shading model's cos⁴; a learned model takes the
+    frame as it is."""
     from breathvl.perception.shipped import resolve_depth
 
     name, path = resolve_depth(backend, model)

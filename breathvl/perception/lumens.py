@@ -165,7 +165,6 @@ class LumenDetector:
                  max_missed: int = 3, working_size: int = 256, fill_holes: bool = True,
                  min_solidity: float = 0.75, min_brightness: int = 20,
                  pass_through: bool = False, min_darkness: float = 0.0,
-
                  optics: ScopeOptics | None = None,
                  optics_size: tuple[int, int] | None = None) -> None:
         lv = [float(v) for v in levels]
@@ -245,13 +244,10 @@ class LumenDetector:
         maps = self._optics_maps.get((h, w))
         if maps is None:
             ow, oh = self.optics_size
-            gain = (self.optics.vignetting.gain_map(ow, oh)
+            gain = (self.optics.vignetting.gain_map(w, h, reference=(ow, oh))
                     if self.optics.vignetting is not None else None)
             inside = self.optics.fov_mask(ow, oh)
             if (ow, oh) != (w, h):
-                if gain is not None:
-                    gain = np.asarray(cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR),
-                                      np.float32)
                 inside = np.asarray(cv2.resize(inside.astype(np.uint8), (w, h),
                                                interpolation=cv2.INTER_NEAREST) > 0)
             maps = (gain, inside)
@@ -268,9 +264,7 @@ class LumenDetector:
         inside: NDArray[np.bool_] | None = None
         if maps is not None:
             gain, inside = maps
-            if gain is not None:
-                red = flat_field(red, gain)
-            red = red.copy() if gain is None else red
+            red = flat_field(red, gain) if gain is not None else red.copy()
             red[~inside] = 255
         scale = (1.0, 1.0)
         if max(h, w) > self.working_size:

@@ -8,7 +8,7 @@ frame, origin at the top-left corner.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -182,10 +182,3 @@ def _radial_profile(r: NDArray[np.float64], vals: NDArray[np.float64], bins: int
             gain.append(m)
             resid += float(np.abs(vals[sel] - m).sum())
     return radii, gain, resid / max(1, len(vals))
-
-
-def sample_indices(total: int, count: int) -> Sequence[int]:
-    """``count`` evenly spaced frame indices in [0, total) (all when fewer)."""
-    if total <= count:
-        return range(total)
-    return [int(v) for v in np.linspace(0, total - 1, count).round()]

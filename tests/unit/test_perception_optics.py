@@ -289,3 +289,23 @@ def test_camera_commands_and_perceive_cli(tmp_path: Path, scope_video: Path,
     assert breathvl_main(["perceive", "--video", str(tmp_path / "none.mp4"), "--out",
                           str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_gain_map_for_frames_of_another_size_scales_each_pixel_into_the_reference() -> None:
+    vig = Vignetting(centre=(80.0, 80.0), radii=(0.0, 114.0), gain=(1.0, 0.4), frames=10)
+    small = vig.gain_map(W, H)
+    big = vig.gain_map(2 * W, 2 * H, reference=(W, H))
+    assert big.shape == (2 * H, 2 * W)
+    # the four pixels of the big map over one small pixel average to it (linear in r
+    # away from the centre, within the interpolation's curvature)
+    pooled = big.reshape(H, 2, W, 2).mean(axis=(1, 3))
+    assert np.abs(pooled - small).max() < 0.01
+    assert big[H, W] == pytest.approx(1.0, abs=0.01) and big[0, 0] < 0.45
+
+
+def test_a_malformed_crop_is_an_argument_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        breathvl_main(["camera", "fov", "--video", "v.mp4", "--crop", "0,0,400", "--out",
+                       "c.json"])
+    assert e.value.code == 2
+    assert "--crop takes X,Y,WIDTH,HEIGHT px" in capsys.readouterr().err
