@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -21,8 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from breathvl.errors import BadFrame
+from breathvl.errors import BadFrame, InvalidCase
 from breathvl.geometry import Intrinsics, Pose
+from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.perception.working import reduce_frame
@@ -304,25 +306,81 @@ def decode_image_reduced(msg: pb.Image, width: int, height: int,
 
 
 def frame_from_proto(msg: tracking_pb2.Frame, width: int | None = None,
-                     height: int | None = None, factor: int = 1
+                     height: int | None = None, factor: int = 1,
+                     crop: tuple[int, int, int, int] | None = None
                      ) -> tuple[NDArray[np.uint8], int, float]:
     """(the (H, W, 3) uint8 RGB image, the index, the timestamp in s) of a ``Frame``;
     raises BadFrame for an index beyond MAX_FRAME_INDEX, a timestamp that is not a
     finite number, or an image :func:`decode_image` refuses. With ``factor`` > 1
     (and the camera's ``width`` and ``height``) the image is reduced by it
-    (:func:`decode_image_reduced`)."""
+    (:func:`decode_image_reduced`). With a real scope's ``crop`` (x, y, width,
+    height px of the frame as sent; its size the camera's) the image is that crop of
+    the frame, reduced by ``factor`` (:func:`decode_image_cropped`)."""
     index = int(msg.index)
     if index > MAX_FRAME_INDEX:
         raise BadFrame(f"frame index {index} is too large (at most {MAX_FRAME_INDEX})")
     if not math.isfinite(msg.timestamp):
         raise BadFrame(f"frame timestamp must be a finite number of seconds, got "
                        f"{msg.timestamp}")
+    if crop is not None:
+        return decode_image_cropped(msg.image, crop, factor), index, float(msg.timestamp)
     if factor > 1:
         if width is None or height is None:
             raise ValueError("a reduced frame needs the camera's width and height")
         return decode_image_reduced(msg.image, width, height, factor), index, \
             float(msg.timestamp)
     return decode_image(msg.image, width, height), index, float(msg.timestamp)
+
+
+def _check_crop(w: int, h: int, crop: tuple[int, int, int, int]) -> None:
+    if w <= 0 or h <= 0 or w * h > MAX_FRAME_PIXELS:
+        raise BadFrame(f"frame has an invalid size {w}x{h} (at most {MAX_FRAME_PIXELS} "
+                       "pixels)")
+    x, y, cw, ch = crop
+    if x + cw > w or y + ch > h:
+        raise BadFrame(f"frame is {w}x{h} px: it does not contain the optics' crop "
+                       f"{list(crop)} (x, y, width, height; send the frames as recorded)")
+
+
+def decode_image_cropped(msg: pb.Image, crop: tuple[int, int, int, int],
+                         factor: int = 1) -> NDArray[np.uint8]:
+    """The scope's view of a recorded frame: the ``crop`` (x, y, width, height, px
+    of the frame as sent) of an Image, reduced by ``factor`` (1, 2, 4 or 8): an
+    (height // factor, width // factor, 3) uint8 RGB array, as
+    :func:`~breathvl.perception.working.reduce_frame` of
+    :meth:`ScopeOptics.cropped <breathvl.io.optics.ScopeOptics.cropped>` gives it.
+
+    The frame may have any size that contains the crop; that is checked from a
+    JPEG's or PNG's header before anything is decoded (BadFrame otherwise, and as
+    :func:`decode_image`). A JPEG whose crop starts on the reduced grid (x and y
+    multiples of ``factor``) is decoded at that scale directly (libjpeg's scaled
+    decoding, as :func:`decode_image_reduced`: its pixels differ slightly)."""
+    x, y, w, h = crop
+    kind = msg.WhichOneof("data")
+    if kind == "encoded":
+        if not msg.encoded:
+            raise BadFrame("empty encoded frame")
+        fw, fh = encoded_size(msg.encoded)
+    elif kind == "raw":
+        fw, fh = int(msg.raw.width), int(msg.raw.height)
+    else:
+        raise BadFrame("frame has no image data (set encoded or raw)")
+    _check_crop(fw, fh, crop)
+    data = msg.encoded if kind == "encoded" else b""
+    if (factor in _JPEG_REDUCED and data[:2] == b"\xff\xd8" and x % factor == 0
+            and y % factor == 0):
+        try:
+            img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _JPEG_REDUCED[factor])
+        except cv2.error:
+            img = None
+        x0, y0, rw, rh = x // factor, y // factor, w // factor, h // factor
+        if img is None or img.shape[0] < y0 + rh or img.shape[1] < x0 + rw:
+            raise BadFrame(f"{_NOT_DECODABLE} (truncated or corrupt)")
+        view = np.ascontiguousarray(img[y0:y0 + rh, x0:x0 + rw])
+        return np.asarray(cv2.cvtColor(view, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    frame = decode_image(msg, fw, fh)
+    cropped = np.ascontiguousarray(frame[y:y + h, x:x + w])
+    return reduce_frame(cropped, factor) if factor > 1 else cropped
 
 
 def depth_to_proto(depth: NDArray[np.floating]) -> pb.DepthMap:
@@ -357,6 +415,229 @@ def weights_from_proto(msg: pb.CostWeights) -> CostWeights:
     """The weights (``barrier`` 0 = off when a client does not send it)."""
     return CostWeights(depth=msg.depth, landmarks=msg.landmarks, centerline=msg.centerline,
                        barrier=msg.barrier)
+
+
+# -- a real scope's optics -----------------------------------------------------------
+FOV_KINDS = ("full", "circle", "polygon", "mask")
+"""The field-of-view kinds of ``FieldOfView.kind`` (as camera.json's ``fov.kind``)."""
+MAX_VIGNETTING_BINS = 4096
+"""Most radii of a vignetting profile accepted off the wire."""
+MAX_POLYGON_POINTS = 4096
+"""Most vertices of a polygonal field of view accepted off the wire."""
+
+
+@dataclass(frozen=True)
+class InlineFovMask(FieldOfView):
+    """A ``mask`` field of view whose image travels with it (``png``: the bytes of
+    a PNG, as ``FieldOfView.mask_png`` carries it) instead of lying in a file beside
+    camera.json. :func:`breathvl.io.case.write_scope` writes it as a file."""
+
+    png: bytes = b""
+
+    def __post_init__(self) -> None:
+        if self.kind != "mask" or not self.png:
+            raise InvalidCase("an inline field-of-view mask needs kind mask and its PNG "
+                              "bytes")
+
+    def mask(self, width: int, height: int) -> NDArray[np.bool_]:
+        """(height, width) bool, True where the image is non-zero; InvalidCase for
+        an image that does not decode or is of another size."""
+        return _png_mask(self.png, width, height)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "mask", "file": "fov.png"}
+
+
+def _png_mask(png: bytes, width: int, height: int) -> NDArray[np.bool_]:
+    img = None
+    if png.startswith(_PNG_SIGNATURE):
+        try:
+            img = cv2.imdecode(np.frombuffer(png, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        except cv2.error:
+            img = None
+    if img is None:
+        raise InvalidCase("the field-of-view mask is not a decodable PNG image")
+    if img.shape != (height, width):
+        raise InvalidCase(f"the field-of-view mask is {img.shape[1]}x{img.shape[0]} px, "
+                          f"the frame {width}x{height}")
+    return np.asarray(img > 0)
+
+
+def _finite(name: str, *values: float) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name} must be finite numbers, got {list(values)}")
+
+
+def mask_to_png(mask: NDArray[np.bool_]) -> bytes:
+    """An (H, W) bool mask as the bytes of an 8-bit grey PNG (255 inside, 0 outside)."""
+    ok, buf = cv2.imencode(".png", np.where(np.asarray(mask, dtype=bool), 255, 0)
+                           .astype(np.uint8))
+    if not ok:
+        raise ValueError("cannot encode the field-of-view mask as PNG")
+    return bytes(buf.tobytes())
+
+
+def fov_to_proto(fov: FieldOfView, width: int, height: int) -> pb.FieldOfView:
+    """A field of view of a ``width`` x ``height`` frame (the cropped frame): a
+    ``mask`` goes as PNG bytes (its file read, InvalidCase when it is missing or of
+    another size; an :class:`InlineFovMask` as its own bytes)."""
+    if fov.kind == "circle":
+        assert fov.circle is not None
+        cx, cy, r = fov.circle
+        return pb.FieldOfView(kind="circle", circle=pb.FovCircle(cx=cx, cy=cy, r=r))
+    if fov.kind == "polygon":
+        return pb.FieldOfView(kind="polygon", points=[pb.Vec2(x=x, y=y) for x, y in fov.points])
+    if fov.kind == "mask":
+        png = fov.png if isinstance(fov, InlineFovMask) else mask_to_png(fov.mask(width, height))
+        return pb.FieldOfView(kind="mask", mask_png=png)
+    return pb.FieldOfView(kind="full")
+
+
+def fov_from_proto(msg: pb.FieldOfView, width: int, height: int) -> FieldOfView:
+    """The field of view of a ``width`` x ``height`` frame (the cropped frame).
+    Raises ValueError naming the field (``optics.fov...``): an unknown kind, a
+    circle without a positive radius or wholly outside the frame, a polygon with
+    fewer than 3 points (or more than MAX_POLYGON_POINTS) or wholly outside, a mask
+    that is not a PNG of the frame's size or has no pixel inside, a non-finite
+    number, or the fields of another kind set."""
+    kind = msg.kind
+    if kind not in FOV_KINDS:
+        raise ValueError(f"optics.fov.kind must be one of {', '.join(FOV_KINDS)}, "
+                         f"got {kind!r}")
+    others = [f.name for f, _ in msg.ListFields()
+              if f.name != "kind" and f.name != {"circle": "circle", "polygon": "points",
+                                                 "mask": "mask_png"}.get(kind)]
+    if others:
+        raise ValueError(f"optics.fov: {', '.join(others)} set for a field of view of "
+                         f"kind {kind!r}")
+    if kind == "circle":
+        if not msg.HasField("circle"):
+            raise ValueError("optics.fov.circle: a circular field of view needs cx, cy and r")
+        c = msg.circle
+        _finite("optics.fov.circle", c.cx, c.cy, c.r)
+        if c.r <= 0:
+            raise ValueError(f"optics.fov.circle: the radius r must be > 0 px, got {c.r:g}")
+        if c.cx + c.r <= 0 or c.cx - c.r >= width or c.cy + c.r <= 0 or c.cy - c.r >= height:
+            raise ValueError(f"optics.fov.circle: the circle ({c.cx:g}, {c.cy:g}, r {c.r:g}) "
+                             f"lies outside the {width}x{height} px frame")
+        return FieldOfView("circle", circle=(float(c.cx), float(c.cy), float(c.r)))
+    if kind == "polygon":
+        n = len(msg.points)
+        if not 3 <= n <= MAX_POLYGON_POINTS:
+            raise ValueError(f"optics.fov.points: a polygonal field of view needs 3 to "
+                             f"{MAX_POLYGON_POINTS} points, got {n}")
+        pts = tuple((float(p.x), float(p.y)) for p in msg.points)
+        _finite("optics.fov.points", *(v for pt in pts for v in pt))
+        xs, ys = [x for x, _ in pts], [y for _, y in pts]
+        if max(xs) <= 0 or min(xs) >= width or max(ys) <= 0 or min(ys) >= height:
+            raise ValueError(f"optics.fov.points: the polygon lies outside the "
+                             f"{width}x{height} px frame")
+        return FieldOfView("polygon", points=pts)
+    if kind == "mask":
+        if not msg.mask_png:
+            raise ValueError("optics.fov.mask_png: a mask field of view needs the mask's "
+                             "PNG bytes")
+        try:
+            inside = _png_mask(msg.mask_png, width, height)
+        except InvalidCase as e:
+            raise ValueError(f"optics.fov.mask_png: {e}") from None
+        if not inside.any():
+            raise ValueError("optics.fov.mask_png: the mask has no pixel inside (non-zero)")
+        return InlineFovMask("mask", png=bytes(msg.mask_png))
+    return FieldOfView()
+
+
+def vignetting_to_proto(v: Vignetting) -> pb.Vignetting:
+    return pb.Vignetting(centre=pb.Vec2(x=v.centre[0], y=v.centre[1]), radii_px=list(v.radii),
+                         gain=list(v.gain), frames=int(v.frames))
+
+
+def vignetting_from_proto(msg: pb.Vignetting) -> Vignetting:
+    """The profile; ValueError naming the field (``optics.vignetting...``): no
+    centre, fewer than 2 radii (or more than MAX_VIGNETTING_BINS), as many gains as
+    radii, radii increasing, gains in (0, 1], finite numbers."""
+    if not msg.HasField("centre"):
+        raise ValueError("optics.vignetting.centre: the profile needs its centre (x, y) px")
+    _finite("optics.vignetting.centre", msg.centre.x, msg.centre.y)
+    radii, gain = list(msg.radii_px), list(msg.gain)
+    if not 2 <= len(radii) <= MAX_VIGNETTING_BINS:
+        raise ValueError(f"optics.vignetting.radii_px: 2 to {MAX_VIGNETTING_BINS} radii, "
+                         f"got {len(radii)}")
+    if len(gain) != len(radii):
+        raise ValueError(f"optics.vignetting.gain: one gain per radius: {len(gain)} gains "
+                         f"for {len(radii)} radii")
+    _finite("optics.vignetting.radii_px", *radii)
+    if any(b <= a for a, b in zip(radii, radii[1:], strict=False)):
+        raise ValueError("optics.vignetting.radii_px: the radii must increase")
+    if not all(0.0 < g <= 1.0 for g in gain):  # NaN fails too
+        raise ValueError("optics.vignetting.gain: every gain must be in (0, 1]")
+    return Vignetting(centre=(float(msg.centre.x), float(msg.centre.y)), radii=tuple(radii),
+                      gain=tuple(gain), frames=int(msg.frames))
+
+
+def optics_camera(k: Intrinsics, optics_width: int, optics_height: int
+                  ) -> tuple[Intrinsics, int]:
+    """(the camera of the frames a request's optics describe, the power of two by
+    which they were reduced to ``k``'s): ``(k, 1)`` when ``optics_width`` and
+    ``optics_height`` are 0 or ``k``'s size, else ``k`` scaled up by that factor
+    (the inverse of :func:`~breathvl.perception.working.working_intrinsics`, exact:
+    a power of two), of ``optics_width`` x ``optics_height``. Raises ValueError
+    unless ``k`` is that size reduced by a power of two, or for a size over
+    MAX_FRAME_PIXELS."""
+    ow, oh = int(optics_width), int(optics_height)
+    if (ow, oh) in ((0, 0), (k.width, k.height)):
+        return k, 1
+    if ow * oh > MAX_FRAME_PIXELS:
+        raise ValueError(f"optics_width x optics_height {ow}x{oh} px is too large (at most "
+                         f"{MAX_FRAME_PIXELS} pixels)")
+    f = 2
+    while f <= 64:
+        if (ow // f, oh // f) == (k.width, k.height):
+            return Intrinsics(fx=k.fx * f, fy=k.fy * f, cx=k.cx * f, cy=k.cy * f, width=ow,
+                              height=oh, distortion=k.distortion), f
+        f *= 2
+    raise ValueError(f"optics_width x optics_height {ow}x{oh} px: the camera's "
+                     f"{k.width}x{k.height} is not that size reduced by a power of two")
+
+
+def optics_to_proto(optics: ScopeOptics, width: int, height: int) -> pb.ScopeOptics:
+    """A scope's optics for a camera of ``width`` x ``height`` px (the cropped
+    frame; a mask field of view is read and checked at that size, InvalidCase)."""
+    msg = pb.ScopeOptics(not_estimated=dict(optics.not_estimated))
+    if optics.crop is not None:
+        x, y, w, h = optics.crop
+        msg.crop.CopyFrom(pb.PixelRect(x=x, y=y, width=w, height=h))
+    if optics.fov is not None:
+        msg.fov.CopyFrom(fov_to_proto(optics.fov, width, height))
+    if optics.vignetting is not None:
+        msg.vignetting.CopyFrom(vignetting_to_proto(optics.vignetting))
+    return msg
+
+
+def optics_from_proto(msg: pb.ScopeOptics, width: int, height: int) -> ScopeOptics:
+    """The optics of a camera of ``width`` x ``height`` px (the cropped frame).
+
+    Raises ValueError naming the field (``optics.crop: ...``): a crop whose width or
+    height is not the camera's, or whose far corner is beyond the largest frame
+    (MAX_FRAME_PIXELS); a field of view :func:`fov_from_proto` refuses; a vignetting
+    profile :func:`vignetting_from_proto` refuses.
+    """
+    crop = None
+    if msg.HasField("crop"):
+        c = msg.crop
+        if (c.width, c.height) != (width, height):
+            raise ValueError(f"optics.crop: the crop is {c.width}x{c.height} px but the "
+                             f"camera {width}x{height}: the camera describes the cropped "
+                             f"frame")
+        if (c.x + c.width) * (c.y + c.height) > MAX_FRAME_PIXELS:
+            raise ValueError(f"optics.crop: [{c.x}, {c.y}, {c.width}, {c.height}] lies "
+                             f"outside the largest frame accepted ({MAX_FRAME_PIXELS} "
+                             f"pixels)")
+        crop = (int(c.x), int(c.y), int(c.width), int(c.height))
+    fov = fov_from_proto(msg.fov, width, height) if msg.HasField("fov") else None
+    vignetting = vignetting_from_proto(msg.vignetting) if msg.HasField("vignetting") else None
+    return ScopeOptics(crop=crop, fov=fov, vignetting=vignetting,
+                       not_estimated=dict(msg.not_estimated))
 
 
 # -- landmarks, lumens, proposals ----------------------------------------------------

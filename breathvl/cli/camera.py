@@ -20,10 +20,15 @@ if TYPE_CHECKING:
 
 #: What ``camera calibrate`` does not estimate yet, and why (written to camera.json).
 NOT_ESTIMATED = {
-    "response": "the camera response (gamma, tone curve) is not estimated by this "
-                "version; the shading depth keeps its renderer-fitted gamma",
-    "falloff": "the light's fall-off exponent is not estimated by this version; the "
-               "shading depth keeps its renderer-fitted response (SHADING_RESPONSE)",
+    "response": "the camera response (gamma, tone curve) is not estimated: from "
+                "brightness alone it is known only up to a power (a gamma curve maps "
+                "exposure ratios to ratios), and with the fall-off only the ratio "
+                "gamma / fall-off enters relative depth, which needs a metric cue (a "
+                "known advance, or frames registered to the CT); the shading depth "
+                "keeps its renderer-fitted gamma",
+    "falloff": "the light's fall-off exponent is not estimated (see response: it is "
+               "tied to the gamma); the shading depth keeps its renderer-fitted "
+               "response (SHADING_RESPONSE)",
 }
 
 

@@ -26,11 +26,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                          "breathvl/perception/models)")
     tr.add_argument("--no-real", action="store_true",
                     help="phantoms only (no ../shared/data/real)")
-    tr.add_argument("--scope", choices=("renderer", "varied"), default="renderer",
+    tr.add_argument("--scope", choices=("renderer", "varied", "mixed"), default="renderer",
                     help="the training cases' look: renderer (default; the shipped "
-                         "models), or varied (a scope look per case: field-of-view mask, "
+                         "models), varied (a scope look per case: field-of-view mask, "
                          "vignetting, colour and gain, highlights, films, blur, JPEG; for "
-                         "a real scope, docs/real-scopes.md)")
+                         "a real scope, docs/real-scopes.md), or mixed (varied and "
+                         "renderer cases in turn)")
     tr.add_argument("--depth-epochs", type=int, default=None, help="override the depth epochs")
     tr.add_argument("--landmark-epochs", type=int, default=None,
                     help="override the landmark epochs")

@@ -21,17 +21,18 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.io.optics import ScopeOptics, read_optics
+from breathvl.io.optics import FieldOfView, ScopeOptics, read_optics, write_optics
 from breathvl.io.text import read_utf8
 from breathvl.io.tum import read_tum
 
@@ -166,18 +167,17 @@ def _intrinsics(p: Path, cam: CameraModel) -> Intrinsics:
 
 
 def read_camera(path: str | Path) -> tuple[Intrinsics, float]:
-    """camera.json -> (intrinsics, fps), for the readers that do not apply a real
-    scope's optics (the stack, QA jobs, recordings): a camera.json with an
-    ``optics`` block is refused (InvalidCase), since they would ignore it. The
-    library's tracking reads it with :func:`read_scope`."""
+    """camera.json -> (intrinsics, fps), for readers that do not apply a real scope's
+    optics: a camera.json with an ``optics`` block is refused (InvalidCase), since
+    they would ignore it. Whatever applies them (``breathvl track``, the stack's
+    client, QA jobs, recordings) reads it with :func:`read_scope`."""
     p = Path(path)
     cam = _camera_model(p)
     if cam.model_extra and cam.model_extra.get("optics"):
         raise InvalidCase(
             f"{p} carries scope optics (crop, field of view, vignetting: "
-            f"docs/formats.md), which `breathvl track` and `breathvl perceive` apply but "
-            f"the stack does not yet; it would ignore them, so it refuses: send the "
-            f"cropped frames with a camera.json without the optics block")
+            f"docs/formats.md), which this reader would ignore, so it refuses: read it "
+            f"with breathvl.io.case.read_scope, which returns them to apply")
     return _intrinsics(p, cam), cam.fps
 
 
@@ -194,6 +194,29 @@ def read_scope(path: str | Path) -> tuple[Intrinsics, float, ScopeOptics | None]
                           f"camera {k.width}x{k.height}: the camera describes the cropped "
                           f"frame")
     return k, cam.fps, optics
+
+
+FOV_MASK_FILE = "fov.png"
+"""The name :func:`write_scope` gives a mask field of view beside camera.json."""
+
+
+def write_scope(path: str | Path, intrinsics: Intrinsics, fps: float,
+                optics: ScopeOptics | None) -> None:
+    """camera.json with a real scope's ``optics`` block (docs/formats.md; none when
+    ``optics`` is None). A mask field of view (a file elsewhere, or one held in
+    memory) is written beside it as :data:`FOV_MASK_FILE` (8-bit grey, 255 inside),
+    which the block names; InvalidCase when the mask is not of the camera's size."""
+    p = Path(path)
+    write_camera(p, intrinsics, fps)
+    if optics is None:
+        return
+    if optics.fov is not None and optics.fov.kind == "mask":
+        inside = optics.fov_mask(intrinsics.width, intrinsics.height)
+        if not cv2.imwrite(str(p.parent / FOV_MASK_FILE), np.where(inside, 255, 0)
+                           .astype(np.uint8)):
+            raise InvalidCase(f"{p.parent / FOV_MASK_FILE}: cannot write the mask")
+        optics = replace(optics, fov=FieldOfView("mask", mask_file=Path(FOV_MASK_FILE)))
+    write_optics(p, optics)
 
 
 @dataclass

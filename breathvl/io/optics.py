@@ -209,6 +209,16 @@ class ScopeOptics:
         """(height, width) bool, True inside the field of view (all True when unknown)."""
         return (self.fov or FieldOfView()).mask(width, height)
 
+    def fov_radius(self, width: int, height: int, centre: tuple[float, float]) -> float:
+        """The radius (px) of the largest circle about ``centre`` (x, y, frame px,
+        corner origin) that lies inside both the field of view and the frame of
+        (``width``, ``height``); 0 when ``centre`` is outside."""
+        inside = np.pad(self.fov_mask(width, height).astype(np.uint8), 1)  # frame edge
+        dist = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        j = int(np.clip(np.floor(centre[0]), 0, width - 1)) + 1
+        i = int(np.clip(np.floor(centre[1]), 0, height - 1)) + 1
+        return float(dist[i, j])
+
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {}
         if self.crop is not None:

@@ -4,7 +4,9 @@ A recording folder (``BREATHVL_DATA_DIR/recordings/<recording_id>/`` on the gate
 and the folder ``breathvl-client recordings fetch`` writes)::
 
     airway.ply, centerline.json   the session's map version (written at the start)
-    camera.json                   the session's camera and fps
+    camera.json                   the session's camera and fps, and a real scope's
+                                  optics less the crop (fov.png beside it for a
+                                  mask field of view)
     frames.bin                    the frames as the client sent them (no re-encoding):
                                   records of a 4-byte little-endian length and a
                                   serialized breathvl.v1.Frame, appended per frame
@@ -14,8 +16,9 @@ and the folder ``breathvl-client recordings fetch`` writes)::
     track.json                    counts, written when the recording closes
     recording.json                RecordingInfo (ids, settings, state, counts),
                                   written at the start and at the close
-    video.mp4                     the frames decoded, built when the recording closes
-                                  (or on demand, :func:`write_recording_video`)
+    video.mp4                     the frames decoded (cropped to the optics' crop, as
+                                  tracked), built when the recording closes (or on
+                                  demand, :func:`write_recording_video`)
 
 Every per-frame file is append-only, a frame's lines written together, so a
 recording whose gateway died is readable up to its last complete frame:
@@ -39,7 +42,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Pose
-from breathvl.io.case import read_camera
+from breathvl.io.case import read_scope
 from breathvl.io.video import write_video
 from breathvl.v1 import tracking_pb2
 
@@ -188,11 +191,13 @@ def write_recording_video(folder: str | Path,
                           decode: Callable[[tracking_pb2.Frame, int, int], NDArray[np.uint8]]
                           ) -> int:
     """Build ``video.mp4`` from ``frames.bin`` (the frames decoded by ``decode(frame,
-    width, height)`` -> (H, W, 3) uint8 RGB, e.g. ``breathvl.wire.decode_image`` on
-    its image) at the camera's fps, so that the folder is a case a QA job takes;
-    returns the frames written. Written to a temporary file, then renamed."""
+    width, height)`` -> (H, W, 3) uint8 RGB of the camera's size, e.g.
+    ``breathvl.wire.decode_image`` on its image, cropped to the session's optics'
+    crop when it had one) at the camera's fps, so that the folder is a case a QA job
+    takes (camera.json's optics, which have no crop, applied); returns the frames
+    written. Written to a temporary file, then renamed."""
     p = Path(folder)
-    k, fps = read_camera(p / CAMERA_JSON)
+    k, fps, _ = read_scope(p / CAMERA_JSON)
     tmp = p / (VIDEO_MP4 + ".tmp.mp4")
     try:
         n = write_video(tmp, (decode(f, k.width, k.height)

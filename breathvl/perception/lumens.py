@@ -30,6 +30,10 @@ DEFAULT_LEVELS: tuple[float, ...] = (0.60, 0.45, 0.30, 0.20, 0.10)
 REAL_SCOPE_MIN_DARKNESS = 0.5
 #: ``robust_percentile`` of :meth:`LumenDetector.for_scope` (the wall, not the highlights).
 REAL_SCOPE_ROBUST_PERCENTILE = 80.0
+#: ``max_darkness_gap`` of :meth:`LumenDetector.for_scope`.
+REAL_SCOPE_MAX_DARKNESS_GAP = 0.12
+#: ``corner_fraction`` of :meth:`LumenDetector.for_scope`.
+REAL_SCOPE_CORNER_FRACTION = 0.08
 
 
 @dataclass(frozen=True)
@@ -142,7 +146,15 @@ class LumenDetector:
     are off by default (the rendered cases' openings are shallow: at 25-45 % of the
     wall's red, ``min_darkness`` 0.5 lost a quarter of the lumens matched to
     ground-truth landmarks on phantom 101); :meth:`for_scope` turns them on for a
-    real scope.
+    real scope, with two more tests on the lumens that have no child lumen (the
+    openings): ``max_darkness_gap``, one lighter than the frame's darkest opening by
+    more than this (darkness, [0, 1]) is wall shading (a fold, a receding wall), not
+    an opening; ``corner_fraction``, one whose centre lies within this fraction of
+    the frame's shorter side of a frame corner is the vignetted corner (the corners
+    are the farthest from the optical axis, where vignetting is strongest and its
+    estimate from the video is weakest); an opening that really ends in a corner is
+    lost. After these, a lumen left with one child lumen is that child (as a chain
+    of nested regions is), and one left with none is dropped.
 
     With the scope's ``optics`` (:class:`~breathvl.perception.optics.ScopeOptics`,
     defined on frames of ``optics_size`` (W, H) px; frames of another size get its
@@ -165,6 +177,7 @@ class LumenDetector:
                  max_missed: int = 3, working_size: int = 256, fill_holes: bool = True,
                  min_solidity: float = 0.75, min_brightness: int = 20,
                  pass_through: bool = False, min_darkness: float = 0.0,
+                 max_darkness_gap: float | None = None, corner_fraction: float = 0.0,
                  optics: ScopeOptics | None = None,
                  optics_size: tuple[int, int] | None = None) -> None:
         lv = [float(v) for v in levels]
@@ -190,6 +203,12 @@ class LumenDetector:
         if not 0.0 <= min_darkness < 1.0:
             raise ValueError(f"min_darkness must be in [0, 1), got {min_darkness}")
         self.min_darkness = float(min_darkness)
+        if max_darkness_gap is not None and not 0.0 < max_darkness_gap < 1.0:
+            raise ValueError(f"max_darkness_gap must be in (0, 1) or None, got {max_darkness_gap}")
+        self.max_darkness_gap = None if max_darkness_gap is None else float(max_darkness_gap)
+        if not 0.0 <= corner_fraction < 0.5:
+            raise ValueError(f"corner_fraction must be in [0, 0.5), got {corner_fraction}")
+        self.corner_fraction = float(corner_fraction)
         self._tracks: list[_Track] = []
         self._next_id = 1
         self._kernels: dict[int, NDArray[np.uint8]] = {}
@@ -210,9 +229,14 @@ class LumenDetector:
         that passed for openings 0.41-0.48); and the robust maximum at the 80th
         percentile instead of the 99th (a real scope over-exposes: the 99th
         percentile is the clipped highlight, not the wall, so every threshold sat
-        too high). Measured in bench/real_lumens.py and docs/real-scopes.md."""
+        too high); ``max_darkness_gap`` 0.12 and ``corner_fraction`` 0.08 (chosen on
+        the tuning frames: the openings labelled there are within 0.10 of their
+        frame's darkest one, most remaining false lumens 0.11-0.32 lighter or in a
+        corner). Measured in bench/real_lumens.py and docs/real-scopes.md."""
         return cls(pass_through=True, min_darkness=REAL_SCOPE_MIN_DARKNESS,
-                   robust_percentile=REAL_SCOPE_ROBUST_PERCENTILE, optics=optics,
+                   robust_percentile=REAL_SCOPE_ROBUST_PERCENTILE,
+                   max_darkness_gap=REAL_SCOPE_MAX_DARKNESS_GAP,
+                   corner_fraction=REAL_SCOPE_CORNER_FRACTION, optics=optics,
                    optics_size=optics_size)
 
     def reset(self) -> None:
@@ -399,7 +423,27 @@ class LumenDetector:
 
         for r0 in np.flatnonzero(per_level[0].kept):
             root(0, int(r0))
-        return raws
+        if self.max_darkness_gap is None and self.corner_fraction <= 0:
+            return raws
+        return _prune_openings(raws, self._false_openings(raws, frame.shape[1], frame.shape[0]))
+
+    def _false_openings(self, raws: list[_Raw], w: int, h: int) -> set[int]:
+        """Indices of the childless lumens that ``max_darkness_gap`` or
+        ``corner_fraction`` rejects (``w``, ``h``: frame px)."""
+        parents = {r.parent for r in raws if r.parent is not None}
+        leaves = [i for i in range(len(raws)) if i not in parents]
+        if not leaves:
+            return set()
+        darkest = max(raws[i].darkness for i in leaves)
+        corner = self.corner_fraction * min(w, h)
+        out: set[int] = set()
+        for i in leaves:
+            r = raws[i]
+            if self.max_darkness_gap is not None and r.darkness < darkest - self.max_darkness_gap:
+                out.add(i)
+            elif corner > 0 and min(r.x, w - r.x) ** 2 + min(r.y, h - r.y) ** 2 < corner ** 2:
+                out.add(i)
+        return out
 
     # -- tracking -------------------------------------------------------------------
 
@@ -457,6 +501,37 @@ class LumenDetector:
                              parent_id=pt.track_id if pt is not None else None,
                              darkness=r.darkness, age=t.age))
         return out
+
+
+def _prune_openings(raws: list[_Raw], drop: set[int]) -> list[_Raw]:
+    """``raws`` (parents before children) without the childless lumens in ``drop``: a
+    lumen left with no child lumen goes too, one left with one is that child (its
+    centre, the outer region's area and darkness, the parent's place in the tree)."""
+    children: list[list[int]] = [[] for _ in raws]
+    for i, r in enumerate(raws):
+        if r.parent is not None:
+            children[r.parent].append(i)
+    alive = [False] * len(raws)
+    for i in reversed(range(len(raws))):  # children after parents: decide them first
+        alive[i] = any(alive[c] for c in children[i]) if children[i] else i not in drop
+    out: list[_Raw] = []
+
+    def emit(i: int, level: int, parent: int | None, outer: _Raw | None) -> None:
+        live = [c for c in children[i] if alive[c]]
+        top = outer or raws[i]
+        if len(live) == 1:
+            emit(live[0], level, parent, top)
+            return
+        out.append(_Raw(x=raws[i].x, y=raws[i].y, area=top.area, level=level, parent=parent,
+                        darkness=top.darkness))
+        idx = len(out) - 1
+        for c in live:
+            emit(c, level + 1, idx, None)
+
+    for i, r in enumerate(raws):
+        if r.parent is None and alive[i]:
+            emit(i, 0, None, None)
+    return out
 
 
 def _solidity(contour: NDArray[np.int32], area: float) -> float:

@@ -87,17 +87,27 @@ class FovPerception:
     lumen detector's, which applies the field of view itself
     (:meth:`LumenDetector.for_scope`); the depth map is left whole, and registration
     compares only the grid cells inside the field of view
-    (:class:`~breathvl.registration.fam.FamCost`)."""
+    (:class:`~breathvl.registration.fam.FamCost`).
 
-    def __init__(self, inner: Perception, fov: NDArray[np.bool_]) -> None:
+    ``scale``: ``inner`` answers in pixels of frames reduced by this factor from the
+    camera's (a perception service sent the working-resolution frame,
+    :mod:`breathvl.perception.working`): a detection at (x, y) is tested at
+    (x * scale, y * scale), as :class:`~breathvl.perception.working.WorkingPerception`
+    would give it in frame pixels, and kept in ``inner``'s pixels."""
+
+    def __init__(self, inner: Perception, fov: NDArray[np.bool_], scale: int = 1) -> None:
         self.inner = inner
         self.fov = fov
+        self.scale = int(scale)
 
     def perceive(self, frame: NDArray[np.uint8]) -> Percept:
         p = self.inner.perceive(frame)
         h, w = self.fov.shape
+        f = self.scale
 
         def inside(x: float, y: float) -> bool:
+            if f != 1:
+                x, y = x * f, y * f
             i, j = int(y), int(x)
             return 0 <= i < h and 0 <= j < w and bool(self.fov[i, j])
 

@@ -40,12 +40,33 @@ class FrameObservation:
         landmark_points: (M, 3) the map's 3D landmark point of each of the M
             landmarks, mm.
         segments: the centerline segments near the search region (None = all).
+        valid: (h, w) the grid cells the depth term compares (the field of view's,
+            less the cells whose depth is not finite); None = all.
     """
 
     depth: NDArray[np.float32]
     landmarks: tuple[LandmarkDetection, ...] = field(default_factory=tuple)
     landmark_points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     segments: NDArray[np.bool_] | None = None
+    valid: NDArray[np.bool_] | None = None
+
+
+MIN_VALID_CELLS = 4
+"""Fewest depth grid cells the depth term compares."""
+
+
+def fov_cells(fov: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
+    """The cells of a depth grid of ``shape`` (h, w) that lie wholly inside a field
+    of view ``fov`` ((H, W) bool at the camera's size): its INTER_AREA average is at
+    least 0.99. ValueError when fewer than :data:`MIN_VALID_CELLS` are."""
+    h, w = shape
+    inside = cv2.resize(np.asarray(fov, dtype=np.float32), (w, h),
+                        interpolation=cv2.INTER_AREA)
+    valid = np.asarray(inside >= 0.99)
+    if valid.sum() < MIN_VALID_CELLS:
+        raise ValueError(f"the field of view leaves fewer than {MIN_VALID_CELLS} cells of "
+                         f"the {w}x{h} depth grid")
+    return valid
 
 
 @dataclass(frozen=True)
@@ -72,7 +93,10 @@ class FamCost:
         response: what the depth estimator returns, rendered for the depth term.
         fov: (H, W) bool at the camera's size, the scope's field of view: the depth
             term compares only the grid cells that lie wholly inside it (a real
-            scope's black corners carry no depth). None = the whole frame.
+            scope's black corners carry no depth; :func:`fov_cells`). None = the
+            whole frame. Cells whose observed depth is not finite (NaN: how a remote
+            caller marks the cells outside its field of view on the grid it sends)
+            are left out too (:meth:`observe`).
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics,
@@ -90,12 +114,7 @@ class FamCost:
             if fov.shape != (intrinsics.height, intrinsics.width):
                 raise ValueError(f"field of view is {fov.shape[1]}x{fov.shape[0]}, the "
                                  f"camera {intrinsics.width}x{intrinsics.height}")
-            h, w = self.renderer.shape
-            inside = cv2.resize(fov.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-            self.valid = np.asarray(inside >= 0.99)
-            if self.valid.sum() < 4:
-                raise ValueError("the field of view leaves fewer than 4 cells of the "
-                                 "depth grid")
+            self.valid = fov_cells(fov, self.renderer.shape)
 
     def observe(self, depth_full: NDArray[np.floating],
                 landmarks: Sequence[LandmarkDetection] = (),
@@ -104,11 +123,21 @@ class FamCost:
 
         Landmarks whose branch is not in the map, or has no landmark point, are
         dropped. With ``near``, the centerline term searches only the segments that
-        can be closest to poses within ``reach`` mm of it.
+        can be closest to poses within ``reach`` mm of it. Grid cells whose depth is
+        not finite are not compared (ValueError when fewer than
+        :data:`MIN_VALID_CELLS` are left).
         """
         h, w = self.renderer.shape
         small = np.asarray(cv2.resize(np.asarray(depth_full, dtype=np.float32), (w, h),
                                       interpolation=cv2.INTER_AREA), dtype=np.float32)
+        valid = self.valid
+        finite = np.isfinite(small)
+        if not finite.all():
+            valid = finite if valid is None else valid & finite
+            if valid.sum() < MIN_VALID_CELLS:
+                raise ValueError(f"the depth map has fewer than {MIN_VALID_CELLS} finite "
+                                 f"cells (inside the field of view) on the {w}x{h} grid")
+            small = np.where(finite, small, np.float32(1.0)).astype(np.float32)
         tree = self.amap.tree
         kept = tuple(d for d in landmarks if d.name in tree and tree[d.name].landmark is not None)
         segments = None
@@ -117,7 +146,7 @@ class FamCost:
             segments = tree.segments_near(near.position, 2.0 * reach + gap)
         points = np.array([tree[d.name].landmark for d in kept], dtype=np.float64).reshape(-1, 3)
         return FrameObservation(depth=small, landmarks=kept, landmark_points=points,
-                                segments=segments)
+                                segments=segments, valid=valid)
 
     def evaluate(self, rotations: FloatArray, positions: FloatArray,
                  observation: FrameObservation) -> CostBreakdown:
@@ -130,7 +159,7 @@ class FamCost:
         l_depth = zeros
         if w.depth != 0:
             l_depth = depth_term(observation.depth, self.renderer.render(rot, pos),
-                                 self.valid)
+                                 observation.valid)
         l_lmk = zeros
         if w.landmarks != 0 and observation.landmarks:
             l_lmk = landmark_term(rot, pos, self.intrinsics, observation.landmarks,

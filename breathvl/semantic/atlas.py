@@ -117,6 +117,10 @@ class AtlasSettings:
         landmark_max_distance, min_lumen_px: which visible branches are proposed as
             landmarks (the ground-truth labels use 60 mm and 3 px).
         threads: ray-casting threads at construction; ``None`` = one per CPU.
+        max_radius_px: the polar grid stays within this distance of the principal
+            point, px (``None``: the image's inscribed circle): a real scope's field
+            of view (:meth:`~breathvl.io.optics.ScopeOptics.fov_radius`), so that
+            neither the views nor the frame are sampled outside it.
     """
 
     spacing: float = 1.5
@@ -139,6 +143,7 @@ class AtlasSettings:
     landmark_max_distance: float = 60.0
     min_lumen_px: float = 3.0
     threads: int | None = None
+    max_radius_px: float | None = None
 
     @staticmethod
     def for_self_context() -> AtlasSettings:
@@ -212,7 +217,8 @@ class AtlasBackend:
             depth_response = getattr(depth_estimator, "response", Z_DEPTH_RESPONSE)
         self.depth_response = DepthResponse(*(float(v) for v in depth_response))
         self._rays, self._sample_maps = polar_grid(intrinsics, s.rings, s.angles,
-                                                   distorted=self._undistort)
+                                                   distorted=self._undistort,
+                                                   max_radius_px=s.max_radius_px)
         self._hops = hop_matrix(self.tree)
         rot, pos, branch, depth = view_poses(
             amap, spacing=s.spacing, min_per_branch=s.min_per_branch, lateral=s.lateral,

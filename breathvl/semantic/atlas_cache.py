@@ -29,7 +29,8 @@ FORMAT = 1
 RENDER_FIELDS = ("spacing", "min_per_branch", "lateral", "lateral_azimuths", "tilt_deg",
                  "tilt_azimuths", "rings", "angles", "max_depth_ratio")
 """The :class:`AtlasSettings` fields the rendered descriptors depend on (the view
-poses and the polar grid); the others (prior, temperature, thresholds, threads)
+poses and the polar grid; ``max_radius_px`` too, named only when set, so that the
+atlases cached before it existed keep their names); the others (prior, temperature, thresholds, threads)
 only change how a frame is matched, so e.g. ``for_self_context`` shares the views."""
 
 
@@ -42,7 +43,8 @@ def atlas_digest(intrinsics: Intrinsics, options: dict[str, Any]) -> str | None:
     settings = options.get("settings") or AtlasSettings()
     s = asdict(settings)
     doc = {"format": FORMAT, "camera": intrinsics.to_dict(),
-           "settings": {f: s[f] for f in RENDER_FIELDS},
+           "settings": {f: s[f] for f in RENDER_FIELDS}
+           | ({} if s["max_radius_px"] is None else {"max_radius_px": s["max_radius_px"]}),
            "undistort_depth": options.get("undistort_depth"),
            "depth_response": None if options.get("depth_response") is None
            else [float(v) for v in options["depth_response"]]}

@@ -111,15 +111,22 @@ def nearest_centerline(tree: CenterlineTree, points: FloatArray, step: float = 0
     return np.concatenate(branch)[j], np.concatenate(depth)[j]
 
 
-def polar_grid(intr: Intrinsics, rings: int, angles: int, distorted: bool
+def polar_grid(intr: Intrinsics, rings: int, angles: int, distorted: bool,
+               max_radius_px: float | None = None
                ) -> tuple[FloatArray, tuple[NDArray[np.float32], NDArray[np.float32]]]:
     """The polar grid of the descriptor about the principal point, inside the
-    inscribed circle of the image, ring-major (ring r, angle a at r * angles + a).
+    inscribed circle of the image (and within ``max_radius_px`` of the principal
+    point when given: a real scope's field of view), ring-major (ring r, angle a at
+    r * angles + a).
 
     Returns (D, 3) unit camera-frame rays (undistorted pinhole) and the OpenCV remap
     coordinates, two (rings, angles) float32, of where they land in the estimator's
     map: the distorted frame when ``distorted``, else the pinhole image."""
     radius = 0.95 * min(intr.cx, intr.width - intr.cx, intr.cy, intr.height - intr.cy)
+    if max_radius_px is not None:
+        if not max_radius_px > 0:
+            raise ValueError(f"max_radius_px must be > 0, got {max_radius_px}")
+        radius = min(radius, 0.95 * max_radius_px)
     r = radius * (np.arange(rings) + 0.5) / rings
     a = 2.0 * np.pi * np.arange(angles) / angles
     x = (r[:, None] * np.cos(a)[None, :]).ravel() / intr.fx

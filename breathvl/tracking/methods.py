@@ -16,10 +16,12 @@ describes it); ``navigator`` is the tracker we ship.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from breathvl.errors import BreathVLError
+from breathvl.geometry import Intrinsics
+from breathvl.io.optics import ScopeOptics
 from breathvl.registration.cost import CostWeights
 from breathvl.tracking.schedule import PAPER_SEMANTIC_LATENCY_S
 
@@ -91,4 +93,32 @@ def semantic_backend_options(backend: str, self_context: bool,
         from breathvl.semantic.atlas import AtlasSettings
 
         out["settings"] = AtlasSettings.for_self_context()
+    return out
+
+
+def scope_backend_options(backend: str, options: Mapping[str, Any], optics: ScopeOptics,
+                          camera: Intrinsics, working: Intrinsics) -> dict[str, Any]:
+    """``options`` (:func:`semantic_backend_options`) for a real scope's ``optics``,
+    defined on frames of ``camera``'s size, when the backend runs on ``working`` (the
+    camera at its working resolution): the ``atlas`` samples views and frames only
+    inside the field of view (``AtlasSettings.max_radius_px``) and reads the frame's
+    depth with the calibrated vignetting (unless ``options`` bring an estimator of
+    their own). Other backends get ``options`` as they are: they see the cropped
+    frame."""
+    out = dict(options)
+    if backend != "atlas":
+        return out
+    from breathvl.perception.depth import ShadingDepthEstimator
+    from breathvl.semantic.atlas import AtlasSettings
+
+    if optics.fov is not None and optics.fov.kind != "full":
+        radius = optics.fov_radius(camera.width, camera.height, (camera.cx, camera.cy))
+        if radius <= 0:
+            raise BreathVLError("the camera's principal point lies outside the scope's "
+                                "field of view (camera.json: K and optics.fov disagree)")
+        settings = out.get("settings") or AtlasSettings()
+        out["settings"] = replace(settings, max_radius_px=radius * working.width / camera.width)
+    if optics.vignetting is not None and out.get("depth_estimator") is None:
+        out["depth_estimator"] = ShadingDepthEstimator(
+            working, vignetting=optics.vignetting, vignetting_size=(camera.width, camera.height))
     return out

@@ -36,6 +36,7 @@ from breathvl.tracking.methods import (
     DEFAULT_METHOD,
     Method,
     get_method,
+    scope_backend_options,
     semantic_backend_options,
 )
 from breathvl.tracking.schedule import (
@@ -178,6 +179,9 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
 
         backend_options = semantic_backend_options(options.backend, method.self_context,
                                                    options.backend_options)
+        if optics is not None:
+            backend_options = scope_backend_options(options.backend, backend_options, optics,
+                                                    intrinsics, working)
         backend = WorkingBackend(make_backend(options.backend, amap, working,
                                               **backend_options), factor)
         schedule = semantic_schedule(backend, method, fps, options.live, options.every,

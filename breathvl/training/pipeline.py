@@ -32,8 +32,8 @@ from breathvl.errors import BreathVLError
 from breathvl.metrics.landmark_metrics import LandmarkCounts, match_landmarks
 from breathvl.perception.landmarks import decode_heatmaps
 from breathvl.perception.model_card import LandmarkOutputSpec, card_path
-from breathvl.sim.scope_variation import check_scope
-from breathvl.training.cases import CasePlan, default_plan, generate_all
+from breathvl.sim.scope_variation import UnknownScope
+from breathvl.training.cases import CasePlan, CaseSpec, default_plan, generate_all
 from breathvl.training.dataset import (
     INPUT_SIZE,
     OUTPUT_STRIDE,
@@ -77,7 +77,9 @@ class ModelsSettings:
             (``renderer``, the default and the shipped models: as rendered;
             ``varied``: each with its own scope look, for real bronchoscopes: on the
             SDU frames its depth agrees with shading and darkness on 30 of 30 frames
-            against 7 of 30, but on rendered cases it tracks worse, docs/real-scopes.md).
+            against 7 of 30, but on rendered cases it tracks worse, docs/real-scopes.md;
+            ``mixed``: ``varied`` and ``renderer`` in turn, also 30 of 30, and less
+            worse on rendered cases, :func:`scoped_plan`).
             The landmark validation cases and the held-out evaluation cases keep their
             own (the plan's ``renderer``).
     """
@@ -91,7 +93,7 @@ class ModelsSettings:
     train_scope: str = "renderer"
 
     def __post_init__(self) -> None:
-        check_scope(self.train_scope)
+        check_train_scope(self.train_scope)
 
     @classmethod
     def for_run(cls, real: bool = True, depth_epochs: int | None = None,
@@ -107,14 +109,35 @@ class ModelsSettings:
         return cfg
 
 
+TRAIN_SCOPES = ("renderer", "varied", "mixed")
+"""The values of ``ModelsSettings.train_scope``: a case ``scope`` (:data:`SCOPES`)
+for every training case, or ``mixed``: ``varied`` and ``renderer`` in turn."""
+
+
+def check_train_scope(train_scope: str) -> str:
+    """``train_scope`` if it is one of :data:`TRAIN_SCOPES`; raises UnknownScope."""
+    if train_scope not in TRAIN_SCOPES:
+        raise UnknownScope(f"train scope must be one of {', '.join(TRAIN_SCOPES)}, got "
+                           f"{train_scope!r}")
+    return train_scope
+
+
 def scoped_plan(plan: CasePlan, train_scope: str, val_every: int) -> CasePlan:
     """``plan`` with ``train_scope`` on the training cases trained on; the validation
     cases (every ``val_every``-th training case, as in :func:`build_models`) and the
-    evaluation cases are left as they are."""
-    check_scope(train_scope)
-    train = tuple(s if (i + 1) % val_every == 0 else replace(s, scope=train_scope)
-                  for i, s in enumerate(plan.train))
-    return CasePlan(train, plan.eval)
+    evaluation cases are left as they are. ``mixed`` gives the trained-on cases
+    ``varied`` and ``renderer`` in turn, starting with ``varied``."""
+    check_train_scope(train_scope)
+    train: list[CaseSpec] = []
+    k = 0  # trained-on cases so far
+    for i, s in enumerate(plan.train):
+        if (i + 1) % val_every == 0:
+            train.append(s)
+            continue
+        scope = train_scope if train_scope != "mixed" else ("varied", "renderer")[k % 2]
+        train.append(replace(s, scope=scope))
+        k += 1
+    return CasePlan(tuple(train), plan.eval)
 
 
 def _log(msg: str, progress: bool) -> None:

@@ -196,6 +196,79 @@ class CostWeights(_message.Message):
     barrier: float
     def __init__(self, depth: _Optional[float] = ..., landmarks: _Optional[float] = ..., centerline: _Optional[float] = ..., barrier: _Optional[float] = ...) -> None: ...
 
+class Vec2(_message.Message):
+    __slots__ = ("x", "y")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ...) -> None: ...
+
+class PixelRect(_message.Message):
+    __slots__ = ("x", "y", "width", "height")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    x: int
+    y: int
+    width: int
+    height: int
+    def __init__(self, x: _Optional[int] = ..., y: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+
+class ScopeOptics(_message.Message):
+    __slots__ = ("crop", "fov", "vignetting", "not_estimated")
+    class NotEstimatedEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    CROP_FIELD_NUMBER: _ClassVar[int]
+    FOV_FIELD_NUMBER: _ClassVar[int]
+    VIGNETTING_FIELD_NUMBER: _ClassVar[int]
+    NOT_ESTIMATED_FIELD_NUMBER: _ClassVar[int]
+    crop: PixelRect
+    fov: FieldOfView
+    vignetting: Vignetting
+    not_estimated: _containers.ScalarMap[str, str]
+    def __init__(self, crop: _Optional[_Union[PixelRect, _Mapping]] = ..., fov: _Optional[_Union[FieldOfView, _Mapping]] = ..., vignetting: _Optional[_Union[Vignetting, _Mapping]] = ..., not_estimated: _Optional[_Mapping[str, str]] = ...) -> None: ...
+
+class FieldOfView(_message.Message):
+    __slots__ = ("kind", "circle", "points", "mask_png")
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    CIRCLE_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    MASK_PNG_FIELD_NUMBER: _ClassVar[int]
+    kind: str
+    circle: FovCircle
+    points: _containers.RepeatedCompositeFieldContainer[Vec2]
+    mask_png: bytes
+    def __init__(self, kind: _Optional[str] = ..., circle: _Optional[_Union[FovCircle, _Mapping]] = ..., points: _Optional[_Iterable[_Union[Vec2, _Mapping]]] = ..., mask_png: _Optional[bytes] = ...) -> None: ...
+
+class FovCircle(_message.Message):
+    __slots__ = ("cx", "cy", "r")
+    CX_FIELD_NUMBER: _ClassVar[int]
+    CY_FIELD_NUMBER: _ClassVar[int]
+    R_FIELD_NUMBER: _ClassVar[int]
+    cx: float
+    cy: float
+    r: float
+    def __init__(self, cx: _Optional[float] = ..., cy: _Optional[float] = ..., r: _Optional[float] = ...) -> None: ...
+
+class Vignetting(_message.Message):
+    __slots__ = ("centre", "radii_px", "gain", "frames")
+    CENTRE_FIELD_NUMBER: _ClassVar[int]
+    RADII_PX_FIELD_NUMBER: _ClassVar[int]
+    GAIN_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    centre: Vec2
+    radii_px: _containers.RepeatedScalarFieldContainer[float]
+    gain: _containers.RepeatedScalarFieldContainer[float]
+    frames: int
+    def __init__(self, centre: _Optional[_Union[Vec2, _Mapping]] = ..., radii_px: _Optional[_Iterable[float]] = ..., gain: _Optional[_Iterable[float]] = ..., frames: _Optional[int] = ...) -> None: ...
+
 class MapRef(_message.Message):
     __slots__ = ("patient_id", "version")
     PATIENT_ID_FIELD_NUMBER: _ClassVar[int]

@@ -8,12 +8,18 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class PerceiveRequest(_message.Message):
-    __slots__ = ("image", "camera")
+    __slots__ = ("image", "camera", "optics", "optics_width", "optics_height")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     image: _common_pb2.Image
     camera: _common_pb2.CameraIntrinsics
-    def __init__(self, image: _Optional[_Union[_common_pb2.Image, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ...) -> None: ...
+    optics: _common_pb2.ScopeOptics
+    optics_width: int
+    optics_height: int
+    def __init__(self, image: _Optional[_Union[_common_pb2.Image, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., optics: _Optional[_Union[_common_pb2.ScopeOptics, _Mapping]] = ..., optics_width: _Optional[int] = ..., optics_height: _Optional[int] = ...) -> None: ...
 
 class PerceiveResponse(_message.Message):
     __slots__ = ("depth", "depth_response", "depth_backend", "lumens", "landmarks", "latency_ms")

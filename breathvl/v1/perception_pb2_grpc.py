@@ -46,7 +46,7 @@ class PerceptionServicer:
 
     def Perceive(self, request, context):
         """Errors: INVALID_ARGUMENT for an undecodable frame or one whose size is not the
-        camera's.
+        camera's, and for optics that are malformed or do not fit the camera.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -7,14 +7,20 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class PrepareRequest(_message.Message):
-    __slots__ = ("map", "camera", "self_context")
+    __slots__ = ("map", "camera", "self_context", "optics", "optics_width", "optics_height")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     SELF_CONTEXT_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     map: _common_pb2.MapRef
     camera: _common_pb2.CameraIntrinsics
     self_context: bool
-    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., self_context: _Optional[bool] = ...) -> None: ...
+    optics: _common_pb2.ScopeOptics
+    optics_width: int
+    optics_height: int
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., self_context: _Optional[bool] = ..., optics: _Optional[_Union[_common_pb2.ScopeOptics, _Mapping]] = ..., optics_width: _Optional[int] = ..., optics_height: _Optional[int] = ...) -> None: ...
 
 class PrepareResponse(_message.Message):
     __slots__ = ("backend", "build_ms")
@@ -25,7 +31,7 @@ class PrepareResponse(_message.Message):
     def __init__(self, backend: _Optional[str] = ..., build_ms: _Optional[float] = ...) -> None: ...
 
 class ProposeRequest(_message.Message):
-    __slots__ = ("map", "camera", "image", "frame", "context", "has_context", "self_context")
+    __slots__ = ("map", "camera", "image", "frame", "context", "has_context", "self_context", "optics", "optics_width", "optics_height")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
@@ -33,6 +39,9 @@ class ProposeRequest(_message.Message):
     CONTEXT_FIELD_NUMBER: _ClassVar[int]
     HAS_CONTEXT_FIELD_NUMBER: _ClassVar[int]
     SELF_CONTEXT_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     map: _common_pb2.MapRef
     camera: _common_pb2.CameraIntrinsics
     image: _common_pb2.Image
@@ -40,4 +49,7 @@ class ProposeRequest(_message.Message):
     context: _common_pb2.MotionContext
     has_context: bool
     self_context: bool
-    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., image: _Optional[_Union[_common_pb2.Image, _Mapping]] = ..., frame: _Optional[int] = ..., context: _Optional[_Union[_common_pb2.MotionContext, _Mapping]] = ..., has_context: _Optional[bool] = ..., self_context: _Optional[bool] = ...) -> None: ...
+    optics: _common_pb2.ScopeOptics
+    optics_width: int
+    optics_height: int
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., image: _Optional[_Union[_common_pb2.Image, _Mapping]] = ..., frame: _Optional[int] = ..., context: _Optional[_Union[_common_pb2.MotionContext, _Mapping]] = ..., has_context: _Optional[bool] = ..., self_context: _Optional[bool] = ..., optics: _Optional[_Union[_common_pb2.ScopeOptics, _Mapping]] = ..., optics_width: _Optional[int] = ..., optics_height: _Optional[int] = ...) -> None: ...

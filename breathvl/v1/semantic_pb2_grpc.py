@@ -59,8 +59,8 @@ class SemanticServicer:
         raise NotImplementedError('Method not implemented!')
 
     def Prepare(self, request, context):
-        """Build the backend for a map and camera ahead of the first frame (the embedded
-        atlas takes seconds per map). Same errors as Propose.
+        """Build the backend for a map, camera and optics ahead of the first frame (the
+        embedded atlas takes seconds per map). Same errors as Propose.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from breathvl.v1 import common_pb2 as breathvl_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x62reathvl/v1/tracking.proto\x12\x0b\x62reathvl.v1\x1a\x18\x62reathvl/v1/common.proto\"h\n\x0cTrackRequest\x12(\n\x04open\x18\x01 \x01(\x0b\x32\x18.breathvl.v1.OpenSessionH\x00\x12#\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x12.breathvl.v1.FrameH\x00\x42\t\n\x07request\"\xf3\x01\n\x0bOpenSession\x12\x12\n\npatient_id\x18\x01 \x01(\t\x12\x13\n\x0bmap_version\x18\x02 \x01(\r\x12-\n\x06\x63\x61mera\x18\x03 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12\x0b\n\x03\x66ps\x18\x04 \x01(\x01\x12\x0e\n\x06method\x18\x05 \x01(\t\x12,\n\x07options\x18\x06 \x01(\x0b\x32\x1b.breathvl.v1.SessionOptions\x12&\n\x05start\x18\x07 \x01(\x0b\x32\x17.breathvl.v1.TrackStart\x12\x19\n\x11resume_session_id\x18\x08 \x01(\t\"d\n\nTrackStart\x12*\n\x06\x62ranch\x18\x01 \x01(\x0b\x32\x18.breathvl.v1.BranchStartH\x00\x12!\n\x04pose\x18\x02 \x01(\x0b\x32\x11.breathvl.v1.PoseH\x00\x42\x07\n\x05start\"6\n\x0b\x42ranchStart\x12\x0e\n\x06\x62ranch\x18\x01 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x02 \x01(\x01\"\xe4\x01\n\x0eSessionOptions\x12\x19\n\x11semantic_schedule\x18\x01 \x01(\t\x12\x16\n\x0esemantic_every\x18\x02 \x01(\r\x12\x16\n\x0esemantic_delay\x18\x03 \x01(\r\x12\x11\n\toptimizer\x18\x04 \x01(\t\x12\x17\n\x0fmax_evaluations\x18\x05 \x01(\r\x12\x1a\n\x12max_pending_frames\x18\x06 \x01(\r\x12\x19\n\x11no_motion_context\x18\x07 \x01(\x08\x12\x14\n\x0c\x62\x61\x63kpressure\x18\x08 \x01(\t\x12\x0e\n\x06record\x18\t \x01(\x08\"L\n\x05\x46rame\x12!\n\x05image\x18\x01 \x01(\x0b\x32\x12.breathvl.v1.Image\x12\r\n\x05index\x18\x02 \x01(\x04\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\"\xcf\x01\n\rTrackResponse\x12\'\n\x04pose\x18\x01 \x01(\x0b\x32\x17.breathvl.v1.PoseUpdateH\x00\x12\x31\n\x08proposal\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.SemanticProposalH\x00\x12,\n\x06status\x18\x03 \x01(\x0b\x32\x1a.breathvl.v1.SessionStatusH\x00\x12(\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x17.breathvl.v1.FrameErrorH\x00\x42\n\n\x08response\"\xbe\x03\n\nPoseUpdate\x12\r\n\x05\x66rame\x18\x01 \x01(\x04\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12\x1f\n\x04pose\x18\x03 \x01(\x0b\x32\x11.breathvl.v1.Pose\x12\x0e\n\x06\x62ranch\x18\x04 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x05 \x01(\x01\x12\x16\n\x0esemantic_valid\x18\x06 \x01(\x08\x12\x0c\n\x04\x63ost\x18\x07 \x01(\x01\x12:\n\nlatency_ms\x18\x08 \x03(\x0b\x32&.breathvl.v1.PoseUpdate.LatencyMsEntry\x12\x0e\n\x06status\x18\t \x01(\t\x12(\n\tlandmarks\x18\n \x03(\x0b\x32\x15.breathvl.v1.Landmark\x12\x16\n\x0etracking_state\x18\x0b \x01(\t\x12\x17\n\nconfidence\x18\x0c \x01(\x01H\x00\x88\x01\x01\x12\x1f\n\x12position_spread_mm\x18\r \x01(\x01H\x01\x88\x01\x01\x1a\x30\n\x0eLatencyMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_confidenceB\x15\n\x13_position_spread_mm\"\xb7\x02\n\rSessionStatus\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05state\x18\x02 \x01(\t\x12\x1a\n\x12semantic_available\x18\x03 \x01(\x08\x12\x0f\n\x07message\x18\x04 \x01(\t\x12\x16\n\x0e\x66rames_tracked\x18\x05 \x01(\x04\x12\x16\n\x0e\x66rames_dropped\x18\x06 \x01(\x04\x12\x17\n\x0f\x66rames_rejected\x18\x07 \x01(\x04\x12\x11\n\tproposals\x18\x08 \x01(\x04\x12\x13\n\x0bmap_version\x18\t \x01(\r\x12\x0e\n\x06method\x18\n \x01(\t\x12\x17\n\nlast_frame\x18\x0b \x01(\x04H\x00\x88\x01\x01\x12\x17\n\x0fmap_orientation\x18\x0c \x01(\t\x12\x14\n\x0crecording_id\x18\r \x01(\tB\r\n\x0b_last_frame\":\n\nFrameError\x12\r\n\x05\x66rame\x18\x01 \x01(\x04\x12\x0c\n\x04\x63ode\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t2M\n\x07Tracker\x12\x42\n\x05Track\x12\x19.breathvl.v1.TrackRequest\x1a\x1a.breathvl.v1.TrackResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x62reathvl/v1/tracking.proto\x12\x0b\x62reathvl.v1\x1a\x18\x62reathvl/v1/common.proto\"h\n\x0cTrackRequest\x12(\n\x04open\x18\x01 \x01(\x0b\x32\x18.breathvl.v1.OpenSessionH\x00\x12#\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x12.breathvl.v1.FrameH\x00\x42\t\n\x07request\"\x9d\x02\n\x0bOpenSession\x12\x12\n\npatient_id\x18\x01 \x01(\t\x12\x13\n\x0bmap_version\x18\x02 \x01(\r\x12-\n\x06\x63\x61mera\x18\x03 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12\x0b\n\x03\x66ps\x18\x04 \x01(\x01\x12\x0e\n\x06method\x18\x05 \x01(\t\x12,\n\x07options\x18\x06 \x01(\x0b\x32\x1b.breathvl.v1.SessionOptions\x12&\n\x05start\x18\x07 \x01(\x0b\x32\x17.breathvl.v1.TrackStart\x12\x19\n\x11resume_session_id\x18\x08 \x01(\t\x12(\n\x06optics\x18\t \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\"d\n\nTrackStart\x12*\n\x06\x62ranch\x18\x01 \x01(\x0b\x32\x18.breathvl.v1.BranchStartH\x00\x12!\n\x04pose\x18\x02 \x01(\x0b\x32\x11.breathvl.v1.PoseH\x00\x42\x07\n\x05start\"6\n\x0b\x42ranchStart\x12\x0e\n\x06\x62ranch\x18\x01 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x02 \x01(\x01\"\xe4\x01\n\x0eSessionOptions\x12\x19\n\x11semantic_schedule\x18\x01 \x01(\t\x12\x16\n\x0esemantic_every\x18\x02 \x01(\r\x12\x16\n\x0esemantic_delay\x18\x03 \x01(\r\x12\x11\n\toptimizer\x18\x04 \x01(\t\x12\x17\n\x0fmax_evaluations\x18\x05 \x01(\r\x12\x1a\n\x12max_pending_frames\x18\x06 \x01(\r\x12\x19\n\x11no_motion_context\x18\x07 \x01(\x08\x12\x14\n\x0c\x62\x61\x63kpressure\x18\x08 \x01(\t\x12\x0e\n\x06record\x18\t \x01(\x08\"L\n\x05\x46rame\x12!\n\x05image\x18\x01 \x01(\x0b\x32\x12.breathvl.v1.Image\x12\r\n\x05index\x18\x02 \x01(\x04\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\"\xcf\x01\n\rTrackResponse\x12\'\n\x04pose\x18\x01 \x01(\x0b\x32\x17.breathvl.v1.PoseUpdateH\x00\x12\x31\n\x08proposal\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.SemanticProposalH\x00\x12,\n\x06status\x18\x03 \x01(\x0b\x32\x1a.breathvl.v1.SessionStatusH\x00\x12(\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x17.breathvl.v1.FrameErrorH\x00\x42\n\n\x08response\"\xbe\x03\n\nPoseUpdate\x12\r\n\x05\x66rame\x18\x01 \x01(\x04\x12\x11\n\ttimestamp\x18\x02 \x01(\x01\x12\x1f\n\x04pose\x18\x03 \x01(\x0b\x32\x11.breathvl.v1.Pose\x12\x0e\n\x06\x62ranch\x18\x04 \x01(\t\x12\x17\n\x0finsertion_depth\x18\x05 \x01(\x01\x12\x16\n\x0esemantic_valid\x18\x06 \x01(\x08\x12\x0c\n\x04\x63ost\x18\x07 \x01(\x01\x12:\n\nlatency_ms\x18\x08 \x03(\x0b\x32&.breathvl.v1.PoseUpdate.LatencyMsEntry\x12\x0e\n\x06status\x18\t \x01(\t\x12(\n\tlandmarks\x18\n \x03(\x0b\x32\x15.breathvl.v1.Landmark\x12\x16\n\x0etracking_state\x18\x0b \x01(\t\x12\x17\n\nconfidence\x18\x0c \x01(\x01H\x00\x88\x01\x01\x12\x1f\n\x12position_spread_mm\x18\r \x01(\x01H\x01\x88\x01\x01\x1a\x30\n\x0eLatencyMsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x42\r\n\x0b_confidenceB\x15\n\x13_position_spread_mm\"\xb7\x02\n\rSessionStatus\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05state\x18\x02 \x01(\t\x12\x1a\n\x12semantic_available\x18\x03 \x01(\x08\x12\x0f\n\x07message\x18\x04 \x01(\t\x12\x16\n\x0e\x66rames_tracked\x18\x05 \x01(\x04\x12\x16\n\x0e\x66rames_dropped\x18\x06 \x01(\x04\x12\x17\n\x0f\x66rames_rejected\x18\x07 \x01(\x04\x12\x11\n\tproposals\x18\x08 \x01(\x04\x12\x13\n\x0bmap_version\x18\t \x01(\r\x12\x0e\n\x06method\x18\n \x01(\t\x12\x17\n\nlast_frame\x18\x0b \x01(\x04H\x00\x88\x01\x01\x12\x17\n\x0fmap_orientation\x18\x0c \x01(\t\x12\x14\n\x0crecording_id\x18\r \x01(\tB\r\n\x0b_last_frame\":\n\nFrameError\x12\r\n\x05\x66rame\x18\x01 \x01(\x04\x12\x0c\n\x04\x63ode\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t2M\n\x07Tracker\x12\x42\n\x05Track\x12\x19.breathvl.v1.TrackRequest\x1a\x1a.breathvl.v1.TrackResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,25 +37,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_TRACKREQUEST']._serialized_start=69
   _globals['_TRACKREQUEST']._serialized_end=173
   _globals['_OPENSESSION']._serialized_start=176
-  _globals['_OPENSESSION']._serialized_end=419
-  _globals['_TRACKSTART']._serialized_start=421
-  _globals['_TRACKSTART']._serialized_end=521
-  _globals['_BRANCHSTART']._serialized_start=523
-  _globals['_BRANCHSTART']._serialized_end=577
-  _globals['_SESSIONOPTIONS']._serialized_start=580
-  _globals['_SESSIONOPTIONS']._serialized_end=808
-  _globals['_FRAME']._serialized_start=810
-  _globals['_FRAME']._serialized_end=886
-  _globals['_TRACKRESPONSE']._serialized_start=889
-  _globals['_TRACKRESPONSE']._serialized_end=1096
-  _globals['_POSEUPDATE']._serialized_start=1099
-  _globals['_POSEUPDATE']._serialized_end=1545
-  _globals['_POSEUPDATE_LATENCYMSENTRY']._serialized_start=1459
-  _globals['_POSEUPDATE_LATENCYMSENTRY']._serialized_end=1507
-  _globals['_SESSIONSTATUS']._serialized_start=1548
-  _globals['_SESSIONSTATUS']._serialized_end=1859
-  _globals['_FRAMEERROR']._serialized_start=1861
-  _globals['_FRAMEERROR']._serialized_end=1919
-  _globals['_TRACKER']._serialized_start=1921
-  _globals['_TRACKER']._serialized_end=1998
+  _globals['_OPENSESSION']._serialized_end=461
+  _globals['_TRACKSTART']._serialized_start=463
+  _globals['_TRACKSTART']._serialized_end=563
+  _globals['_BRANCHSTART']._serialized_start=565
+  _globals['_BRANCHSTART']._serialized_end=619
+  _globals['_SESSIONOPTIONS']._serialized_start=622
+  _globals['_SESSIONOPTIONS']._serialized_end=850
+  _globals['_FRAME']._serialized_start=852
+  _globals['_FRAME']._serialized_end=928
+  _globals['_TRACKRESPONSE']._serialized_start=931
+  _globals['_TRACKRESPONSE']._serialized_end=1138
+  _globals['_POSEUPDATE']._serialized_start=1141
+  _globals['_POSEUPDATE']._serialized_end=1587
+  _globals['_POSEUPDATE_LATENCYMSENTRY']._serialized_start=1501
+  _globals['_POSEUPDATE_LATENCYMSENTRY']._serialized_end=1549
+  _globals['_SESSIONSTATUS']._serialized_start=1590
+  _globals['_SESSIONSTATUS']._serialized_end=1901
+  _globals['_FRAMEERROR']._serialized_start=1903
+  _globals['_FRAMEERROR']._serialized_end=1961
+  _globals['_TRACKER']._serialized_start=1963
+  _globals['_TRACKER']._serialized_end=2040
 # @@protoc_insertion_point(module_scope)

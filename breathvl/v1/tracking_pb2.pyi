@@ -16,7 +16,7 @@ class TrackRequest(_message.Message):
     def __init__(self, open: _Optional[_Union[OpenSession, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ...) -> None: ...
 
 class OpenSession(_message.Message):
-    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options", "start", "resume_session_id")
+    __slots__ = ("patient_id", "map_version", "camera", "fps", "method", "options", "start", "resume_session_id", "optics")
     PATIENT_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -25,6 +25,7 @@ class OpenSession(_message.Message):
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
     RESUME_SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    OPTICS_FIELD_NUMBER: _ClassVar[int]
     patient_id: str
     map_version: int
     camera: _common_pb2.CameraIntrinsics
@@ -33,7 +34,8 @@ class OpenSession(_message.Message):
     options: SessionOptions
     start: TrackStart
     resume_session_id: str
-    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., start: _Optional[_Union[TrackStart, _Mapping]] = ..., resume_session_id: _Optional[str] = ...) -> None: ...
+    optics: _common_pb2.ScopeOptics
+    def __init__(self, patient_id: _Optional[str] = ..., map_version: _Optional[int] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., fps: _Optional[float] = ..., method: _Optional[str] = ..., options: _Optional[_Union[SessionOptions, _Mapping]] = ..., start: _Optional[_Union[TrackStart, _Mapping]] = ..., resume_session_id: _Optional[str] = ..., optics: _Optional[_Union[_common_pb2.ScopeOptics, _Mapping]] = ...) -> None: ...
 
 class TrackStart(_message.Message):
     __slots__ = ("branch", "pose")

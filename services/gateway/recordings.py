@@ -23,6 +23,7 @@ import shutil
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -31,7 +32,7 @@ from google.protobuf import json_format
 from breathvl import wire
 from breathvl.airway.io import save_map
 from breathvl.airway.map import AirwayMap
-from breathvl.io.case import FrameEstimate, LandmarkModel, write_camera
+from breathvl.io.case import FrameEstimate, LandmarkModel, write_scope
 from breathvl.io.recording import (
     APPENDED_FILES,
     CAMERA_JSON,
@@ -164,6 +165,11 @@ class Recording:
         rid = uuid.uuid4().hex
         folder = root / rid
         k = wire.intrinsics_from_proto(open_msg.camera)
+        # a real scope's optics, less the crop: video.mp4 holds the cropped frames
+        optics = None
+        if open_msg.HasField("optics"):
+            optics = replace(wire.optics_from_proto(open_msg.optics, k.width, k.height),
+                             crop=None)
         info = RecordingInfo(
             recording_id=rid, session_id=session_id, patient_id=patient_id,
             map_version=version, method=method, schedule=schedule, fps=float(open_msg.fps),
@@ -172,7 +178,7 @@ class Recording:
         try:
             folder.mkdir(parents=True)
             save_map(folder, amap)
-            write_camera(folder / CAMERA_JSON, k, open_msg.fps)
+            write_scope(folder / CAMERA_JSON, k, open_msg.fps, optics)
             (folder / POSES_TUM).write_text(TUM_HEADER + "\n")
             write_recording_info(folder, info)
             rec = cls(folder, info, quota, {POSES_TUM: (folder / POSES_TUM).stat().st_size})
@@ -322,10 +328,30 @@ def _why(e: OSError) -> str:
     return f"writing failed ({e.strerror or e})"
 
 
+def recorded_crop(folder: Path) -> tuple[int, int, int, int] | None:
+    """The crop of the recorded session's optics (``recording.json``'s ``open``),
+    None without one."""
+    try:
+        opened = json_format.ParseDict(read_recording_info(folder).open,
+                                       tracking_pb2.OpenSession(), ignore_unknown_fields=True)
+    except json_format.ParseError as e:
+        raise InvalidRecording(f"{folder}: recording.json's open is not an OpenSession "
+                               f"({e})") from None
+    if not opened.optics.HasField("crop"):
+        return None
+    c = opened.optics.crop
+    return int(c.x), int(c.y), int(c.width), int(c.height)
+
+
 def build_video(folder: Path) -> int:
-    """Build ``video.mp4`` from ``frames.bin`` (the client's frames decoded)."""
+    """Build ``video.mp4`` from ``frames.bin`` (the client's frames decoded; cropped
+    to the session's ``optics.crop`` when it had one, as the gateway tracked them:
+    camera.json's optics have no crop then)."""
+    crop = recorded_crop(folder)
 
     def decode(f: tracking_pb2.Frame, width: int, height: int) -> Any:
+        if crop is not None:
+            return wire.decode_image_cropped(f.image, crop)
         return wire.decode_image(f.image, width, height)
 
     return write_recording_video(folder, decode)

@@ -24,6 +24,7 @@ from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
+from breathvl.io.optics import ScopeOptics
 from breathvl.registration.options import (
     DEFAULT_REGISTRATION,
     OPTIMIZER_NAMES,
@@ -52,6 +53,7 @@ from services.gateway.stages import (
     RemoteRegistrar,
     RemoteSemanticBackend,
     WorkingFrames,
+    scope_optics_fields,
 )
 
 SCHEDULES = ("live", "replay")
@@ -91,17 +93,20 @@ class Downstream:
         return self.maps.get((patient_id, version), lambda: self.store.get(patient_id, version)[0])
 
     def prepare(self, map_ref: common_pb2.MapRef, camera: common_pb2.CameraIntrinsics,
-                registers: bool, semantic: bool, self_context: bool) -> None:
+                registers: bool, semantic: bool, self_context: bool,
+                optics: common_pb2.ScopeOptics | None = None) -> None:
         """Ask the services to load the map and build the backend now, without
         waiting: the first frames then need not wait for it. A failure here shows
         on the first frame's own call."""
         if registers:
             registration_pb2_grpc.RegistrationStub(self.registration).Prepare.future(
                 map_ref, timeout=120)
-        if semantic:  # the camera the session's semantic calls send (the working one)
+        if semantic:  # the camera (and optics) the session's semantic calls send
             semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
                 semantic_pb2.PrepareRequest(map=map_ref, camera=WorkingFrames(camera).camera,
-                                            self_context=self_context), timeout=120)
+                                            self_context=self_context,
+                                            **scope_optics_fields(camera, optics)),
+                timeout=120)
 
     def close(self) -> None:
         for ch in (self.perception, self.registration, self.vlm):
@@ -124,6 +129,7 @@ class Session:
     tracker: Tracker
     perception: PerceptionAhead
     semantic: RemoteSemanticBackend | None
+    optics: ScopeOptics | None = None  # a real scope's: frames are cropped to optics.crop
     frames_tracked: int = 0
     frames_dropped: int = 0
     frames_rejected: int = 0
@@ -252,6 +258,20 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
     if method.navigates and msg.options.max_evaluations:
         options = replace(options, tracker=replace(options.tracker, navigator=replace(
             options.tracker.navigator, max_evaluations=msg.options.max_evaluations)))
+    optics = None
+    inside = None  # the field of view at the camera's size
+    if msg.HasField("optics"):
+        try:
+            optics = wire.optics_from_proto(msg.optics, k.width, k.height)
+        except ValueError as e:
+            raise InvalidSession(str(e)) from None
+        inside = optics.fov_mask(k.width, k.height)
+        if method.semantic and not inside[min(int(k.cy), k.height - 1),
+                                          min(int(k.cx), k.width - 1)]:
+            # the atlas samples the field of view about the principal point
+            raise InvalidSession("optics.fov: the camera's principal point lies outside "
+                                 "the scope's field of view (camera and optics.fov "
+                                 "disagree)")
     start = None
     if msg.HasField("start"):
         try:
@@ -269,32 +289,41 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
     camera = wire.intrinsics_to_proto(k)
+    optics_msg = None if optics is None else wire.optics_to_proto(optics, k.width, k.height)
     registrar = None
     if method.registers:
         weights, registration = registration_for(method, options.tracker)
-        registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
-                                    settings.stage_timeout_s, registration)
+        try:
+            registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
+                                        settings.stage_timeout_s, registration, fov=inside)
+        except ValueError as e:  # a field of view that leaves too few grid cells
+            raise InvalidSession(f"optics.fov: {e}") from None
     semantic = None
     loop = None
     if method.semantic:
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
-                                         self_context=method.self_context)
+                                         self_context=method.self_context, optics=optics_msg)
         # replay: the vlm service answers while the next frames are tracked
         loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
                                  every=options.every, delay=options.delay, overlap=True)
     downstream.prepare(map_ref, camera, registers=method.registers,
-                       semantic=method.semantic, self_context=method.self_context)
+                       semantic=method.semantic, self_context=method.self_context,
+                       optics=optics_msg)
+    # a real scope's optics (as build_tracker applies them): the perception and vlm
+    # services build the stages for them; the registrar sends the depth grid with the
+    # cells outside the field of view as NaN
     perception = PerceptionAhead(
-        RemotePerception(downstream.perception, camera, settings.stage_timeout_s),
+        RemotePerception(downstream.perception, camera, settings.stage_timeout_s,
+                         optics=optics_msg),
         limit=options.max_pending)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
     return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,
                    method=method, intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,
-                   tracker=tracker, perception=perception, semantic=semantic, opened_with=msg.SerializeToString(),
-                   lease=CheckpointStore.new_lease())
+                   tracker=tracker, perception=perception, semantic=semantic, optics=optics,
+                   opened_with=msg.SerializeToString(), lease=CheckpointStore.new_lease())
 
 
 def _differing_fields(resume: tracking_pb2.OpenSession,

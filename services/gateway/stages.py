@@ -40,6 +40,7 @@ from breathvl.perception.working import (
     working_intrinsics,
 )
 from breathvl.registration.cost import CostWeights
+from breathvl.registration.fam import fov_cells
 from breathvl.registration.optimizer import optimizer_for
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.stage import (
@@ -99,22 +100,40 @@ class WorkingFrames:
         return wire.encode_image(small, "raw")
 
 
+def scope_optics_fields(camera: common_pb2.CameraIntrinsics,
+                        optics: common_pb2.ScopeOptics | None) -> dict[str, Any]:
+    """The ``optics``, ``optics_width`` and ``optics_height`` fields of a perception
+    or vlm request for a real scope's optics of ``camera``'s (cropped) frames, which
+    are sent cropped (the crop left out) and reduced to the working camera; none
+    without optics."""
+    if optics is None:
+        return {}
+    msg = common_pb2.ScopeOptics()
+    msg.CopyFrom(optics)
+    msg.ClearField("crop")
+    return {"optics": msg, "optics_width": camera.width, "optics_height": camera.height}
+
+
 class RemotePerception:
     """Perception by the perception service, at the working resolution: the frame
     goes reduced, as raw RGB; lumens and landmarks come back in working pixels and
-    are returned in frame pixels, the depth map at the working size."""
+    are returned in frame pixels, the depth map at the working size. With a real
+    scope's ``optics`` (of the camera's, the cropped, frames: the frames given here
+    are cropped already) the service applies them (``PerceiveRequest.optics``, with
+    the camera's size as ``optics_width`` x ``optics_height``)."""
 
     def __init__(self, channel: grpc.Channel, camera: common_pb2.CameraIntrinsics,
-                 timeout: float) -> None:
+                 timeout: float, optics: common_pb2.ScopeOptics | None = None) -> None:
         self.stub = perception_pb2_grpc.PerceptionStub(channel)
         self.working = WorkingFrames(camera)
         self.timeout = timeout
         self.backend = ""
+        self.optics = scope_optics_fields(camera, optics)
 
     def perceive(self, frame: NDArray[np.uint8]) -> Percept:
         f = self.working.factor
         request = perception_pb2.PerceiveRequest(image=self.working.image(frame),
-                                                 camera=self.working.camera)
+                                                 camera=self.working.camera, **self.optics)
         try:
             res = self.stub.Perceive(request, timeout=self.timeout, wait_for_ready=True)
         except grpc.RpcError as e:
@@ -176,11 +195,17 @@ class RemoteRegistrar:
 
     The depth map goes as the grid the registrar samples (:func:`depth_grid` at
     ``render_width``: the same resampling the registrar does itself, so the same
-    result), not at the frame's size."""
+    result), not at the frame's size. With a real scope's field of view ``fov``
+    ((H, W) bool at the camera's size) the grid's cells that do not lie wholly
+    inside it (:func:`~breathvl.registration.fam.fov_cells`) go as NaN, which the
+    service leaves out of the depth term: the comparison of
+    :class:`~breathvl.registration.stage.LocalRegistrar` with ``fov``. ValueError
+    when the field of view leaves fewer than 4 cells of the grid."""
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
                  camera: common_pb2.CameraIntrinsics, weights: CostWeights, timeout: float,
-                 options: RegistrationOptions = DEFAULT_REGISTRATION) -> None:
+                 options: RegistrationOptions = DEFAULT_REGISTRATION,
+                 fov: NDArray[np.bool_] | None = None) -> None:
         self.stub = registration_pb2_grpc.RegistrationStub(channel)
         self.map_ref = map_ref
         self.camera = camera
@@ -189,6 +214,7 @@ class RemoteRegistrar:
         self.options = options
         self.render_width = options.render_width
         self.grid = grid_shape(wire.intrinsics_from_proto(camera), self.render_width)
+        self.outside = None if fov is None else ~fov_cells(fov, self.grid)
         self.optimizer = options.optimizer
         self.max_evaluations = options.max_evaluations
         self.reorient_rolls = options.registrar_rolls
@@ -198,6 +224,13 @@ class RemoteRegistrar:
     @property
     def reach(self) -> float:
         return self._reach
+
+    def _grid(self, depth: NDArray[np.floating]) -> common_pb2.DepthMap:
+        """The depth map as the grid sent, NaN outside the field of view."""
+        grid = depth_grid(depth, self.grid)
+        if self.outside is not None and self.outside.any():
+            grid = np.where(self.outside, np.float32(np.nan), grid).astype(np.float32)
+        return wire.depth_to_proto(grid)
 
     def _call(self, rpc: Any, request: Any) -> Any:
         """``rpc(request)``, waiting up to ``timeout`` s for the service. Any failure
@@ -216,7 +249,7 @@ class RemoteRegistrar:
                  reorient: bool) -> Registered:
         request = registration_pb2.RegisterRequest(
             map=self.map_ref, camera=self.camera,
-            depth=wire.depth_to_proto(depth_grid(depth, self.grid)),
+            depth=self._grid(depth),
             depth_response=wire.response_to_proto(response),
             landmarks=[wire.landmark_to_proto(d) for d in landmarks],
             initial=wire.pose_to_proto(start), reorient=reorient, weights=self.weights,
@@ -236,7 +269,7 @@ class RemoteRegistrar:
         StageUnavailable when it does not answer or refuses the call."""
         request = registration_pb2.RegisterHypothesesRequest(
             map=self.map_ref, camera=self.camera,
-            depth=wire.depth_to_proto(depth_grid(depth, self.grid)),
+            depth=self._grid(depth),
             depth_response=wire.response_to_proto(response),
             landmarks=[wire.landmark_to_proto(d) for d in landmarks],
             poses=wire.poses_to_proto(poses),
@@ -258,19 +291,22 @@ class RemoteSemanticBackend:
     Frames go at the working resolution with the working camera (the service's
     backend is built for that camera; at the bench's 200×200 both are the frame's);
     the proposed landmarks come back in frame pixels, as the library's
-    :class:`~breathvl.semantic.working.WorkingBackend` gives them."""
+    :class:`~breathvl.semantic.working.WorkingBackend` gives them. A real scope's
+    ``optics`` go with every request (:func:`scope_optics_fields`)."""
 
     name = "vlm-service"
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
                  camera: common_pb2.CameraIntrinsics, timeout: float,
-                 self_context: bool = False) -> None:
+                 self_context: bool = False,
+                 optics: common_pb2.ScopeOptics | None = None) -> None:
         self.stub = semantic_pb2_grpc.SemanticStub(channel)
         self.map_ref = map_ref
         self.working = WorkingFrames(camera)
         self.camera = self.working.camera
         self.timeout = timeout
         self.self_context = self_context
+        self.optics = scope_optics_fields(camera, optics)
         self._lock = threading.Lock()
         self._available = True
         self._message = ""
@@ -291,7 +327,7 @@ class RemoteSemanticBackend:
             map=self.map_ref, camera=self.camera, image=self.working.image(frame),
             frame=frame_index, has_context=context is not None,
             context=wire.context_to_proto(context or MotionContext()),
-            self_context=self.self_context)
+            self_context=self.self_context, **self.optics)
         try:
             res = self.stub.Propose(request, timeout=self.timeout)
         except grpc.RpcError as e:

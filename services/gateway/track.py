@@ -127,12 +127,15 @@ def decode_ahead(session: Session, msg: tracking_pb2.Frame) -> Decoded:
     of the cost), and, for a method that registers, start its perception
     (:class:`~services.gateway.stages.PerceptionAhead`); the frame's BadFrame when it
     cannot be decoded. A frame whose index does not follow the last tracked one is
-    not perceived ahead (it is refused when its turn comes)."""
+    not perceived ahead (it is refused when its turn comes). With a real scope's
+    optics the frame is cropped to ``optics.crop`` (in the pixels of the frame as
+    sent) on the way (:func:`~breathvl.wire.decode_image_cropped`)."""
     k = session.intrinsics
+    crop = session.optics.crop if session.optics is not None else None
     try:
         # straight to the working size: the perception and vlm services are sent it
         decoded = wire.frame_from_proto(msg, k.width, k.height,
-                                        working_factor(k.width, k.height))
+                                        working_factor(k.width, k.height), crop=crop)
     except BadFrame as e:
         return e
     last = session.last_index

@@ -1,8 +1,8 @@
 """The vlm (semantic) service: a thin gRPC adapter over a semantic backend.
 
 The backend is chosen by configuration (``BREATHVL_SEMANTIC_BACKEND``, default the
-embedded ``atlas``); one backend per (map version, camera, context source), built
-on first use from the map in Redis and kept in an LRU. The atlas's rendered views
+embedded ``atlas``); one backend per (map version, camera, context source, a real
+scope's optics), built on first use from the map in Redis and kept in an LRU. The atlas's rendered views
 (seconds per map and camera) come from the map's cache in Redis, rendered when the
 map was stored (:mod:`services.common.map_caches`), or are rendered here on a miss
 and stored there. With ``openai`` every patient's backend shares one
@@ -24,6 +24,7 @@ import redis
 
 from breathvl import wire
 from breathvl.airway.map import AirwayMap
+from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
 from breathvl.semantic.atlas import AtlasBackend, AtlasSettings
 from breathvl.semantic.atlas_cache import (
@@ -37,7 +38,7 @@ from breathvl.semantic.backend import (
     backend_names,
     make_backend,
 )
-from breathvl.tracking.methods import semantic_backend_options
+from breathvl.tracking.methods import scope_backend_options, semantic_backend_options
 from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
@@ -87,14 +88,31 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
                                                          "prompt": self._client.prompt.version})
             return self._client
 
-    def _backend(self, patient_id: str, version: int, k: Intrinsics, self_context: bool
-                 ) -> SemanticBackend:
+    def _backend(self, patient_id: str, version: int, k: Intrinsics, self_context: bool,
+                 request: semantic_pb2.PrepareRequest | semantic_pb2.ProposeRequest | None
+                 = None) -> SemanticBackend:
+        """The backend for the map version, camera ``k``, context source and, when
+        ``request`` has them, a real scope's optics (applied as ``breathvl track``
+        applies them: :func:`~breathvl.tracking.methods.scope_backend_options`;
+        ValueError naming the field for optics that are malformed or do not fit)."""
         name = self.settings.semantic_backend
+        optics_key: tuple[object, ...] = ()
+        full = k
+        if request is not None and request.HasField("optics"):
+            full, _ = wire.optics_camera(k, request.optics_width, request.optics_height)
+            optics_key = (full, request.optics.SerializeToString(deterministic=True))
 
         def build() -> SemanticBackend:
             t0 = time.perf_counter()
-            amap, _ = self.store.get(patient_id, version)
             options = semantic_backend_options(name, self_context)
+            if optics_key:
+                assert request is not None
+                optics = wire.optics_from_proto(request.optics, full.width, full.height)
+                try:
+                    options = scope_backend_options(name, options, optics, full, k)
+                except BreathVLError as e:
+                    raise ValueError(f"optics: {e}") from None
+            amap, _ = self.store.get(patient_id, version)
             cached = False
             if name == "openai":
                 options["client"] = self.openai_client()
@@ -107,7 +125,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
                                              "build_ms": round((time.perf_counter() - t0) * 1e3)})
             return backend
 
-        return self.backends.get((patient_id, version, k, self_context), build)
+        return self.backends.get((patient_id, version, k, self_context, *optics_key), build)
 
     def _atlas(self, patient_id: str, version: int, amap: AirwayMap, k: Intrinsics,
                options: dict[str, Any]) -> tuple[SemanticBackend, bool]:
@@ -146,7 +164,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
             version = self.store.resolve(patient_id, request.map.version)
             before = len(self.backends)
             self._backend(patient_id, version, wire.intrinsics_from_proto(request.camera),
-                          request.self_context)
+                          request.self_context, request)
         except Exception as e:
             abort_for(context, e, SERVICE, "semantic", log)
         built = len(self.backends) != before
@@ -161,7 +179,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
             patient_id = check_patient_id(request.map.patient_id)
             version = self.versions.resolve(patient_id, request.map.version)
             k = wire.intrinsics_from_proto(request.camera)
-            backend = self._backend(patient_id, version, k, request.self_context)
+            backend = self._backend(patient_id, version, k, request.self_context, request)
             frame = wire.decode_image(request.image)
             if frame.shape[:2] != (k.height, k.width):
                 raise ValueError(f"frame is {frame.shape[1]}x{frame.shape[0]}, the camera is "

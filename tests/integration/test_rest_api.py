@@ -531,3 +531,54 @@ def test_a_camera_matrix_that_is_not_3x3_finite_is_422_not_500(
         "video": ("video.mp4", b"x"), "camera": ("camera.json", camera)})
     assert r.status_code == 422 and "finite" in r.json()["detail"], r.text
     assert job_folders(data_dir) == before
+
+
+def test_a_job_with_scope_optics_takes_the_mask_upload_and_checks_the_crop(
+        client: TestClient, pid: str, y_files: tuple[Path, Path], data_dir: Path,
+        tmp_path: Path) -> None:
+    """camera.json's optics go to the job's case folder: a mask field of view needs
+    its image (``fov_mask``, stored as fov.png; the path camera.json named is never
+    read), the video's frames must contain the crop."""
+    import cv2
+
+    from breathvl.io.case import read_scope
+    from breathvl.io.video import write_video
+
+    assert upload(client, pid, *y_files).status_code == 201
+    camera = {"K": [[30.0, 0, 16.0], [0, 30.0, 12.0], [0, 0, 1]], "width": 32, "height": 24,
+              "fps": 10, "optics": {"crop": [6, 4, 32, 24],
+                                    "fov": {"kind": "mask", "file": "/etc/hostname"}}}
+    mask = np.zeros((24, 32), np.uint8)
+    mask[2:22, 3:29] = 255
+    ok_png = cv2.imencode(".png", mask)[1].tobytes()
+    small_png = cv2.imencode(".png", mask[:10, :10])[1].tobytes()
+    videos = {}
+    for name, (w, h) in {"recorded": (44, 30), "cropped": (32, 24)}.items():
+        videos[name] = tmp_path / f"{name}.mp4"
+        write_video(videos[name], [np.full((h, w, 3), 80 + 20 * i, np.uint8) for i in range(3)],
+                    10.0, w, h)
+
+    def job(video: str, fov_mask: bytes | None, cam: dict[str, Any] = camera) -> Any:
+        files: dict[str, Any] = {"video": ("video.mp4", videos[video].read_bytes()),
+                                 "camera": ("camera.json", json.dumps(cam).encode())}
+        if fov_mask is not None:
+            files["fov_mask"] = ("fov.png", fov_mask)
+        return client.post("/v1/jobs", headers=AUTH, data={"patient_id": pid}, files=files)
+
+    before = job_folders(data_dir)
+    no_mask = {**camera, "optics": {"crop": [6, 4, 32, 24]}}
+    for r, words in ((job("recorded", None), "upload its image as fov_mask"),
+                     (job("recorded", small_png), "is 10x10 px, the frame 32x24"),
+                     (job("recorded", ok_png, no_mask), "have no mask field of view"),
+                     (job("cropped", ok_png), "do not contain camera.json's optics crop")):
+        assert r.status_code == 422, r.text
+        assert words in r.json()["detail"]
+        assert "/etc/hostname" not in r.text
+    assert job_folders(data_dir) == before
+    r = job("recorded", ok_png)
+    assert r.status_code == 202, r.text
+    case = JobPaths.of(data_dir, r.json()["job_id"]).case
+    k, _, optics = read_scope(case / "camera.json")
+    assert optics is not None and optics.crop == (6, 4, 32, 24)
+    assert optics.fov is not None and optics.fov.mask_file == case / "fov.png"
+    np.testing.assert_array_equal(optics.fov_mask(k.width, k.height), mask > 0)

@@ -242,3 +242,65 @@ def test_atlas_on_the_y_airway_needs_the_context_to_tell_left_from_right(
             right, left = post[tree.index("RMB")], post[tree.index("LMB")]
             assert right + left > 0.75
             assert abs(right - left) < 0.2 * (right + left)
+
+
+def test_a_field_of_view_keeps_the_atlas_samples_inside_it(small_map: AirwayMap) -> None:
+    """With a real scope's circular field of view (radius 60 px about the principal
+    point of a 200 px camera), the polar grid stays inside it: a depth map that
+    differs only outside the circle gives the same frame samples."""
+    from breathvl.io.optics import FieldOfView, ScopeOptics
+    from breathvl.semantic.atlas import AtlasSettings
+    from breathvl.tracking.methods import scope_backend_options
+
+    k = Intrinsics.default_bronchoscope()
+    optics = ScopeOptics(fov=FieldOfView("circle", circle=(k.cx, k.cy, 60.0)))
+    base = AtlasSettings(frame_blur_px=0.0, spacing=10.0, lateral=(), tilt_azimuths=0)
+    opts = scope_backend_options("atlas", {"settings": base}, optics, k, k)
+    assert opts["settings"].max_radius_px == pytest.approx(60.0, abs=1.0)
+    assert "depth_estimator" not in opts  # no vignetting calibrated: the atlas's own
+
+    class Depth:
+        name = "fixed"
+        depth = np.ones((200, 200), np.float32)
+
+        def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+            return self.depth
+
+    est = Depth()
+    atlas = AtlasBackend(small_map, k, depth_estimator=est, settings=opts["settings"])
+    whole = AtlasBackend(small_map, k, depth_estimator=est, settings=base)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    yy, xx = np.mgrid[0:200, 0:200]
+    outside = np.hypot(xx + 0.5 - k.cx, yy + 0.5 - k.cy) > 60.0
+    first = atlas.frame_samples(frame).copy()
+    first_whole = whole.frame_samples(frame).copy()
+    est.depth = np.where(outside, 50.0, 1.0).astype(np.float32)
+    np.testing.assert_array_equal(atlas.frame_samples(frame), first)
+    assert not np.array_equal(whole.frame_samples(frame), first_whole)  # it looked there
+    r = np.hypot(atlas._rays[:, 0] / atlas._rays[:, 2] * k.fx,
+                 atlas._rays[:, 1] / atlas._rays[:, 2] * k.fy)
+    assert r.max() < 60.0
+
+
+def test_scope_options_scale_to_the_working_camera_and_bring_the_vignetting() -> None:
+    from breathvl.errors import BreathVLError
+    from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
+    from breathvl.perception.depth import ShadingDepthEstimator
+    from breathvl.perception.working import working_intrinsics
+    from breathvl.tracking.methods import scope_backend_options
+
+    k = Intrinsics(fx=400.0, fy=400.0, cx=320.0, cy=240.0, width=640, height=480)
+    working = working_intrinsics(k, 2)
+    vig = Vignetting(centre=(320.0, 240.0), radii=(0.0, 200.0, 400.0), gain=(1.0, 0.8, 0.5),
+                     frames=10)
+    optics = ScopeOptics(fov=FieldOfView("circle", circle=(320.0, 240.0, 230.0)),
+                         vignetting=vig)
+    opts = scope_backend_options("atlas", {}, optics, k, working)
+    assert opts["settings"].max_radius_px == pytest.approx(115.0, abs=1.0)
+    assert isinstance(opts["depth_estimator"], ShadingDepthEstimator)
+    assert scope_backend_options("openai", {"model": "m"}, optics, k, working) == {"model": "m"}
+    full = scope_backend_options("atlas", {}, ScopeOptics(fov=FieldOfView()), k, working)
+    assert full == {}  # nothing to restrict: the cached atlas is the same
+    off = ScopeOptics(fov=FieldOfView("circle", circle=(60.0, 60.0, 40.0)))
+    with pytest.raises(BreathVLError, match="principal point"):
+        scope_backend_options("atlas", {}, off, k, working)

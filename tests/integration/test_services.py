@@ -134,6 +134,78 @@ def test_perception_answers_depth_and_refuses_a_wrong_size() -> None:
         assert "64x50" in (err.value.details() or "")
 
 
+def _scope_frame(size: int = 400) -> np.ndarray:
+    """A vignetted red wall with two dark lumens, black outside a centred disc."""
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    r = np.hypot(xx - size / 2, yy - size / 2)
+    frame = np.zeros((size, size, 3), np.float32)
+    frame[...] = (210, 120, 110)
+    frame *= (1.0 - 0.5 * (r / (size * 0.7)) ** 2)[..., None]
+    for cx, cy in ((0.35, 0.45), (0.62, 0.58)):
+        frame[np.hypot(xx - cx * size, yy - cy * size) < size * 0.07] = (25, 15, 15)
+    frame[r > size * 0.46] = 0
+    return frame.astype(np.uint8)
+
+
+def test_perception_with_optics_equals_the_librarys_stage() -> None:
+    """A 400x400 scope with a field of view and a vignetting profile: the service,
+    sent the 200x200 working frame with the optics of the 400x400 frame, answers what
+    the stage :func:`local_tracker` builds answers (the real-scope lumens, the
+    calibrated vignetting in the shading depth, the landmarks inside the field of
+    view), bit for bit."""
+    from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
+    from breathvl.perception.depth import make_depth_estimator
+    from breathvl.perception.landmarks import OnnxLandmarkDetector
+    from breathvl.perception.lumens import LumenDetector
+    from breathvl.perception.stage import FovPerception, LocalPerception
+    from breathvl.perception.working import WorkingPerception, working_intrinsics
+    from services.gateway.stages import RemotePerception
+
+    k = Intrinsics(fx=250.0, fy=250.0, cx=200.0, cy=200.0, width=400, height=400)
+    optics = ScopeOptics(fov=FieldOfView("polygon", points=((20, 20), (300, 20), (300, 300),
+                                                            (20, 300))),
+                         vignetting=Vignetting(centre=(200.0, 200.0), radii=(0.0, 140.0, 283.0),
+                                               gain=(1.0, 0.8, 0.45), frames=20))
+    landmarks = OnnxLandmarkDetector(shipped_model_path("landmarks"))
+    inner = LocalPerception(
+        make_depth_estimator("shading", working_intrinsics(k, 2), vignetting=optics.vignetting,
+                             vignetting_size=(400, 400)),
+        landmarks, LumenDetector.for_scope(optics, (400, 400)))
+    unfiltered = WorkingPerception(inner, k)
+    library = FovPerception(unfiltered, optics.fov_mask(400, 400))
+    frame = _scope_frame()
+    expected = library.perceive(frame)
+    servicer = PerceptionServicer(PerceptionSettings(depth_backend="shading",
+                                                     landmark_model="shipped"))
+    server, ch = _serve(lambda s: perception_pb2_grpc.add_PerceptionServicer_to_server(servicer, s),
+                        "breathvl.v1.Perception")
+    try:
+        remote = RemotePerception(ch, wire.intrinsics_to_proto(k), timeout=30,
+                                  optics=wire.optics_to_proto(optics, 400, 400))
+        got = remote.perceive(frame)
+        assert got.depth.tobytes() == expected.depth.tobytes()
+        assert got.lumens == expected.lumens and got.lumens
+        assert got.landmarks == expected.landmarks and got.landmarks
+        # the frame's right and bottom edges are outside the field of view
+        assert len(got.landmarks) < len(unfiltered.perceive(frame).landmarks)
+        assert all(20 <= d.x <= 300 and 20 <= d.y <= 300 for d in got.landmarks)
+        stub = perception_pb2_grpc.PerceptionStub(ch)
+        bad = perception_pb2.PerceiveRequest(
+            image=wire.encode_image(frame[::2, ::2]), camera=remote.working.camera,
+            optics=common_pb2.ScopeOptics(fov=common_pb2.FieldOfView(kind="circle")),
+            optics_width=400, optics_height=400)
+        for fix, words in ((lambda r: None, "optics.fov.circle"),
+                           (lambda r: setattr(r, "optics_width", 300), "optics_width")):
+            fix(bad)
+            with pytest.raises(grpc.RpcError) as err:
+                stub.Perceive(bad, timeout=10)
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert words in (err.value.details() or "")
+    finally:
+        server.stop()  # type: ignore[attr-defined]
+        ch.close()
+
+
 def test_registration_unknown_patient_is_not_found(store: MapStore, small_map: AirwayMap) -> None:
     servicer = RegistrationServicer(RegistrationSettings(), store)
     server, ch = _serve(
@@ -241,6 +313,47 @@ def test_remote_hypotheses_equal_the_local_registrars(store: MapStore,
                                                           np.array([np.inf] + [0.0] * 5),
                                                           refine=5, max_evaluations=5)
     assert len(ruled_out.refined_index) == 5 and 0 not in ruled_out.refined_index
+
+
+def test_remote_registration_inside_a_field_of_view_equals_the_local_registrars(
+        store: MapStore, small_map: AirwayMap) -> None:
+    """The gateway's registrar with a field of view (the grid sent with NaN outside
+    it) registers as ``LocalRegistrar(fov=...)`` does, one frame and many hypotheses."""
+    from breathvl.perception.base import DepthResponse
+    from breathvl.registration.cost import CostWeights
+    from breathvl.registration.stage import LocalRegistrar
+    from services.gateway.stages import RemoteRegistrar
+
+    store.put("P6", small_map, "blob")
+    amap, _ = store.get("P6")
+    yy, xx = np.mgrid[0:64, 0:64] + 0.5
+    fov = np.hypot(xx - 32.0, yy - 32.0) <= 24.0
+    weights = CostWeights()
+    depth, response = _tube_depth(), DepthResponse(1.0, 0.0, 0.0)
+    depth[~fov] = 60.0  # black corners: no depth there
+    poses = _hypotheses()
+    local = LocalRegistrar(amap, K, weights, fov=fov)
+    expected = local.register(depth, response, [], poses[1], reorient=True)
+    expected_h = local.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                           max_evaluations=20)
+    with _registration(store) as ch:
+        remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P6"),
+                                 wire.intrinsics_to_proto(K), weights, timeout=30, fov=fov)
+        got = remote.register(depth, response, [], poses[1], reorient=True)
+        got_h = remote.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                           max_evaluations=20)
+    np.testing.assert_allclose(got.pose.matrix, expected.pose.matrix, atol=1e-9)
+    assert (got.cost, got.evaluations) == pytest.approx((expected.cost, expected.evaluations),
+                                                        rel=1e-12)
+    np.testing.assert_allclose(got_h.costs, expected_h.costs, rtol=1e-12, atol=0)
+    assert got_h.refined_index == expected_h.refined_index
+    whole = LocalRegistrar(amap, K, weights).register_hypotheses(depth, response, [], poses,
+                                                                 None, 0, 20)
+    assert np.abs(whole.costs - expected_h.costs).max() > 1e-3  # the corners counted there
+    with pytest.raises(ValueError, match="fewer than 4 cells"):
+        RemoteRegistrar(channel("127.0.0.1:1"), common_pb2.MapRef(patient_id="P6"),
+                        wire.intrinsics_to_proto(K), weights, timeout=1,
+                        fov=np.zeros((64, 64), bool))
 
 
 def test_register_hypotheses_refusals_and_an_unreachable_service(

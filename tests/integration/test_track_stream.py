@@ -1,15 +1,20 @@
 """The ``Track`` stream end to end: redis-server, the perception, registration and
 vlm services and the gateway as real processes on loopback.
 
-One phantom case (seed 11, 45 frames, no degradations) and one stack for the module.
+One phantom case (seed 11, 45 frames, no degradations) and one stack for the module;
+the last tests make of it a real scope's recording (side by side, vignetted, a
+circular field of view: camera.json's optics) and track it with the optics.
 """
 
 from __future__ import annotations
 
+import json
 import queue
+import shutil
 import threading
 import time
 from collections.abc import Iterator
+from itertools import islice
 from pathlib import Path
 
 import grpc
@@ -17,9 +22,10 @@ import numpy as np
 import pytest
 
 from breathvl import wire
-from breathvl.io.case import read_camera
+from breathvl.io.case import read_camera, read_scope
+from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting, write_optics
 from breathvl.io.tum import read_tum
-from breathvl.io.video import read_frames
+from breathvl.io.video import read_frames, write_video
 from breathvl.tracking.run import TrackOptions, track_case
 from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import FrameState, FrameStatus
@@ -249,7 +255,9 @@ def _propose_once(stack: Stack, case_dir: Path, frame: np.ndarray) -> None:
 
 def test_vlm_down_tracking_goes_on_and_proposals_resume(stack: Stack, case_dir: Path,
                                                         frames: list[np.ndarray]) -> None:
-    reqs = [open_request(case_dir)] + [frame_request(f, i) for i, f in enumerate(frames)]
+    # backpressure "wait": every frame is tracked however loaded the machine is
+    reqs = [open_request(case_dir, backpressure="wait")]
+    reqs += [frame_request(f, i) for i, f in enumerate(frames)]
     go_down, back_up = threading.Event(), threading.Event()
     seen: queue.Queue = queue.Queue()
     thread = _stream_with_events(stack, reqs, 0.12, {15: go_down, 30: back_up}, seen)
@@ -291,3 +299,131 @@ def test_registration_restart_the_session_goes_on(stack: Stack, case_dir: Path,
     assert all(FrameStatus.parse(p.status).state in (FrameState.OK, FrameState.HELD)
                for p in poses)
     assert poses[-1].status == "ok", "registration answers again after its restart"
+
+
+# ---- a real scope's optics ----------------------------------------------------------
+SCOPE_FRAMES = 8
+CROP = (24, 8, 200, 200)  # the scope's view in a 432x216 side-by-side recording
+
+
+@pytest.fixture(scope="module")
+def scope_case(case_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The phantom case as a real scope records it: its 200x200 frames vignetted
+    (the profile in camera.json), black outside a circular field of view, at
+    ``CROP`` in a 432x216 recording whose right part shows something else."""
+    case = tmp_path_factory.mktemp("scope_case")
+    for name in ("airway.ply", "centerline.json", "camera.json"):
+        shutil.copy(case_dir / name, case / name)
+    fov = FieldOfView("circle", circle=(100.0, 100.0, 92.0))
+    vignetting = Vignetting(centre=(100.0, 100.0), radii=(0.0, 50.0, 100.0, 142.0),
+                            gain=(1.0, 0.9, 0.7, 0.5), frames=30)
+    gain, inside = vignetting.gain_map(200, 200)[..., None], fov.mask(200, 200)
+    x, y, w, h = CROP
+    recorded = []
+    for f in islice(read_frames(case_dir / "video.mp4"), SCOPE_FRAMES):
+        view = (f * gain).astype(np.uint8)
+        view[~inside] = 0
+        frame = np.full((216, 432, 3), 90, np.uint8)
+        frame[y:y + h, x:x + w] = view
+        recorded.append(frame)
+    write_video(case / "video.mp4", recorded, 15.0, 432, 216)
+    write_optics(case / "camera.json", ScopeOptics(crop=CROP, fov=fov, vignetting=vignetting))
+    return case
+
+
+def scope_open(case: Path, method: str = "navigator", **optics_fields: object
+               ) -> tracking_pb2.TrackRequest:
+    """The OpenSession of ``case`` with its camera.json's optics (``optics_fields``
+    replace parts of them)."""
+    k, fps, optics = read_scope(case / "camera.json")
+    assert optics is not None
+    msg = wire.optics_to_proto(optics, k.width, k.height)
+    for name, value in optics_fields.items():
+        getattr(msg, name).CopyFrom(value)
+    return tracking_pb2.TrackRequest(open=tracking_pb2.OpenSession(
+        patient_id=PATIENT, camera=wire.intrinsics_to_proto(k), fps=fps, method=method,
+        options=tracking_pb2.SessionOptions(semantic_schedule="replay", backpressure="wait"),
+        optics=msg))
+
+
+def test_a_real_scopes_optics_give_the_poses_of_breathvl_track(
+        stack: Stack, scope_case: Path, tmp_path: Path) -> None:
+    """The frames as recorded (PNG) and camera.json's optics in OpenSession: the
+    gateway crops, the services apply the field of view and the vignetting, and the
+    poses and costs are ``breathvl track``'s on the same case folder."""
+    from breathvl.v1 import semantic_pb2, semantic_pb2_grpc
+    from services.gateway.stages import WorkingFrames, scope_optics_fields
+
+    recorded = list(read_frames(scope_case / "video.mp4"))
+    opened = scope_open(scope_case)
+    # the vlm service builds the atlas for these optics (seconds) before the stream,
+    # so that no proposal of the replay schedule waits past its deadline
+    with grpc.insecure_channel(f"127.0.0.1:{stack.ports['vlm']}") as ch:
+        semantic_pb2_grpc.SemanticStub(ch).Prepare(semantic_pb2.PrepareRequest(
+            map=common_pb2.MapRef(patient_id=PATIENT),
+            camera=WorkingFrames(opened.open.camera).camera,
+            **scope_optics_fields(opened.open.camera, opened.open.optics)), timeout=120)
+    requests = [opened] + [frame_request(f, i, "png") for i, f in enumerate(recorded)]
+    responses = track(stack, requests)
+    poses = kinds(responses, "pose")
+    assert [p.frame for p in poses] == list(range(SCOPE_FRAMES)), kinds(responses, "error")
+    track_case(scope_case, tmp_path / "lib", TrackOptions(method="navigator"))
+    _, expected = read_tum(tmp_path / "lib" / "poses.tum")
+    records = [json.loads(line) for line in
+               (tmp_path / "lib" / "frames.jsonl").read_text().splitlines()]
+    for got, want, rec in zip(poses, expected, records, strict=True):
+        np.testing.assert_allclose(wire.pose_from_proto(got.pose).matrix, want.matrix,
+                                   atol=1e-6)
+        assert got.status == rec["status"]
+        assert wire.finite_or_none(got.cost) == pytest.approx(rec["cost"], rel=1e-12)
+    # the proposals too: the atlas samples the field of view only, in both
+    proposals, pending = {}, None
+    for r in responses:
+        if r.WhichOneof("response") == "proposal":
+            pending = r.proposal
+        elif r.WhichOneof("response") == "pose" and pending is not None:
+            proposals[r.pose.frame], pending = wire.proposal_to_dict(pending), None
+    expected_proposals = {rec["frame"]: rec["proposal"] for rec in records if rec["proposal"]}
+    assert proposals.keys() == expected_proposals.keys() and proposals
+    for frame, proposal in proposals.items():
+        want_p = expected_proposals[frame]
+        assert proposal["branch"] == want_p["branch"]
+        assert proposal["branch_posterior"] == pytest.approx(want_p["branch_posterior"],
+                                                             rel=1e-9, abs=1e-12)
+    assert kinds(responses, "status")[-1].frames_rejected == 0
+
+
+@pytest.mark.parametrize("fields, words", [
+    ({"crop": common_pb2.PixelRect(x=24, y=8, width=100, height=200)},
+     "optics.crop: the crop is 100x200 px but the camera 200x200"),
+    ({"fov": common_pb2.FieldOfView(kind="polygon", points=[common_pb2.Vec2(x=1, y=1)])},
+     "optics.fov.points: a polygonal field of view needs 3"),
+    ({"fov": common_pb2.FieldOfView(kind="circle", circle=common_pb2.FovCircle(cx=100, cy=100,
+                                                                              r=3))},
+     "optics.fov: the field of view leaves fewer than 4 cells of the 16x16 depth grid"),
+    ({"vignetting": common_pb2.Vignetting(centre=common_pb2.Vec2(x=1, y=1), radii_px=[0, 9],
+                                          gain=[1.0])},
+     "optics.vignetting.gain: one gain per radius"),
+])
+def test_bad_optics_end_the_stream_naming_the_field(stack: Stack, scope_case: Path,
+                                                     fields: dict[str, object],
+                                                     words: str) -> None:
+    with pytest.raises(grpc.RpcError) as err:
+        track(stack, [scope_open(scope_case, **fields)])
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert words in (err.value.details() or "")
+
+
+def test_a_frame_that_does_not_contain_the_crop_is_rejected_and_the_session_goes_on(
+        stack: Stack, scope_case: Path) -> None:
+    recorded = list(islice(read_frames(scope_case / "video.mp4"), 3))
+    reqs = [scope_open(scope_case, method="fam"), frame_request(recorded[0], 0),
+            frame_request(recorded[1][:, :200], 1, "png"),  # cut at the camera's width
+            frame_request(recorded[2], 2)]
+    responses = track(stack, reqs)
+    errors = kinds(responses, "error")
+    assert [p.frame for p in kinds(responses, "pose")] == [0, 2]
+    assert [(e.frame, e.code) for e in errors] == [(1, "BAD_FRAME")]
+    assert "frame is 200x216 px: it does not contain the optics' crop [24, 8, 200, 200]" \
+        in errors[0].message
+    assert kinds(responses, "status")[-1].frames_rejected == 1

@@ -192,7 +192,7 @@ def test_a_side_by_side_recording_with_scope_optics_is_cropped_and_masked(
         for lm in rec.landmarks:
             assert inside[int(lm.y), int(lm.x)], "a landmark outside the field of view"
     assert summary.metrics is not None and np.isfinite(summary.metrics["ate_trans_mm"])
-    # the stack does not apply optics yet: it refuses them by name
+    # a reader that does not apply optics (read_camera) refuses them by name
     from breathvl.errors import InvalidCase
     from breathvl.io.case import read_camera
 

@@ -66,16 +66,17 @@ def test_jobs_submit_recording_sends_the_folders_video_camera_and_patient(
     (tmp_path / "camera.json").write_text("{}")
     sent: dict[str, object] = {}
 
-    def submit(self: RestClient, patient: str, video: Path, camera: Path, *rest: object
-               ) -> dict[str, str]:
-        sent.update(patient=patient, video=video, camera=camera, rest=rest)
+    def submit(self: RestClient, patient: str, video: Path, camera: Path, *rest: object,
+               **named: object) -> dict[str, str]:
+        sent.update(patient=patient, video=video, camera=camera, rest=rest, named=named)
         return {"job_id": "j" * 32}
 
     monkeypatch.setattr(RestClient, "submit_job", submit)
     assert cli.main(["--token", "t", "jobs", "submit", "--recording", str(tmp_path)]) == 0
     assert sent == {"patient": "P7", "video": tmp_path / "video.mp4",
                     "camera": tmp_path / "camera.json",
-                    "rest": (None, None, "breath-vl", 3)}
+                    "rest": (None, None, "breath-vl", 3),
+                    "named": {"fov_mask": None}}  # camera.json has no mask field of view
 
 
 def options(*path: str) -> set[str]:

@@ -470,6 +470,27 @@ def test_video_of_another_size_than_the_camera_is_refused_before_streaming(
     assert server.open is None
 
 
+def test_a_camera_with_scope_optics_sends_them_and_the_frames_as_recorded(
+        tracker_server: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from breathvl.io.optics import FieldOfView, ScopeOptics, write_optics
+
+    video, cam = tmp_path / "v.mp4", tmp_path / "camera.json"
+    write_video(video, 3)  # 32x24: the scope's 20x16 view at (4, 2)
+    write_camera(cam, Intrinsics(fx=20, fy=20, cx=10, cy=8, width=20, height=16), fps=10.0)
+    optics = ScopeOptics(crop=(4, 2, 20, 16), fov=FieldOfView("circle", circle=(10, 8, 7.5)))
+    write_optics(cam, optics)
+    server = EchoTracker()
+    assert cli.main(track_args(tracker_server(server), video, cam, tmp_path / "r",
+                               "--fast")) == 0, capsys.readouterr().err
+    assert server.open is not None and server.open.HasField("optics")
+    assert wire.optics_from_proto(server.open.optics, 20, 16) == optics
+    assert [f[2].shape for f in server.frames] == [(H, W, 3)] * 3  # not cropped here
+    write_optics(cam, ScopeOptics(crop=(14, 2, 20, 16)))
+    assert cli.main(track_args(tracker_server(EchoTracker()), video, cam, tmp_path / "r2")) == 2
+    assert "32x24 frames, which do not contain the camera's optics crop [14, 2, 20, 16]" in \
+        capsys.readouterr().err
+
+
 def test_missing_token_is_a_usage_error(case_files: tuple[Path, Path], tmp_path: Path,
                                         monkeypatch: pytest.MonkeyPatch,
                                         capsys: pytest.CaptureFixture[str]) -> None:

@@ -124,3 +124,42 @@ def test_pose_update_of_a_method_without_quality_leaves_the_fields_absent() -> N
     assert msg.tracking_state == ""
     assert not msg.HasField("confidence") and not msg.HasField("position_spread_mm")
     assert wire.quality_from_proto(msg) is None
+
+
+def test_a_sessions_optics_crop_its_frames_and_mask_its_depth_grid(
+        downstream: Downstream) -> None:
+    from breathvl.errors import BadFrame
+    from breathvl.io.optics import FieldOfView, ScopeOptics
+    from services.gateway.stages import RemoteRegistrar
+    from services.gateway.track import decode_ahead
+
+    optics = ScopeOptics(crop=(10, 6, 200, 200), fov=FieldOfView("circle",
+                                                                 circle=(100.0, 100.0, 90.0)))
+    msg = _open(None)
+    msg.optics.CopyFrom(wire.optics_to_proto(optics, 200, 200))
+    session = open_session(msg, downstream)
+    try:
+        assert session.optics == optics
+        registrar = session.tracker.registrar
+        assert isinstance(registrar, RemoteRegistrar) and registrar.outside is not None
+        outside = registrar.outside  # the grid cells sent as NaN
+        assert outside.shape == (24, 24) and outside[0, 0] and not outside[12, 12]
+        session.last_index = 99  # frame 0 is not perceived ahead (no service here)
+        recorded = np.random.default_rng(1).integers(0, 256, (220, 230, 3), dtype=np.uint8)
+        got = decode_ahead(session, tracking_pb2.Frame(
+            image=wire.encode_image(recorded, "png"), index=0))
+        assert not isinstance(got, BadFrame)
+        np.testing.assert_array_equal(got[0], recorded[6:206, 10:210])
+        short = decode_ahead(session, tracking_pb2.Frame(
+            image=wire.encode_image(recorded[:205], "png"), index=1))
+        assert isinstance(short, BadFrame) and "does not contain the optics' crop" in str(short)
+    finally:
+        session.close()
+    msg.optics.fov.circle.r = 2.0
+    with pytest.raises(InvalidSession, match="optics.fov: the field of view leaves fewer "
+                                             "than 4 cells of the 24x24 depth grid"):
+        open_session(msg, downstream)
+    msg.method = "semantic-only"
+    msg.optics.fov.circle.cx = 10.0
+    with pytest.raises(InvalidSession, match="principal point lies outside"):
+        open_session(msg, downstream)

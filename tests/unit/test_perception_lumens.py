@@ -169,3 +169,45 @@ def test_assign_branches_gates_far_candidates_and_scores_quality() -> None:
     assert d.source == "lumen" and d.name == "RB1"
     assert d.visibility == pytest.approx(math.exp(-25 / (2 * 25 ** 2)) * 0.5)
     assert age_factor(1) == 0.5 and age_factor(3) == 0.875
+
+
+# -- the real-scope tests on openings: darkness gap, corners --------------------------
+
+
+def test_an_opening_much_lighter_than_the_darkest_is_wall_shading() -> None:
+    img = wall()
+    disk(img, 60, 100, 18, (20, 12, 12))  # an opening: nearly black
+    disk(img, 180, 100, 18, (105, 60, 55))  # a shadow: dark, but far lighter
+    assert len(LumenDetector(min_darkness=0.3).detect_regions(img)) == 2
+    (lu,) = LumenDetector(min_darkness=0.3, max_darkness_gap=0.2).detect_regions(img)
+    assert (lu.x, lu.y) == pytest.approx((60, 100), abs=1.0)
+    assert lu.level == 0 and lu.parent_id is None
+
+
+def test_a_bifurcation_that_loses_a_branch_is_the_branch_that_is_left() -> None:
+    img = bifurcation()
+    disk(img, 142, 106, 11, (80, 45, 40))  # the right branch: a shallow dip
+    det = LumenDetector(levels=(0.6, 0.45, 0.2, 0.1))
+    assert len(det.detect_regions(img)) == 3
+    gapped = LumenDetector(levels=(0.6, 0.45, 0.2, 0.1), max_darkness_gap=0.1)
+    (lu,) = gapped.detect_regions(img)
+    assert (lu.x, lu.y) == pytest.approx((97, 96), abs=1.5)
+    assert lu.level == 0 and lu.parent_id is None
+    outer = next(r for r in det.detect_regions(img) if r.level == 0)
+    assert lu.area == outer.area and lu.darkness == outer.darkness  # the outer region's
+
+
+def test_an_opening_in_a_frame_corner_is_taken_for_the_vignetted_corner() -> None:
+    img = wall()
+    disk(img, 4, 196, 22, (20, 12, 12))
+    disk(img, 120, 100, 18, (20, 12, 12))
+    assert len(LumenDetector().detect_regions(img)) == 2
+    (lu,) = LumenDetector(corner_fraction=0.1).detect_regions(img)
+    assert (lu.x, lu.y) == pytest.approx((120, 100), abs=1.0)
+
+
+def test_opening_test_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="max_darkness_gap"):
+        LumenDetector(max_darkness_gap=0.0)
+    with pytest.raises(ValueError, match="corner_fraction"):
+        LumenDetector(corner_fraction=0.5)

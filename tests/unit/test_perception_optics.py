@@ -309,3 +309,11 @@ def test_a_malformed_crop_is_an_argument_error(capsys: pytest.CaptureFixture[str
                        "c.json"])
     assert e.value.code == 2
     assert "--crop takes X,Y,WIDTH,HEIGHT px" in capsys.readouterr().err
+
+
+def test_fov_radius_is_the_largest_circle_inside_the_view_and_the_frame() -> None:
+    circle = ScopeOptics(fov=FieldOfView("circle", circle=(80.0, 80.0, 50.0)))
+    assert circle.fov_radius(W, H, (80.0, 80.0)) == pytest.approx(50.0, abs=1.0)
+    assert circle.fov_radius(W, H, (100.0, 80.0)) == pytest.approx(30.0, abs=1.0)
+    assert ScopeOptics().fov_radius(W, H, (80.0, 60.0)) == pytest.approx(60.0, abs=1.0)
+    assert circle.fov_radius(W, H, (5.0, 5.0)) == 0.0

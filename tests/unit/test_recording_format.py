@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from breathvl import wire
+from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import read_camera, write_camera
 from breathvl.io.recording import (
@@ -208,3 +209,47 @@ def test_a_resumed_session_continues_its_recording_from_the_checkpoint(
     assert [f.index for f in read_frames_bin(folder / FRAMES_BIN)] == [0, 1, 2, 3]
     assert sorted(read_recorded_poses(folder)) == [0, 1, 2, 3]
     assert read_recording_info(folder).frames == 4
+
+
+def test_a_recorded_real_scope_is_a_case_of_its_cropped_frames(tmp_path: Path,
+                                                               small_map: AirwayMap) -> None:
+    """A session with optics: frames.bin keeps the frames as sent (the recording's
+    size), recording.json the whole OpenSession (a replay sends the optics again);
+    video.mp4 holds the cropped frames and camera.json the optics less the crop, the
+    mask field of view beside it as fov.png: the folder is a case a QA job tracks as
+    the session did."""
+    from google.protobuf import json_format
+
+    from breathvl.io.case import read_scope
+    from breathvl.io.optics import ScopeOptics, Vignetting
+
+    inside = np.zeros((24, 32), bool)
+    inside[2:22, 3:29] = True
+    vignetting = Vignetting(centre=(16.0, 12.0), radii=(0.0, 20.0), gain=(1.0, 0.6), frames=9)
+    optics = ScopeOptics(crop=(6, 4, 32, 24), vignetting=vignetting,
+                         fov=wire.InlineFovMask("mask", png=wire.mask_to_png(inside)))
+    opened = tracking_pb2.OpenSession(patient_id="P1", camera=wire.intrinsics_to_proto(K),
+                                      fps=10.0, optics=wire.optics_to_proto(optics, 32, 24))
+    rec = Recording.start(tmp_path, RecordingQuota(tmp_path, 10**9), session_id="cd" * 16,
+                          patient_id="P1", version=1, method="navigator", schedule="replay",
+                          amap=small_map, open_msg=opened)
+    sent = []
+    for i in range(3):
+        recorded = np.zeros((30, 44, 3), np.uint8)
+        recorded[4:28, 6:38] = 40 * i + 60
+        sent.append(tracking_pb2.Frame(image=wire.encode_image(recorded, "png"), index=i,
+                                       timestamp=i / 10))
+        assert rec.add(sent[-1], pose_update(i), None) is None
+    rec.close("complete", {"frames_tracked": 3})
+    folder = rec.folder
+    assert [f.SerializeToString() for f in read_frames_bin(folder / FRAMES_BIN)] == \
+        [f.SerializeToString() for f in sent]
+    reopened = json_format.ParseDict(read_recording_info(folder).open, tracking_pb2.OpenSession())
+    assert reopened.optics == opened.optics
+    k, _, got = read_scope(folder / "camera.json")
+    assert k == K and got is not None and got.crop is None and got.vignetting == vignetting
+    assert got.fov is not None and got.fov.mask_file == folder / "fov.png"
+    np.testing.assert_array_equal(got.fov_mask(32, 24), inside)
+    frames = list(read_frames(folder / "video.mp4"))
+    assert len(frames) == 3 and frames[0].shape == (24, 32, 3)
+    assert abs(int(frames[2].mean()) - 140) <= 3  # the crop: no black border left

@@ -312,6 +312,19 @@ def test_the_pipeline_varies_only_the_cases_it_trains_on() -> None:
         ModelsSettings(train_scope="fancy")
 
 
+def test_a_mixed_training_scope_alternates_varied_and_renderer_cases() -> None:
+    from breathvl.training.cases import default_plan
+    from breathvl.training.pipeline import ModelsSettings, scoped_plan
+
+    cfg = ModelsSettings(plan=default_plan(real=False), train_scope="mixed")
+    plan = scoped_plan(cfg.plan, cfg.train_scope, cfg.val_every)
+    trained = [s for i, s in enumerate(plan.train) if (i + 1) % cfg.val_every != 0]
+    assert [s.scope for s in trained[:4]] == ["varied", "renderer", "varied", "renderer"]
+    assert abs(sum(s.scope == "varied" for s in trained) * 2 - len(trained)) <= 1
+    held = [s for i, s in enumerate(plan.train) if (i + 1) % cfg.val_every == 0]
+    assert held and all(s.scope == "renderer" for s in held + list(plan.eval))
+
+
 def test_models_train_takes_the_training_scope_renderer_by_default() -> None:
     from breathvl.cli import build_parser
 

@@ -141,7 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--patient", type=patient_id, required=True, help="patient id")
     tr.add_argument("--video", type=existing_file, required=True, help="video (mp4)")
     tr.add_argument("--camera", type=existing_file, required=True,
-                    help="camera.json of the case (K, distortion, width, height, fps)")
+                    help="camera.json of the case (K, distortion, width, height, fps; "
+                         "a real scope's optics block is sent and applied)")
     tr.add_argument("--out", type=Path, required=True, help="result folder")
     tr.add_argument("--method", choices=METHODS, default="navigator",
                     help="tracking method (default navigator, the shipped tracker; "
@@ -326,8 +327,10 @@ def cmd_patients_delete(args: argparse.Namespace) -> int:
 
 
 # -- track -------------------------------------------------------------------------
-def _frames(video: Path, width: int, height: int, limit: int | None) -> Iterator[Any]:
-    """The video's frames, after checking the first against the camera's size."""
+def _frames(video: Path, width: int, height: int, limit: int | None,
+            crop: tuple[int, int, int, int] | None = None) -> Iterator[Any]:
+    """The video's frames, after checking the first against the camera's size (with
+    a real scope's ``crop``: that it contains the crop; the frames go as recorded)."""
     from breathvl.io.video import read_frames
 
     it = read_frames(video)
@@ -335,14 +338,19 @@ def _frames(video: Path, width: int, height: int, limit: int | None) -> Iterator
     if first is None:
         raise UsageError(f"{video} has no frames")
     h, w = first.shape[:2]
-    if (w, h) != (width, height):
+    if crop is not None:
+        x, y, cw, ch = crop
+        if x + cw > w or y + ch > h:
+            raise UsageError(f"{video} has {w}x{h} frames, which do not contain the "
+                             f"camera's optics crop {list(crop)} (x, y, width, height)")
+    elif (w, h) != (width, height):
         raise UsageError(f"{video} has {w}x{h} frames but the camera says {width}x{height}")
     frames = chain([first], it)
     return islice(frames, limit) if limit is not None else frames
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from breathvl.io.case import read_camera
+    from breathvl.io.case import read_scope
     from breathvl.io.video import count_frames
     from breathvl_client.connection import (
         auth_metadata,
@@ -356,7 +364,7 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if args.start_depth is not None and args.start_branch is None:
         raise UsageError("--start-depth needs --start-branch")
-    intrinsics, fps = read_camera(args.camera)
+    intrinsics, fps, optics = read_scope(args.camera)  # a real scope's optics are sent
     token = resolve_token(args.token)
     tls = _tls(args)
     target = args.gateway or default_gateway()
@@ -365,7 +373,8 @@ def cmd_track(args: argparse.Namespace) -> int:
                       image_format=args.image_format, fast=args.fast,
                       max_pending_frames=args.max_pending, start_branch=args.start_branch,
                       start_depth=args.start_depth or 0.0, resume=args.resume,
-                      resume_timeout_s=args.resume_timeout, record=args.record)
+                      resume_timeout_s=args.resume_timeout, record=args.record,
+                      optics=optics)
     igtl = None
     if args.igtl is not None:
         from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
@@ -373,7 +382,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         host, port = parse_igtl_target(args.igtl)
         igtl = IgtlPoses(IgtlSender(host, port, warn=lambda m: print(m, file=sys.stderr)))
         igtl.sender.wait_connected(2.0)  # the first poses go out when it is there at once
-    frames = _frames(args.video, intrinsics.width, intrinsics.height, args.frames)
+    frames = _frames(args.video, intrinsics.width, intrinsics.height, args.frames,
+                     optics.crop if optics is not None else None)
     total = count_frames(args.video)
     if args.frames is not None:
         total = min(total, args.frames) if total > 0 else args.frames
@@ -452,9 +462,16 @@ def cmd_jobs_submit(args: argparse.Namespace) -> int:
         version = info.map_version if version is None else version
     elif patient is None or video is None or camera is None:
         raise UsageError("jobs submit needs --patient, --video and --camera, or --recording")
+    from breathvl.io.optics import read_optics
+
+    fov = read_optics(camera).fov  # a mask field of view goes with its image
+    fov_mask = fov.mask_file if fov is not None and fov.kind == "mask" else None
+    if fov_mask is not None and not fov_mask.is_file():
+        raise UsageError(f"{camera}: optics.fov names the mask image {fov_mask}, which "
+                         "does not exist")
     with _rest(args) as api:
         body = api.submit_job(patient, video, camera, args.poses_gt, args.labels, method,
-                              version)
+                              version, fov_mask=fov_mask)
     job_id = body.get("job_id") if isinstance(body, dict) else None
     if not job_id:
         from breathvl_client.errors import ServerError

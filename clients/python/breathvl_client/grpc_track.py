@@ -37,9 +37,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.geometry import Intrinsics
+from breathvl.io.optics import ScopeOptics
 from breathvl.tracking.start import StartHint
 from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from breathvl.wire import encode_image, intrinsics_to_proto, start_to_proto
+from breathvl.wire import encode_image, intrinsics_to_proto, optics_to_proto, start_to_proto
 from breathvl_client.errors import ClientError, TrackStreamError
 from breathvl_client.results import TrackCollector
 
@@ -55,7 +56,8 @@ class TrackConfig:
 
     Attributes:
         patient_id: whose airway map (``^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$``).
-        camera: the scope's intrinsics; width and height are the frames' size (px).
+        camera: the scope's intrinsics; width and height are the frames' size (px),
+            with ``optics.crop`` the crop's.
         fps: the video's frame rate (frames/s, > 0); also sets the timestamps.
         method: tracking method name (``navigator``, the default; ``breath-vl``,
             ``fam``, ...).
@@ -73,6 +75,9 @@ class TrackConfig:
         resume_timeout_s: give up resuming after this long without success (s).
         resume_buffer: the last frames kept (encoded) to send again after a resume.
         record: ask the gateway to record the session (``options.record``).
+        optics: a real scope's optics (camera.json's ``optics`` block,
+            :func:`breathvl.io.case.read_scope`), sent in ``OpenSession.optics``; the
+            frames go as recorded (the gateway crops them).
         open_session: the ``OpenSession`` to send as it is instead of one built from
             these fields (a replay sends the recorded one); the fields above still
             pace the stream.
@@ -95,6 +100,7 @@ class TrackConfig:
     resume_timeout_s: float = 60.0
     resume_buffer: int = 256
     record: bool = False
+    optics: ScopeOptics | None = None
     open_session: tracking_pb2.OpenSession | None = None
 
     def __post_init__(self) -> None:
@@ -161,7 +167,9 @@ def open_request(cfg: TrackConfig, resume_session_id: str | None = None
                                             max_pending_frames=cfg.max_pending_frames,
                                             backpressure="wait" if cfg.fast else "drop",
                                             record=cfg.record),
-        start=start, resume_session_id=resume_session_id or ""))
+        start=start, resume_session_id=resume_session_id or "",
+        optics=None if cfg.optics is None else optics_to_proto(cfg.optics, cfg.camera.width,
+                                                               cfg.camera.height)))
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 from google.protobuf import json_format
 
 from breathvl.geometry import Pose
-from breathvl.io.case import read_camera
+from breathvl.io.case import read_scope
 from breathvl.io.recording import (
     CAMERA_JSON,
     RecordingInfo,
@@ -44,7 +44,7 @@ def replay_config(folder: Path, info: RecordingInfo, max_pending_frames: int = 4
     opened.options.record = False
     opened.options.backpressure = "wait"
     opened.options.max_pending_frames = max_pending_frames
-    camera, fps = read_camera(folder / CAMERA_JSON)
+    camera, fps, _ = read_scope(folder / CAMERA_JSON)  # the optics travel in `opened`
     return TrackConfig(patient_id=info.patient_id, camera=camera, fps=fps,
                        method=info.method, map_version=info.map_version,
                        schedule=info.schedule, fast=True,

@@ -163,8 +163,10 @@ class RestClient:
     # -- jobs ----------------------------------------------------------------------
     def submit_job(self, patient_id: str, video: Path, camera: Path,
                    poses_gt: Path | None = None, labels: Path | None = None,
-                   method: str | None = None, map_version: int | None = None) -> Any:
-        """Queue a QA job; returns ``{"job_id", "status"}``."""
+                   method: str | None = None, map_version: int | None = None,
+                   fov_mask: Path | None = None) -> Any:
+        """Queue a QA job; returns ``{"job_id", "status"}``. ``fov_mask``: the image
+        of a mask field of view that camera.json's optics name."""
         data: dict[str, str] = {"patient_id": patient_id}
         if method:
             data["method"] = method
@@ -175,6 +177,8 @@ class RestClient:
             named["poses_gt"] = poses_gt
         if labels is not None:
             named["labels"] = labels
+        if fov_mask is not None:
+            named["fov_mask"] = fov_mask
         with _open_files(named) as files:
             return self._json(self._request("POST", "/v1/jobs", data=data, files=files))
 

@@ -1,7 +1,12 @@
 """``/v1/jobs``: QA jobs. A recorded video with its camera (and optional ground
 truth) is checked, stored as a case folder under ``data_dir/jobs/<job_id>/case/`` and
 tracked by a worker (``python -m services.worker``) through the RQ queue
-``breathvl-jobs``; the job's state lives in Redis, so it outlives a gateway restart."""
+``breathvl-jobs``; the job's state lives in Redis, so it outlives a gateway restart.
+
+A camera.json with a real scope's ``optics`` block (docs/formats.md) is tracked with
+them, as ``breathvl track`` does: the video is as recorded (its frames must contain
+the crop), and a mask field of view comes as the upload ``fov_mask`` (stored beside
+camera.json as ``fov.png``, which the stored camera.json names)."""
 
 from __future__ import annotations
 
@@ -24,7 +29,8 @@ from rq.job import Job, JobStatus
 from breathvl.airway.io import save_map
 from breathvl.errors import BreathVLError, InvalidCase
 from breathvl.geometry import Intrinsics
-from breathvl.io.case import FrameLabel, read_camera, read_jsonl
+from breathvl.io.case import FOV_MASK_FILE, FrameLabel, read_jsonl, read_scope
+from breathvl.io.optics import ScopeOptics
 from breathvl.io.tum import read_tum
 from breathvl.tracking.methods import DEFAULT_METHOD, METHODS, get_method
 from services.common.jobs import JOB_FUNCTION, RESULT_FILES, JobPaths, is_job_id
@@ -124,9 +130,9 @@ def _write_text(upload: UploadFile, path: Path, state: GatewayState, name: str) 
     path.write_bytes(data)
 
 
-def _check_video(path: Path, intrinsics: Intrinsics) -> int:
+def _check_video(path: Path, intrinsics: Intrinsics, optics: ScopeOptics | None) -> int:
     """The frame count the container declares; 422 unless OpenCV decodes a first frame
-    of the camera's size."""
+    of the camera's size (with the optics' crop: a frame that contains the crop)."""
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
@@ -135,12 +141,43 @@ def _check_video(path: Path, intrinsics: Intrinsics) -> int:
         if not ok or frame is None:
             raise _rejected("video: no frame could be decoded")
         h, w = frame.shape[:2]
-        if (w, h) != (intrinsics.width, intrinsics.height):
+        crop = optics.crop if optics is not None else None
+        if crop is not None:
+            x, y, cw, ch = crop
+            if x + cw > w or y + ch > h:
+                raise _rejected(f"video frames are {w}x{h} px: they do not contain "
+                                f"camera.json's optics crop {list(crop)} (x, y, width, "
+                                f"height)")
+        elif (w, h) != (intrinsics.width, intrinsics.height):
             raise _rejected(f"video frames are {w}x{h} px but camera.json says "
                             f"{intrinsics.width}x{intrinsics.height}")
         return max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
     finally:
         cap.release()
+
+
+def _store_fov_mask(fov_mask: UploadFile | None, optics: ScopeOptics | None,
+                    paths: JobPaths, state: GatewayState) -> None:
+    """A mask field of view: the ``fov_mask`` upload stored as ``fov.png`` beside
+    camera.json, whose ``optics.fov.file`` is set to it (the rest of the file kept as
+    uploaded); 422 when a mask field of view has no upload, an upload has no mask
+    field of view to go with, or the image is not of the camera's size. The file
+    camera.json named is never read (it could name any path of this server)."""
+    is_mask = optics is not None and optics.fov is not None and optics.fov.kind == "mask"
+    if not is_mask:
+        if fov_mask is not None:
+            raise _rejected("fov_mask: camera.json's optics have no mask field of view "
+                            "(optics.fov.kind \"mask\") for it")
+        return
+    if fov_mask is None:
+        raise _rejected("fov_mask: camera.json's optics.fov is a mask: upload its image "
+                        "as fov_mask")
+    save_upload(fov_mask, paths.case / FOV_MASK_FILE, state.max_upload_bytes,
+                state.settings.max_upload_mb)
+    cam = paths.case / "camera.json"
+    d = json.loads(cam.read_text())
+    d["optics"]["fov"]["file"] = FOV_MASK_FILE
+    cam.write_text(json.dumps(d, indent=2) + "\n")
 
 
 def _case_error(e: InvalidCase, paths: JobPaths) -> HTTPException:
@@ -162,6 +199,9 @@ def submit_job(
                                                 "(with labels)")] = None,
     labels: Annotated[UploadFile | None, File(description="ground truth labels.jsonl "
                                               "(with poses_gt)")] = None,
+    fov_mask: Annotated[UploadFile | None, File(
+        description="the field-of-view mask image (PNG, the cropped frame's size, "
+        "non-zero inside) when camera.json's optics.fov is a mask")] = None,
     method: Annotated[str, Form(description=f"one of {', '.join(METHODS)}")] = DEFAULT_METHOD,
     map_version: Annotated[int, Form(ge=0, description="0 = latest")] = 0,
 ) -> JobAccepted:
@@ -182,11 +222,16 @@ def submit_job(
         paths.case.mkdir(parents=True)
         _write_text(camera, paths.case / "camera.json", state, "camera")
         try:
-            intrinsics, _fps = read_camera(paths.case / "camera.json")
+            intrinsics, _fps, optics = read_scope(paths.case / "camera.json")
+            _store_fov_mask(fov_mask, optics, paths, state)
+            if optics is not None:  # the mask as stored: of the camera's size
+                _, _, optics = read_scope(paths.case / "camera.json")
+                assert optics is not None
+                optics.fov_mask(intrinsics.width, intrinsics.height)
         except InvalidCase as e:
             raise _case_error(e, paths) from None
         save_upload(video, paths.case / "video.mp4", limit, mb)
-        frames_total = _check_video(paths.case / "video.mp4", intrinsics)
+        frames_total = _check_video(paths.case / "video.mp4", intrinsics, optics)
         if poses_gt is not None and labels is not None:
             _write_text(poses_gt, paths.case / "poses_gt.tum", state, "poses_gt")
             _write_text(labels, paths.case / "labels.jsonl", state, "labels")
