@@ -4,6 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out
 PYTEST_ARGS ?=
+# test processes (pytest-xdist; each test module stays in one process, so its
+# module fixtures, a stack or a redis-server, are started once); 0 = in this process
+TEST_WORKERS ?= 2
 PROTOS := $(wildcard protos/breathvl/v1/*.proto)
 
 .PHONY: setup demo up down status protos test lint unit bench models clean help
@@ -54,7 +57,7 @@ lint: setup
 	$(BIN)/mypy breathvl services clients/python/breathvl_client scripts/stack.py
 
 test: lint
-	$(BIN)/pytest -q $(PYTEST_ARGS)
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 bench: setup
 	$(BIN)/python bench/case_generation.py --frames 1000 --out $(OUT)/bench

@@ -8,21 +8,16 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from tests.stack.processes import free_port
+
 REPO = Path(__file__).resolve().parents[2]
 STACK_PORTS = ("BREATHVL_GRPC_PORT", "BREATHVL_REST_PORT", "BREATHVL_PERCEPTION_PORT",
                "BREATHVL_REGISTRATION_PORT", "BREATHVL_VLM_PORT", "BREATHVL_STACK_REDIS_PORT")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.mark.slow

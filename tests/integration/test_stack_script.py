@@ -20,17 +20,13 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.stack.processes import free_port
+
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "scripts" / "stack.py"
 sys.path.insert(0, str(REPO / "scripts"))
 
 import stack  # noqa: E402  (scripts/stack.py)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

@@ -24,10 +24,36 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
+_FIRST_PORT = 10000
+_LAST_PORT = 32767  # below Linux's ephemeral ports, which bind(0) and clients get
+_cursor = 0
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A port on 127.0.0.1 that is free now, for a server a test is about to start.
+
+    Under pytest-xdist (``make test`` runs two processes) each worker draws, in turn,
+    from its own share of 10000-32767, so two workers never hand out the same port
+    between this check and the server's bind; without xdist the OS picks one."""
+    global _cursor
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw"):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return int(s.getsockname()[1])
+    count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    share = (_LAST_PORT - _FIRST_PORT + 1) // count
+    first = _FIRST_PORT + int(worker[2:]) % count * share
+    for _ in range(share):
+        port = first + _cursor % share
+        _cursor += 1
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in {first}-{first + share - 1}")
 
 
 def redis_binary() -> str:

@@ -53,6 +53,10 @@ class Stack:
             "BREATHVL_VLM_TARGET": f"127.0.0.1:{p['vlm']}",
             "BREATHVL_API_TOKEN": TOKEN, "BREATHVL_DATA_DIR": str(self.workdir / "data"),
             "BREATHVL_STAGE_TIMEOUT_S": "20", "BREATHVL_LOG_LEVEL": "INFO",
+            # the first proposal builds the patient's atlas: on a loaded test machine
+            # (make test runs two test processes) that can pass the deployed 10 s,
+            # and a proposal missed by its deadline changes the poses tests compare
+            "BREATHVL_SEMANTIC_TIMEOUT_S": "60",
         }
 
     def service(self, name: str) -> ServiceProcess:
