@@ -14,6 +14,10 @@ with them. Detections are the lumens with no child lumen; one-to-one matching
 (breathvl.metrics.landmark_metrics) at 0.1 x min(H, W); counts summed per video.
 
 Writes OUT/real_lumens.json and OUT/real_lumens.md (the table, also printed).
+With --sweep it also scores the real-scope detector over a grid of its two tests on
+openings (``max_darkness_gap`` x ``corner_fraction``, the rest as
+``LumenDetector.for_scope``) on both label sets: OUT/sweep.md, the table
+docs/real-scopes.md chose them on (by the tuning set).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +54,8 @@ def calibrate(video: Path, optics: ScopeOptics) -> tuple[ScopeOptics, float]:
 
 
 def score(video: Path, frames: dict[str, list[list[float]]], optics: ScopeOptics,
-          use_optics: bool) -> tuple[LandmarkCounts, list[dict[str, Any]]]:
+          use_optics: bool, detector: Callable[[ScopeOptics, tuple[int, int]], LumenDetector]
+          = LumenDetector.for_scope) -> tuple[LandmarkCounts, list[dict[str, Any]]]:
     cap = cv2.VideoCapture(str(video))
     total, per_frame = LandmarkCounts(), []
     try:
@@ -60,7 +66,7 @@ def score(video: Path, frames: dict[str, list[list[float]]], optics: ScopeOptics
                 raise SystemExit(f"{video}: cannot read frame {index}")
             frame = optics.cropped(np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8))
             h, w = frame.shape[:2]
-            det = LumenDetector.for_scope(optics, (w, h)) if use_optics else LumenDetector()
+            det = detector(optics, (w, h)) if use_optics else LumenDetector()
             leaves = leaf_lumens(det.detect_regions(frame))
             c = match_landmarks([("lumen", x, y) for x, y in points],
                                 [("lumen", lu.x, lu.y) for lu in leaves], 0.1 * min(h, w))
@@ -76,6 +82,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench/real-lumens"))
     ap.add_argument("--labels", type=Path, default=LABELS)
+    ap.add_argument("--sweep", action="store_true",
+                    help="also sweep max_darkness_gap x corner_fraction (OUT/sweep.md)")
     args = ap.parse_args()
     labels = json.loads(args.labels.read_text())
     folder = real_data_dir() / "sdu-bronchoscopy-automated"
@@ -113,7 +121,43 @@ def main() -> int:
     (args.out / "real_lumens.json").write_text(json.dumps(report, indent=2) + "\n")
     (args.out / "real_lumens.md").write_text(md + "\n")
     print(md)
+    if args.sweep:
+        sweep = sweep_table(labels, folder)
+        (args.out / "sweep.md").write_text(sweep + "\n")
+        print(sweep)
     return 0
+
+
+GAPS: tuple[float | None, ...] = (None, 0.10, 0.12, 0.15, 0.18, 0.22)
+CORNERS = (0.0, 0.05, 0.08, 0.10)
+
+
+def sweep_table(labels: dict[str, Any], folder: Path) -> str:
+    """F1 on the tuning set (validation in brackets) per (gap, corner)."""
+    optics = {name: calibrate(folder / v["file"], ScopeOptics(crop=tuple(v["crop"])))[0]
+              for name, v in labels["videos"].items()}
+    rows = []
+    for gap in GAPS:
+        cells = []
+        for corner in CORNERS:
+            def detector(o: ScopeOptics, size: tuple[int, int], gap: float | None = gap,
+                         corner: float = corner) -> LumenDetector:
+                base = LumenDetector.for_scope(o, size)
+                return LumenDetector(pass_through=True, min_darkness=base.min_darkness,
+                                     robust_percentile=base.robust_percentile,
+                                     max_darkness_gap=gap, corner_fraction=corner,
+                                     optics=o, optics_size=size)
+            f1 = []
+            for key in ("frames", "validation"):
+                total = LandmarkCounts()
+                for name, v in labels["videos"].items():
+                    c, _ = score(folder / v["file"], v[key], optics[name], True, detector)
+                    total = total + c
+                f1.append(total.f1)
+            cells.append(f"{f1[0]:.3f} ({f1[1]:.3f})")
+        rows.append(f"| {'none' if gap is None else f'{gap:.2f}'} | " + " | ".join(cells) + " |")
+    head = "| gap \\ corner | " + " | ".join(f"{c:g}" for c in CORNERS) + " |"
+    return "\n".join([head, "|" + "---|" * (len(CORNERS) + 1), *rows])
 
 
 if __name__ == "__main__":
