@@ -37,8 +37,15 @@ only change how a frame is matched, so e.g. ``for_self_context`` shares the view
 def atlas_digest(intrinsics: Intrinsics, options: dict[str, Any]) -> str | None:
     """A name for the descriptors an atlas of ``options`` (the keyword arguments of
     :class:`AtlasBackend`) renders for ``intrinsics`` (on a given map); None when
-    they cannot be named (a depth estimator of the caller's own)."""
-    if options.get("depth_estimator") is not None:
+    they cannot be named (a depth estimator of the caller's own). The shading
+    estimator of ``intrinsics`` is the atlas's own, calibrated vignetting or not (a
+    real scope's, :func:`~breathvl.tracking.methods.scope_backend_options`): it
+    changes the frame's depth, not what the views render."""
+    from breathvl.perception.depth import ShadingDepthEstimator
+
+    est = options.get("depth_estimator")
+    if est is not None and not (type(est) is ShadingDepthEstimator
+                                and est.intrinsics == intrinsics):
         return None
     settings = options.get("settings") or AtlasSettings()
     s = asdict(settings)

@@ -87,10 +87,10 @@ def _mean_error_mm(poses: list, gt: list) -> float:
 def test_replay_stream_tracks_as_accurately_as_the_library(
         stack: Stack, case_dir: Path, frames: list[np.ndarray], tmp_path: Path) -> None:
     """Lossless frames, the replay schedule, every frame tracked: the poses through
-    the services are as accurate as ``breathvl track``'s on the same case. They are
-    not bit-identical: a pose crosses the wire as a quaternion (1e-16 rotation
-    differences), and the 60-evaluation Powell search ends up to a few mm apart
-    from starts that close, so the two runs drift apart frame by frame."""
+    the services are as accurate as ``breathvl track``'s on the same case. (Poses
+    carry their rotation matrix, so the two agree exactly, docs/stack.md; this test
+    asks for the accuracy and the stream's contract, and
+    test_a_real_scopes_optics_give_the_poses_of_breathvl_track for the equality.)"""
     requests = [open_request(case_dir, semantic_schedule="replay", backpressure="wait")]
     requests += [frame_request(f, i, "png") for i, f in enumerate(frames)]
     responses = track(stack, requests)

@@ -58,3 +58,19 @@ def test_the_digest_names_what_the_render_depends_on() -> None:
     assert base != atlas_digest(Intrinsics(fx=41.0, fy=40.0, cx=32.0, cy=32.0, width=64,
                                            height=64), {})
     assert atlas_digest(K, {"depth_estimator": object()}) is None
+
+
+def test_a_real_scope_s_shading_estimator_renders_the_same_views_and_its_field_another() -> None:
+    from breathvl.io.optics import Vignetting
+    from breathvl.perception.depth import ShadingDepthEstimator
+
+    base = atlas_digest(K, {})
+    vig = Vignetting(centre=(32.0, 32.0), radii=(0.0, 30.0, 46.0), gain=(1.0, 0.7, 0.5),
+                     frames=5)
+    calibrated = ShadingDepthEstimator(K, vignetting=vig)
+    assert atlas_digest(K, {"depth_estimator": calibrated}) == base
+    other = Intrinsics(fx=41.0, fy=40.0, cx=32.0, cy=32.0, width=64, height=64)
+    assert atlas_digest(K, {"depth_estimator": ShadingDepthEstimator(other)}) is None
+    narrowed = atlas_digest(K, {"settings": AtlasSettings(max_radius_px=20.0)})
+    assert narrowed not in (None, base)
+    assert narrowed != atlas_digest(K, {"settings": AtlasSettings(max_radius_px=25.0)})
