@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from breathvl.errors import BadFrame, InvalidCase
 from breathvl.geometry import Intrinsics, Pose
-from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
+from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting, crop_fits
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.perception.working import reduce_frame
@@ -336,8 +336,7 @@ def _check_crop(w: int, h: int, crop: tuple[int, int, int, int]) -> None:
     if w <= 0 or h <= 0 or w * h > MAX_FRAME_PIXELS:
         raise BadFrame(f"frame has an invalid size {w}x{h} (at most {MAX_FRAME_PIXELS} "
                        "pixels)")
-    x, y, cw, ch = crop
-    if x + cw > w or y + ch > h:
+    if not crop_fits(crop, w, h):
         raise BadFrame(f"frame is {w}x{h} px: it does not contain the optics' crop "
                        f"{list(crop)} (x, y, width, height; send the frames as recorded)")
 

@@ -178,6 +178,12 @@ class Vignetting:
             raise InvalidCase(f"invalid vignetting {d!r}: {e}") from None
 
 
+def crop_fits(crop: tuple[int, int, int, int], width: int, height: int) -> bool:
+    """Whether a frame of ``width`` x ``height`` px holds ``crop`` (x, y, w, h px)."""
+    x, y, w, h = crop
+    return x + w <= width and y + h <= height
+
+
 @dataclass(frozen=True)
 class ScopeOptics:
     """What is known of a scope's optics (the ``"optics"`` block of camera.json)."""
@@ -200,7 +206,7 @@ class ScopeOptics:
         if self.crop is None:
             return frame
         x, y, w, h = self.crop
-        if x + w > frame.shape[1] or y + h > frame.shape[0]:
+        if not crop_fits(self.crop, frame.shape[1], frame.shape[0]):
             raise BadFrame(f"crop {list(self.crop)} does not fit in a {frame.shape[1]}x"
                            f"{frame.shape[0]} px frame")
         return np.ascontiguousarray(frame[y:y + h, x:x + w])

@@ -266,9 +266,9 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
         except ValueError as e:
             raise InvalidSession(str(e)) from None
         inside = optics.fov_mask(k.width, k.height)
-        if method.semantic and not inside[min(int(k.cy), k.height - 1),
-                                          min(int(k.cx), k.width - 1)]:
+        if method.semantic and optics.fov_radius(k.width, k.height, (k.cx, k.cy)) <= 0:
             # the atlas samples the field of view about the principal point
+            # (breathvl.tracking.methods.scope_backend_options refuses the same)
             raise InvalidSession("optics.fov: the camera's principal point lies outside "
                                  "the scope's field of view (camera and optics.fov "
                                  "disagree)")

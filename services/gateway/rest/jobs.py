@@ -30,7 +30,7 @@ from breathvl.airway.io import save_map
 from breathvl.errors import BreathVLError, InvalidCase
 from breathvl.geometry import Intrinsics
 from breathvl.io.case import FOV_MASK_FILE, FrameLabel, read_jsonl, read_scope
-from breathvl.io.optics import ScopeOptics
+from breathvl.io.optics import ScopeOptics, crop_fits
 from breathvl.io.tum import read_tum
 from breathvl.tracking.methods import DEFAULT_METHOD, METHODS, get_method
 from services.common.jobs import JOB_FUNCTION, RESULT_FILES, JobPaths, is_job_id
@@ -143,8 +143,7 @@ def _check_video(path: Path, intrinsics: Intrinsics, optics: ScopeOptics | None)
         h, w = frame.shape[:2]
         crop = optics.crop if optics is not None else None
         if crop is not None:
-            x, y, cw, ch = crop
-            if x + cw > w or y + ch > h:
+            if not crop_fits(crop, w, h):
                 raise _rejected(f"video frames are {w}x{h} px: they do not contain "
                                 f"camera.json's optics crop {list(crop)} (x, y, width, "
                                 f"height)")
