@@ -156,6 +156,19 @@ def test_atlas_rejects_a_blank_frame_and_refuses_a_wrong_size(
         backend.propose(np.zeros((100, 120, 3), dtype=np.uint8), 4, None)
 
 
+class SetDepth:
+    """A depth 'estimator' that returns whatever ``depth`` is set to (the frame is
+    ignored)."""
+
+    name = "set"
+
+    def __init__(self, depth: NDArray[np.float32]) -> None:
+        self.depth = depth
+
+    def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+        return self.depth
+
+
 class AnalyticDepth:
     """A depth 'estimator' whose map, in the *distorted* frame, is a known function
     of the undistorted ray through each pixel: g(x, y) = 2 + x + 3 y² (x, y the
@@ -210,14 +223,7 @@ def test_atlas_on_the_y_airway_needs_the_context_to_tell_left_from_right(
     k = Intrinsics.default_bronchoscope()
     renderer = DepthRenderer(small_map, k, width=200)
 
-    class TrueDepth:
-        name = "true"
-        depth = np.ones((200, 200), np.float32)
-
-        def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
-            return self.depth
-
-    est = TrueDepth()
+    est = SetDepth(np.ones((200, 200), np.float32))  # set to the true depth per frame
     atlas = AtlasBackend(small_map, k, depth_estimator=est)
     tree = small_map.tree
     # any frame that is not flat: the estimator ignores it
@@ -259,14 +265,7 @@ def test_a_field_of_view_keeps_the_atlas_samples_inside_it(small_map: AirwayMap)
     assert opts["settings"].max_radius_px == pytest.approx(60.0, abs=1.0)
     assert "depth_estimator" not in opts  # no vignetting calibrated: the atlas's own
 
-    class Depth:
-        name = "fixed"
-        depth = np.ones((200, 200), np.float32)
-
-        def estimate(self, frame: NDArray[np.uint8]) -> NDArray[np.float32]:
-            return self.depth
-
-    est = Depth()
+    est = SetDepth(np.ones((200, 200), np.float32))
     atlas = AtlasBackend(small_map, k, depth_estimator=est, settings=opts["settings"])
     whole = AtlasBackend(small_map, k, depth_estimator=est, settings=base)
     frame = np.zeros((200, 200, 3), np.uint8)
