@@ -24,7 +24,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
-_FIRST_PORT = 10000
+_FIRST_PORT = 20000  # browsers refuse some ports below (Chromium: 6000, 10080, ...)
 _LAST_PORT = 32767  # below Linux's ephemeral ports, which bind(0) and clients get
 _cursor = 0
 
@@ -33,7 +33,7 @@ def free_port() -> int:
     """A port on 127.0.0.1 that is free now, for a server a test is about to start.
 
     Under pytest-xdist (``make test`` runs two processes) each worker draws, in turn,
-    from its own share of 10000-32767, so two workers never hand out the same port
+    from its own share of 20000-32767, so two workers never hand out the same port
     between this check and the server's bind; without xdist the OS picks one."""
     global _cursor
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
