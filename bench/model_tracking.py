@@ -2,6 +2,7 @@
 
     python bench/model_tracking.py --models A_DIR --models B_DIR --out out/bench/models
                                    [--seeds 101,102,103] [--frames 300]
+                                   [--configs learned-depth,learned-all]
 
 Each DIR holds depth.onnx and landmarks.onnx with their cards (the shipped
 breathvl/perception/models, or `breathvl models train --out W`'s W/onnx). The cases
@@ -25,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tracking import cached_case  # noqa: E402
 
 METHODS = ("fam", "breath-vl", "navigator")
+CONFIGS = ("learned-depth", "learned-all")
 
 
 def main() -> int:
@@ -34,15 +36,21 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("out/bench/models"))
     ap.add_argument("--seeds", default="101,102,103")
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--configs", default=",".join(CONFIGS),
+                    help="which of the configurations to run")
     args = ap.parse_args()
+    configs = [c for c in args.configs.split(",") if c]
+    if not configs or any(c not in CONFIGS for c in configs):
+        raise SystemExit(f"--configs: choose from {', '.join(CONFIGS)}, got {args.configs!r}")
     cases = [cached_case(args.out / "cases", int(s), args.frames)
              for s in args.seeds.split(",")]
     for models in args.models:
         depth, landmarks = str(models / "depth.onnx"), str(models / "landmarks.onnx")
-        configs = {"learned-depth": TrackOptions(depth_backend="onnx", depth_model=depth),
-                   "learned-all": TrackOptions(depth_backend="onnx", depth_model=depth,
-                                               landmark_model=landmarks)}
-        for config, options in configs.items():
+        options_of = {"learned-depth": TrackOptions(depth_backend="onnx", depth_model=depth),
+                      "learned-all": TrackOptions(depth_backend="onnx", depth_model=depth,
+                                                  landmark_model=landmarks)}
+        for config in configs:
+            options = options_of[config]
             out = args.out / models.name / config
             run_bench(cases, list(METHODS), out, options, ablate_context=False)
             print(f"## {models} {config}\n")

@@ -2,11 +2,14 @@
 depth and with the dark lumens being far, on the labelled SDU frames.
 
     python bench/real_depth.py --out out/bench/real-depth [--depth-model M.onnx]
+                               [--spaced K]
 
 No ground-truth depth exists for the SDU phantom videos (../shared/data/real/), so
-the check is self-consistency, on the 30 frames of bench/labels/sdu_lumens.json
-(scope view cropped, resized to the model's 200x200): per frame, Spearman rank
-correlations over the pixels of
+the check is self-consistency, on the frames of bench/labels/sdu_lumens.json (the 30
+of the tuning set and the 16 of the validation set; with ``--spaced K``, K evenly
+spaced frames per video instead: the check needs no labels) (scope view cropped,
+resized to the model's 200x200): per frame, Spearman rank correlations over the
+pixels of
 
 - the learned log depth against the shading depth's (ShadingDepthEstimator with the
   default 200 px scope, the SDU videos have no intrinsics, and the vignetting
@@ -28,9 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import spearmanr
 
 from breathvl.airway.real_sources import real_data_dir
+from breathvl.evaluation.depth_agreement import depth_agreement
 from breathvl.geometry import Intrinsics
 from breathvl.io.video import read_frames
 from breathvl.perception.depth import ShadingDepthEstimator
@@ -40,7 +43,6 @@ from breathvl.perception.shipped import shipped_model
 
 LABELS = Path(__file__).parent / "labels" / "sdu_lumens.json"
 SIZE = 200
-STRIDE = 4  # px between the pixels the correlations use
 
 
 def frames_of(video: Path, indices: list[int], crop: list[int]) -> list[NDArray[np.uint8]]:
@@ -61,15 +63,13 @@ def frames_of(video: Path, indices: list[int], crop: list[int]) -> list[NDArray[
     return out
 
 
-def rho(a: NDArray[np.float32], b: NDArray[np.float32]) -> float:
-    return float(spearmanr(a[::STRIDE, ::STRIDE].ravel(), b[::STRIDE, ::STRIDE].ravel())[0])
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench/real-depth"))
     ap.add_argument("--depth-model", type=Path, default=None,
                     help="ONNX depth model with its card (default the shipped one)")
+    ap.add_argument("--spaced", type=int, default=0, metavar="K",
+                    help="K evenly spaced frames per video instead of the labelled ones")
     args = ap.parse_args()
     model = args.depth_model or shipped_model("depth")
     if model is None:
@@ -84,14 +84,17 @@ def main() -> int:
                                   enumerate(read_frames(folder / v["file"])) if k % 2 == 0)
         shading = ShadingDepthEstimator(Intrinsics.default_bronchoscope(), vignetting=vig,
                                         vignetting_size=(w, h))
-        idx = sorted(int(i) for i in v["frames"])
+        if args.spaced > 0:
+            cap = cv2.VideoCapture(str(folder / v["file"]))
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+            idx = sorted({int(i) for i in np.linspace(0, n - 1, args.spaced + 2)[1:-1]})
+        else:
+            idx = sorted(int(i) for key in ("frames", "validation") for i in v[key])
         per = []
         for i, frame in zip(idx, frames_of(folder / v["file"], idx, v["crop"]), strict=True):
-            dl = np.log(np.maximum(learned.estimate(frame), 1e-6))
-            ds = np.log(np.maximum(shading.estimate(frame), 1e-6))
-            dark = 1.0 - cv2.GaussianBlur(frame[..., 0].astype(np.float32), (0, 0), 2.0) / 255.0
-            per.append({"frame": i, "rho_shading": round(rho(dl, ds), 3),
-                        "rho_darkness": round(rho(dl, dark), 3)})
+            rs, rd = depth_agreement(learned.estimate(frame), shading.estimate(frame), frame)
+            per.append({"frame": i, "rho_shading": round(rs, 3), "rho_darkness": round(rd, 3)})
         report[name] = per
         for key in ("rho_shading", "rho_darkness"):
             vals = np.array([p[key] for p in per])
@@ -101,7 +104,8 @@ def main() -> int:
             for k in ("rho_shading", "rho_darkness")}
     both = np.array([p["rho_shading"] > 0 and p["rho_darkness"] > 0
                      for per in report.values() for p in per])
-    md = "\n".join([f"model: {model}", "",
+    chosen = f"{args.spaced} evenly spaced per video" if args.spaced > 0 else "labelled"
+    md = "\n".join([f"model: {model}", f"frames: {chosen}", "",
                     "| video | correlation of learned log depth with | frames | positive | "
                     "median | min |", "|---|---|---|---|---|---|", *rows,
                     *[f"| both | {k} | {len(a)} | {(a > 0).mean():.0%} | {np.median(a):.2f} | "

@@ -32,6 +32,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                          "vignetting, colour and gain, highlights, films, blur, JPEG; for "
                          "a real scope, docs/real-scopes.md), or mixed (varied and "
                          "renderer cases in turn)")
+    tr.add_argument("--depth-scope-looks", type=float, default=None, metavar="FRACTION",
+                    help="fraction of the depth network's training frames given a random "
+                         "scope look on the fly (default 0.5; 0 = as rendered)")
     tr.add_argument("--depth-epochs", type=int, default=None, help="override the depth epochs")
     tr.add_argument("--landmark-epochs", type=int, default=None,
                     help="override the landmark epochs")
@@ -44,9 +47,13 @@ def _cmd_models_train(args: argparse.Namespace) -> int:
     except ImportError as err:
         raise BreathVLError(f"breathvl models needs the train extra ({err}); install it with "
                             "pip install -e '.[train]'") from None
-    cfg = ModelsSettings.for_run(real=not args.no_real, depth_epochs=args.depth_epochs,
-                                 landmark_epochs=args.landmark_epochs,
-                                 train_scope=args.scope)
+    try:
+        cfg = ModelsSettings.for_run(real=not args.no_real, depth_epochs=args.depth_epochs,
+                                     landmark_epochs=args.landmark_epochs,
+                                     train_scope=args.scope,
+                                     depth_scope_looks=args.depth_scope_looks)
+    except ValueError as err:  # a fraction outside [0, 1]
+        raise BreathVLError(f"--depth-scope-looks: {err}") from None
     summary = build_models(args.out, args.ship, cfg)
     print(f"models in {summary['total_s']:.0f} s: " + ", ".join(
         f"{k} {v:.0f} s" for k, v in summary["timing_s"].items()))

@@ -24,6 +24,7 @@ from breathvl.io.case import read_case
 from breathvl.io.video import read_frames
 from breathvl.perception.model_card import InputSpec
 from breathvl.perception.onnx_models import resize_to_input
+from breathvl.sim.scope_variation import apply_scope_look, draw_scope_look, fov_mask
 
 INPUT_SIZE = 96
 """Model input, px (square)."""
@@ -145,3 +146,37 @@ def read_samples(case_dirs: Sequence[str | Path], names: Sequence[str]) -> Sampl
     return Samples(np.stack(images), np.stack(depths), np.stack(lmks), tuple(names),
                    np.asarray(case_idx, np.int32), np.asarray(frame_idx, np.int32),
                    tuple(Path(d).name for d in case_dirs))
+
+
+def with_scope_looks(batch: Samples, rng: np.random.Generator, fraction: float) -> Samples:
+    """``batch`` with a scope look of its own on each frame with probability
+    ``fraction``: a look drawn from a random seed (:func:`~breathvl.sim.scope_variation.
+    draw_scope_look`) applied at the model input size (:func:`~breathvl.sim.
+    scope_variation.apply_scope_look`, highlights from the depth resized to it).
+
+    The geometry stays: a changed frame's depth is unknown (0) in the output cells not
+    wholly inside the look's field of view, and its landmarks outside it are not
+    labelled, as in a ``varied`` case. The other frames are returned as they are.
+    Deterministic for a given ``rng`` state; ``batch`` is not modified.
+    """
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"scope look fraction must be in [0, 1], got {fraction}")
+    pick = rng.random(len(batch)) < fraction
+    seeds = rng.integers(0, 2**31 - 1, len(batch))
+    if not pick.any():
+        return batch
+    images, depth, landmarks = batch.images.copy(), batch.depth.copy(), batch.landmarks.copy()
+    size, out = images.shape[1], depth.shape[1]
+    for i in np.flatnonzero(pick):
+        look = draw_scope_look(int(seeds[i]))
+        full = cv2.resize(depth[i], (size, size), interpolation=cv2.INTER_LINEAR)
+        images[i] = apply_scope_look(images[i], full, look, 0)
+        inside = fov_mask(look, size, size)
+        if inside.all():
+            continue
+        cells = cv2.resize(inside.astype(np.float32), (out, out), interpolation=cv2.INTER_AREA)
+        depth[i][cells < 1.0 - 1e-6] = 0.0
+        u = np.clip((landmarks[i, :, 1] * size).astype(int), 0, size - 1)
+        v = np.clip((landmarks[i, :, 2] * size).astype(int), 0, size - 1)
+        landmarks[i][~inside[v, u]] = 0.0
+    return Samples(images, depth, landmarks, batch.names, batch.case, batch.frame, batch.cases)

@@ -67,7 +67,11 @@ class ModelsSettings:
 
     Attributes:
         plan: training and evaluation cases.
-        depth, landmarks: the two training runs.
+        depth, landmarks: the two training runs. The depth network trains with half
+            of its frames given a random scope look on the fly
+            (``TrainSettings.scope_looks`` 0.5), so that it holds on real scopes;
+            the landmark network on the frames as rendered (trained on scope looks,
+            its held-out F1 fell, docs/real-scopes.md).
         min_name_count: a branch name enters the landmark vocabulary when labelled
             at least this often in the training cases.
         val_every: every ``val_every``-th training case (index ``val_every - 1``,
@@ -85,7 +89,8 @@ class ModelsSettings:
     """
 
     plan: CasePlan = field(default_factory=default_plan)
-    depth: TrainSettings = field(default_factory=lambda: TrainSettings(epochs=16, seed=1))
+    depth: TrainSettings = field(
+        default_factory=lambda: TrainSettings(epochs=16, seed=1, scope_looks=0.5))
     landmarks: TrainSettings = field(default_factory=lambda: TrainSettings(epochs=24, seed=2))
     min_name_count: int = 20
     val_every: int = 8
@@ -97,11 +102,14 @@ class ModelsSettings:
 
     @classmethod
     def for_run(cls, real: bool = True, depth_epochs: int | None = None,
-                landmark_epochs: int | None = None,
-                train_scope: str = "renderer") -> ModelsSettings:
+                landmark_epochs: int | None = None, train_scope: str = "renderer",
+                depth_scope_looks: float | None = None) -> ModelsSettings:
         """The defaults on :func:`default_plan` (``real``: with the real airway
-        data), each run's epochs replaced where given (``breathvl models train``)."""
+        data), each run's epochs and the depth run's ``scope_looks`` replaced where
+        given (``breathvl models train``). ValueError for a fraction outside [0, 1]."""
         cfg = cls(plan=default_plan(real=real), train_scope=train_scope)
+        if depth_scope_looks is not None:
+            cfg = replace(cfg, depth=replace(cfg.depth, scope_looks=depth_scope_looks))
         if depth_epochs is not None:
             cfg = replace(cfg, depth=replace(cfg.depth, epochs=depth_epochs))
         if landmark_epochs is not None:

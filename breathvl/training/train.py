@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from breathvl.progress import progress_bar
-from breathvl.training.dataset import INPUT_SPEC, Samples
+from breathvl.training.dataset import INPUT_SPEC, Samples, with_scope_looks
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,12 @@ class TrainSettings:
         threads: torch intra-op threads (results depend on it in the last bits).
         heatmap_sigma: Gaussian σ of the landmark targets, output cells.
         augment: photometric augmentation (gain, gamma, noise) of the frames.
+        scope_looks: fraction of the frames of each batch that get a random scope look
+            first (:func:`~breathvl.training.dataset.with_scope_looks`: field-of-view
+            mask, vignetting, light colour, highlights, films, blur, JPEG), 0-1; 0 =
+            frames as rendered. The depth network trains with 0.5, so that it holds on
+            real bronchoscopes and still sees every frame as rendered
+            (docs/real-scopes.md).
     """
 
     epochs: int = 10
@@ -54,6 +60,11 @@ class TrainSettings:
     threads: int = 2
     heatmap_sigma: float = 1.0
     augment: bool = True
+    scope_looks: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.scope_looks <= 1.0:
+            raise ValueError(f"scope_looks must be in [0, 1], got {self.scope_looks}")
 
 
 def seed_everything(seed: int, threads: int) -> None:
@@ -126,16 +137,17 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return -(pos_loss.sum() + neg_loss.sum()) / n_pos
 
 
-Loss = Callable[[torch.Tensor, Samples, NDArray[np.int64]], torch.Tensor]
+Loss = Callable[[torch.Tensor, Samples], torch.Tensor]
+"""A training loss: (the network's output for a batch, that batch's samples) -> loss."""
 
 
-def depth_loss(out: torch.Tensor, data: Samples, idx: NDArray[np.int64]) -> torch.Tensor:
-    return scale_invariant_loss(out, torch.from_numpy(data.depth[idx]))
+def depth_loss(out: torch.Tensor, batch: Samples) -> torch.Tensor:
+    return scale_invariant_loss(out, torch.from_numpy(batch.depth))
 
 
 def make_landmark_loss(settings: TrainSettings) -> Loss:
-    def loss(out: torch.Tensor, data: Samples, idx: NDArray[np.int64]) -> torch.Tensor:
-        t = heatmap_targets(torch.from_numpy(data.landmarks[idx]), out.shape[-1],
+    def loss(out: torch.Tensor, batch: Samples) -> torch.Tensor:
+        t = heatmap_targets(torch.from_numpy(batch.landmarks), out.shape[-1],
                             settings.heatmap_sigma)
         return focal_loss(out, t)
     return loss
@@ -172,6 +184,7 @@ def train(net: nn.Module, name: str, data: Samples, loss_fn: Loss, settings: Tra
     for epoch in range(start, settings.epochs):
         # one generator per epoch: resuming reproduces the same order and augmentation
         rng = np.random.default_rng([settings.seed, epoch])
+        looks = np.random.default_rng([settings.seed, epoch, 1])  # its own stream
         torch.manual_seed(settings.seed * 1000 + epoch)
         order = rng.permutation(len(data))
         net.train()
@@ -180,8 +193,11 @@ def train(net: nn.Module, name: str, data: Samples, loss_fn: Loss, settings: Tra
                            unit="batch", disable=not progress, leave=False)
         for s in bar:
             idx = np.sort(order[s * settings.batch_size:(s + 1) * settings.batch_size])
-            x = to_input(data.images[idx], rng if settings.augment else None)
-            loss = loss_fn(net(x), data, idx)
+            batch = data.subset(idx)
+            if settings.scope_looks > 0:
+                batch = with_scope_looks(batch, looks, settings.scope_looks)
+            x = to_input(batch.images, rng if settings.augment else None)
+            loss = loss_fn(net(x), batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

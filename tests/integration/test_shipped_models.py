@@ -18,8 +18,9 @@ pytestmark = pytest.mark.slow
 CASE = CaseSettings(seed=2001, frames=60, fps=5.0, degradations="none", write_depth=True)
 
 # Tolerances. Measured on this case with the shipped models (breathvl perception eval):
-# depth AbsRel 0.036, delta1 0.990 (shading 0.129, 0.847); landmarks F1@0.1 0.617,
-# recall@1 0.500 (lumens named at the true pose: 0.619, 0.703). The margins leave room
+# depth AbsRel 0.048, delta1 0.990 (shading 0.129, 0.847; the depth trained before on
+# the renderer's look alone: 0.036, 0.990); landmarks F1@0.1 0.628, recall@1 0.514
+# (lumens named at the true pose: 0.619, 0.703). The margins leave room
 # for a retrained model (make models) and another machine's renderer.
 MAX_ABS_REL = 0.08
 MIN_DELTA1 = 0.95

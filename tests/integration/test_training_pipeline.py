@@ -84,24 +84,40 @@ def test_a_rerun_resumes_from_the_cache_and_gives_the_same_models(
         assert sha256_of(tmp_path / name) == sha256_of(ship / name)
 
 
-def test_training_is_deterministic_for_a_seed(tmp_path: Path) -> None:
-    rng = np.random.default_rng(3)
-    n, s = 24, INPUT_SIZE // 4
-    data = Samples(rng.integers(0, 256, (n, INPUT_SIZE, INPUT_SIZE, 3), dtype=np.uint8),
+def _random_samples(n: int, seed: int) -> Samples:
+    """``n`` samples of random frames and depths, one unlabelled landmark name."""
+    rng = np.random.default_rng(seed)
+    s = INPUT_SIZE // 4
+    return Samples(rng.integers(0, 256, (n, INPUT_SIZE, INPUT_SIZE, 3), dtype=np.uint8),
                    rng.uniform(1, 30, (n, s, s)).astype(np.float32),
                    np.zeros((n, 1, 3), np.float32), ("Trachea",),
                    np.zeros(n, np.int32), np.arange(n, dtype=np.int32), ("c",))
+
+
+def _trained_depth(data: Samples, cfg: TrainSettings, ckpt: Path) -> torch.Tensor:
+    """The weights, flattened, of a depth network trained from its seeded start."""
+    seed_everything(cfg.seed, cfg.threads)
+    net = depth_net()
+    train(net, "depth", data, depth_loss, cfg, ckpt, progress=False)
+    return torch.cat([p.detach().flatten() for p in net.parameters()])
+
+
+def test_training_is_deterministic_for_a_seed(tmp_path: Path) -> None:
+    data = _random_samples(24, 3)
     cfg = TrainSettings(epochs=1, batch_size=8, seed=5)
     weights = []
     for run in ("a", "b"):
         torch.manual_seed(99 if run == "a" else 7)   # whatever the state before
-        seed_everything(cfg.seed, cfg.threads)
-        net = depth_net()
-        train(net, "depth", data, depth_loss, cfg, tmp_path / run, progress=False)
-        weights.append(torch.cat([p.detach().flatten() for p in net.parameters()]))
+        weights.append(_trained_depth(data, cfg, tmp_path / run))
     assert torch.equal(weights[0], weights[1])
-    seed_everything(cfg.seed, cfg.threads)
-    other = depth_net()
-    train(other, "depth", data, depth_loss, replace(cfg, seed=6), tmp_path / "c", progress=False)
-    assert not torch.equal(weights[0], torch.cat([p.detach().flatten()
-                                                  for p in other.parameters()]))
+    other = _trained_depth(data, replace(cfg, seed=6), tmp_path / "c")
+    assert not torch.equal(weights[0], other)
+
+
+def test_scope_looks_train_deterministically_on_other_frames(tmp_path: Path) -> None:
+    data = _random_samples(16, 4)
+    weights = {run: _trained_depth(data, TrainSettings(epochs=1, batch_size=8, seed=5,
+                                                       scope_looks=looks), tmp_path / run)
+               for run, looks in (("a", 1.0), ("b", 1.0), ("plain", 0.0))}
+    assert torch.equal(weights["a"], weights["b"])
+    assert not torch.equal(weights["a"], weights["plain"])

@@ -334,3 +334,20 @@ def test_models_train_takes_the_training_scope_renderer_by_default() -> None:
                              ).scope == "varied"
     with pytest.raises(SystemExit):
         parser.parse_args(["models", "train", "--out", "x", "--scope", "fancy"])
+
+
+def test_the_depth_network_trains_on_scope_looks_and_the_landmark_network_does_not() -> None:
+    from breathvl.cli import build_parser
+    from breathvl.cli.models import _cmd_models_train
+    from breathvl.errors import BreathVLError
+    from breathvl.training.pipeline import ModelsSettings
+
+    shipped = ModelsSettings.for_run(real=False)
+    assert shipped.depth.scope_looks == 0.5 and shipped.landmarks.scope_looks == 0.0
+    assert ModelsSettings.for_run(real=False, depth_scope_looks=0.0).depth.scope_looks == 0.0
+    parser = build_parser()
+    args = parser.parse_args(["models", "train", "--out", "x"])
+    assert args.depth_scope_looks is None  # the settings' own 0.5
+    bad = parser.parse_args(["models", "train", "--out", "x", "--depth-scope-looks", "2"])
+    with pytest.raises(BreathVLError, match="--depth-scope-looks.*\\[0, 1\\]"):
+        _cmd_models_train(bad)

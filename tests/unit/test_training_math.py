@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from breathvl.training.dataset import INPUT_SIZE, downsample_depth
+from breathvl.sim.scope_variation import draw_scope_look, fov_mask
+from breathvl.training.dataset import INPUT_SIZE, Samples, downsample_depth, with_scope_looks
 
 torch = pytest.importorskip("torch")
 
@@ -18,6 +19,7 @@ from breathvl.training.export import export_onnx, verify_export, write_card  # n
 from breathvl.training.nets import DepthHead, UNet, depth_net, landmark_net  # noqa: E402
 from breathvl.training.pipeline import calibrate_visibility  # noqa: E402
 from breathvl.training.train import (  # noqa: E402
+    TrainSettings,
     focal_loss,
     heatmap_targets,
     scale_invariant_loss,
@@ -115,3 +117,59 @@ def test_models_trained_on_non_shippable_real_data_are_refused_before_any_work(
         build_models(tmp_path / "work", tmp_path / "ship", ModelsSettings(plan=plan),
                      progress=False)
     assert not (tmp_path / "work").exists()
+
+
+def _batch(n: int) -> Samples:
+    rng = np.random.default_rng(3)
+    s = INPUT_SIZE // 4
+    yy, xx = np.mgrid[0:INPUT_SIZE, 0:INPUT_SIZE]
+    img = np.stack([140 + 60 * np.sin(xx / 7.0), 80 + 0 * xx, 120 + 40 * np.cos(yy / 9.0)],
+                   axis=-1).astype(np.uint8)
+    lmk = np.zeros((n, 2, 3), np.float32)
+    lmk[:, 0] = (1.0, 0.5, 0.5)     # the centre: inside every field of view
+    lmk[:, 1] = (1.0, 0.02, 0.02)   # a corner: outside every mask but "none"
+    return Samples(np.repeat(img[None], n, axis=0), rng.uniform(5, 40, (n, s, s)).astype(np.float32),
+                   lmk, ("a", "b"), np.zeros(n, np.int32), np.arange(n, dtype=np.int32), ("c",))
+
+
+def test_scope_looks_change_only_the_drawn_fraction_and_are_reproducible() -> None:
+    b = _batch(40)
+    assert with_scope_looks(b, np.random.default_rng(0), 0.0) is b
+    one = with_scope_looks(b, np.random.default_rng(7), 0.5)
+    again = with_scope_looks(b, np.random.default_rng(7), 0.5)
+    changed = (one.images != b.images).reshape(len(b), -1).any(axis=1)
+    assert 8 <= changed.sum() <= 32                        # about half of 40
+    assert np.array_equal(one.images, again.images) and np.array_equal(one.depth, again.depth)
+    same = ~changed
+    assert np.array_equal(one.depth[same], b.depth[same])
+    assert np.array_equal(one.landmarks[same], b.landmarks[same])
+    assert np.array_equal(b.images[0], _batch(1).images[0])  # the input left as it was
+
+
+def test_a_scope_look_blanks_depth_and_landmarks_outside_its_field_of_view() -> None:
+    b = _batch(24)
+    rng = np.random.default_rng(11)
+    out = with_scope_looks(b, np.random.default_rng(11), 1.0)
+    rng.random(len(b))
+    seeds = rng.integers(0, 2**31 - 1, len(b))                # the looks it drew
+    masks = [draw_scope_look(int(s)).mask for s in seeds]
+    assert set(masks) - {"none"}                              # some masked looks
+    s = b.depth.shape[1]
+    for i, seed in enumerate(seeds):
+        look = draw_scope_look(int(seed))
+        inside = fov_mask(look, INPUT_SIZE, INPUT_SIZE)
+        assert out.landmarks[i, 0, 0] == 1.0                  # the centre stays labelled
+        assert out.landmarks[i, 1, 0] == (1.0 if look.mask == "none" else 0.0)
+        if look.mask == "none":
+            assert np.array_equal(out.depth[i], b.depth[i])
+            continue
+        cells = inside.reshape(s, 4, s, 4).all(axis=(1, 3))
+        assert np.array_equal(out.depth[i] > 0, cells)        # known only wholly inside
+        assert out.images[i][~inside].mean() < 8              # black outside the mask
+
+
+def test_the_scope_look_fraction_must_be_a_fraction() -> None:
+    with pytest.raises(ValueError, match="scope_looks"):
+        TrainSettings(scope_looks=1.5)
+    with pytest.raises(ValueError, match="fraction"):
+        with_scope_looks(_batch(2), np.random.default_rng(0), -0.1)
