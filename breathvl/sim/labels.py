@@ -38,14 +38,14 @@ def label_frame(amap: AirwayMap, pose: Pose, intrinsics: Intrinsics, t: float, f
     lmks = []
     for v in visible:
         lumen_px = 2.0 * amap.tree[v.name].radii.min() * intrinsics.fx / max(v.distance, 1e-6)
-        if lumen_px >= min_lumen_px and (fov is None or _inside(fov, v.x, v.y)):
+        if lumen_px >= min_lumen_px and (fov is None or inside_fov(fov, v.x, v.y)):
             lmks.append(LandmarkModel(name=v.name, x=round(v.x, 3), y=round(v.y, 3)))
     return FrameLabel(t=t, frame=frame, has_gt=True, branch=branch,
                       insertion_depth=float(depth[0]), landmarks=lmks,
                       degradations=degradations)
 
 
-def _inside(fov: NDArray[np.bool_], x: float, y: float) -> bool:
+def inside_fov(fov: NDArray[np.bool_], x: float, y: float) -> bool:
     """Whether the pixel holding the point (x, y) (px, corner origin) is inside ``fov``."""
     h, w = fov.shape
     col, row = int(np.floor(x)), int(np.floor(y))

@@ -24,6 +24,7 @@ from breathvl.io.case import read_case
 from breathvl.io.video import read_frames
 from breathvl.perception.model_card import InputSpec
 from breathvl.perception.onnx_models import resize_to_input
+from breathvl.sim.labels import inside_fov
 from breathvl.sim.scope_variation import apply_scope_look, draw_scope_look, fov_mask
 
 INPUT_SIZE = 96
@@ -176,7 +177,7 @@ def with_scope_looks(batch: Samples, rng: np.random.Generator, fraction: float) 
             continue
         cells = cv2.resize(inside.astype(np.float32), (out, out), interpolation=cv2.INTER_AREA)
         depth[i][cells < 1.0 - 1e-6] = 0.0
-        u = np.clip((landmarks[i, :, 1] * size).astype(int), 0, size - 1)
-        v = np.clip((landmarks[i, :, 2] * size).astype(int), 0, size - 1)
-        landmarks[i][~inside[v, u]] = 0.0
+        for row in landmarks[i]:
+            if row[0] > 0 and not inside_fov(inside, row[1] * size, row[2] * size):
+                row[:] = 0.0
     return Samples(images, depth, landmarks, batch.names, batch.case, batch.frame, batch.cases)
