@@ -10,9 +10,9 @@
    OUT/perception-eval/perception.json.
 2. Tracking of the five bench cases (bench/tracking.py's, cached) with each
    perception configuration, everything else the default:
-   ``shading`` (no learned model: shading depth, lumens), ``learned-depth`` (the
-   shipped depth model, lumens; the default configuration), ``learned-all`` (the
-   shipped depth and landmark models) -> OUT/perception/<config>/bench.json, and one
+   ``shading`` (no learned model: shading depth, lumens; the default configuration,
+   ``depth_backend`` ``auto``), ``learned-depth`` (the shipped depth model, lumens),
+   ``learned-all`` (the shipped depth and landmark models) -> OUT/perception/<config>/bench.json, and one
    table OUT/perception/perception.md. Nothing is asserted.
 """
 

@@ -3,21 +3,24 @@
     python bench/real_lumens.py --out out/bench/real-lumens
 
 The labels (bench/labels/sdu_lumens.json: frame indices and lumen centres only, no
-frames: the SDU videos carry no licence; how they were placed is in the file) are
-on 15 frames of each SDU phantom video in ../shared/data/real/ (the set the real-scope
-settings were chosen on) and on 8 more per video placed afterwards and never used to
-choose them (the validation set). For each video the
-scope's optics are calibrated from the video itself as `breathvl camera calibrate`
-does (field of view, vignetting), then the lumen detector runs on the labelled
-frames, untracked, once without optics (the detector as a new user gets it) and once
-with them. Detections are the lumens with no child lumen; one-to-one matching
-(breathvl.metrics.landmark_metrics) at 0.1 x min(H, W); counts summed per video.
+frames: the SDU videos carry no licence; how they were placed and revised is in the
+file) are on three sets of frames of each SDU phantom video in ../shared/data/real/:
+15 per video (tuning: the set the real-scope settings were first chosen on), 8 more
+placed afterwards (validation: used, with tuning, to choose the level ladder and the
+persistence), and 7 more placed before the detector was run on them and used to
+choose nothing (test). For each video the scope's optics are calibrated from the
+video itself as `breathvl camera calibrate` does (field of view, vignetting), then
+the lumen detector runs on the labelled frames, untracked, once without optics (the
+detector as a new user gets it) and once with them. Detections are the lumens with
+no child lumen; one-to-one matching at 0.1 x min(H, W)
+(breathvl.evaluation.lumen_labels); counts summed per video.
 
 Writes OUT/real_lumens.json and OUT/real_lumens.md (the table, also printed).
-With --sweep it also scores the real-scope detector over a grid of its two tests on
-openings (``max_darkness_gap`` x ``corner_fraction``, the rest as
-``LumenDetector.for_scope``) on both label sets: OUT/sweep.md, the table
-docs/real-scopes.md chose them on (by the tuning set).
+With --sweep it also scores the real-scope detector, the rest as
+``LumenDetector.for_scope``, on the tuning and validation sets (never on the test
+set) over two grids: its two tests on openings (``max_darkness_gap`` x
+``corner_fraction``) and its level ladder x ``min_persistence``: OUT/sweep.md, the
+tables docs/real-scopes.md chose them on.
 """
 
 from __future__ import annotations
@@ -34,12 +37,12 @@ import cv2
 import numpy as np
 
 from breathvl.airway.real_sources import real_data_dir
+from breathvl.evaluation.lumen_labels import label_counts
 from breathvl.io.optics import ScopeOptics
 from breathvl.io.video import read_frames
-from breathvl.metrics.landmark_metrics import LandmarkCounts, match_landmarks
-from breathvl.perception.lumens import LumenDetector
+from breathvl.metrics.landmark_metrics import LandmarkCounts
+from breathvl.perception.lumens import DEFAULT_LEVELS, LumenDetector
 from breathvl.perception.optics import estimate_fov, estimate_vignetting
-from breathvl.perception.perceive import leaf_lumens
 
 LABELS = Path(__file__).parent / "labels" / "sdu_lumens.json"
 
@@ -67,9 +70,7 @@ def score(video: Path, frames: dict[str, list[list[float]]], optics: ScopeOptics
             frame = optics.cropped(np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8))
             h, w = frame.shape[:2]
             det = detector(optics, (w, h)) if use_optics else LumenDetector()
-            leaves = leaf_lumens(det.detect_regions(frame))
-            c = match_landmarks([("lumen", x, y) for x, y in points],
-                                [("lumen", lu.x, lu.y) for lu in leaves], 0.1 * min(h, w))
+            c, leaves = label_counts(frame, points, det)
             total = total + c
             per_frame.append({"frame": int(index), "tp": c.tp, "fp": c.fp, "fn": c.fn,
                               "found": [[round(lu.x, 1), round(lu.y, 1)] for lu in leaves]})
@@ -83,14 +84,15 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("out/bench/real-lumens"))
     ap.add_argument("--labels", type=Path, default=LABELS)
     ap.add_argument("--sweep", action="store_true",
-                    help="also sweep max_darkness_gap x corner_fraction (OUT/sweep.md)")
+                    help="also sweep max_darkness_gap x corner_fraction and levels x "
+                         "min_persistence on the tuning and validation sets (OUT/sweep.md)")
     args = ap.parse_args()
     labels = json.loads(args.labels.read_text())
     folder = real_data_dir() / "sdu-bronchoscopy-automated"
     if not folder.is_dir():
         raise SystemExit(f"needs {folder}")
     rows, report = [], {}
-    sets = (("frames", "tuning"), ("validation", "validation"))
+    sets = (("frames", "tuning"), ("validation", "validation"), ("test", "test"))
     sums = {(key, use): LandmarkCounts() for key, _ in sets for use in (False, True)}
     for name, v in labels["videos"].items():
         video = folder / v["file"]
@@ -130,34 +132,53 @@ def main() -> int:
 
 GAPS: tuple[float | None, ...] = (None, 0.10, 0.12, 0.15, 0.18, 0.22)
 CORNERS = (0.0, 0.05, 0.08, 0.10)
+#: Geometric ladders from 0.60: (ratio between levels, number of levels).
+GEOMETRIC = ((0.8, 12), (0.75, 9), (0.75, 11), (0.7, 9))
+LADDERS: dict[str, tuple[float, ...]] = {"default (0.60 ... 0.10)": DEFAULT_LEVELS} | {
+    f"geometric x{r:g}, 0.60 ... {0.6 * r ** (n - 1):.2f}": tuple(0.6 * r ** k for k in range(n))
+    for r, n in GEOMETRIC}
+PERSISTENCES = (1, 2, 3)
+
+
+def _sweep_f1(labels: dict[str, Any], folder: Path, optics: dict[str, ScopeOptics],
+              **changes: Any) -> str:
+    """'tuning F1 (validation F1)' of for_scope with ``changes``."""
+    def detector(o: ScopeOptics, size: tuple[int, int]) -> LumenDetector:
+        base = LumenDetector.for_scope(o, size)
+        settings = {"levels": base.levels, "min_persistence": base.min_persistence,
+                    "max_darkness_gap": base.max_darkness_gap,
+                    "corner_fraction": base.corner_fraction, **changes}
+        return LumenDetector(pass_through=True, min_darkness=base.min_darkness,
+                             robust_percentile=base.robust_percentile, optics=o,
+                             optics_size=size, **settings)
+    f1 = []
+    for key in ("frames", "validation"):
+        total = LandmarkCounts()
+        for name, v in labels["videos"].items():
+            c, _ = score(folder / v["file"], v[key], optics[name], True, detector)
+            total = total + c
+        f1.append(total.f1)
+    return f"{f1[0]:.3f} ({f1[1]:.3f})"
 
 
 def sweep_table(labels: dict[str, Any], folder: Path) -> str:
-    """F1 on the tuning set (validation in brackets) per (gap, corner)."""
+    """F1 on the tuning set (validation in brackets): per (gap, corner), then per
+    (level ladder, min_persistence)."""
     optics = {name: calibrate(folder / v["file"], ScopeOptics(crop=tuple(v["crop"])))[0]
               for name, v in labels["videos"].items()}
-    rows = []
+    rows = ["| gap \\ corner | " + " | ".join(f"{c:g}" for c in CORNERS) + " |",
+            "|" + "---|" * (len(CORNERS) + 1)]
     for gap in GAPS:
-        cells = []
-        for corner in CORNERS:
-            def detector(o: ScopeOptics, size: tuple[int, int], gap: float | None = gap,
-                         corner: float = corner) -> LumenDetector:
-                base = LumenDetector.for_scope(o, size)
-                return LumenDetector(pass_through=True, min_darkness=base.min_darkness,
-                                     robust_percentile=base.robust_percentile,
-                                     max_darkness_gap=gap, corner_fraction=corner,
-                                     optics=o, optics_size=size)
-            f1 = []
-            for key in ("frames", "validation"):
-                total = LandmarkCounts()
-                for name, v in labels["videos"].items():
-                    c, _ = score(folder / v["file"], v[key], optics[name], True, detector)
-                    total = total + c
-                f1.append(total.f1)
-            cells.append(f"{f1[0]:.3f} ({f1[1]:.3f})")
+        cells = [_sweep_f1(labels, folder, optics, max_darkness_gap=gap, corner_fraction=c)
+                 for c in CORNERS]
         rows.append(f"| {'none' if gap is None else f'{gap:.2f}'} | " + " | ".join(cells) + " |")
-    head = "| gap \\ corner | " + " | ".join(f"{c:g}" for c in CORNERS) + " |"
-    return "\n".join([head, "|" + "---|" * (len(CORNERS) + 1), *rows])
+    rows += ["", "| levels \\ min_persistence | " + " | ".join(map(str, PERSISTENCES)) + " |",
+             "|" + "---|" * (len(PERSISTENCES) + 1)]
+    for name, levels in LADDERS.items():
+        cells = [_sweep_f1(labels, folder, optics, levels=levels, min_persistence=p)
+                 for p in PERSISTENCES]
+        rows.append(f"| {name} ({len(levels)} levels) | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

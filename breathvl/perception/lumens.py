@@ -34,6 +34,11 @@ REAL_SCOPE_ROBUST_PERCENTILE = 80.0
 REAL_SCOPE_MAX_DARKNESS_GAP = 0.12
 #: ``corner_fraction`` of :meth:`LumenDetector.for_scope`.
 REAL_SCOPE_CORNER_FRACTION = 0.08
+#: ``levels`` of :meth:`LumenDetector.for_scope`: a geometric ladder, each level 0.75 of
+#: the one above, from 0.60 down to 0.06 (nine levels).
+REAL_SCOPE_LEVELS: tuple[float, ...] = tuple(0.60 * 0.75 ** k for k in range(9))
+#: ``min_persistence`` of :meth:`LumenDetector.for_scope`.
+REAL_SCOPE_MIN_PERSISTENCE = 2
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,14 @@ class LumenDetector:
     lost. After these, a lumen left with one child lumen is that child (as a chain
     of nested regions is), and one left with none is dropped.
 
+    ``min_persistence`` (levels, default 1: off): where a region splits, a child
+    region that does not reach ``min_persistence`` levels (itself and the darker
+    regions inside it) is a shallow dip (the dark crescent along a lumen's rim, a
+    fold beside an opening), not a branch; the split is decided on the children that
+    do (if none does, the most persistent one). With a geometric ladder of ``levels``
+    this is a test on contrast: with levels 0.75 apart, a branch of persistence 2 is
+    at least 1/0.75 times darker than where it parts from its sibling.
+
     With the scope's ``optics`` (:class:`~breathvl.perception.optics.ScopeOptics`,
     defined on frames of ``optics_size`` (W, H) px; frames of another size get its
     maps resized), the red channel is divided by the vignetting profile first (the
@@ -178,7 +191,7 @@ class LumenDetector:
                  min_solidity: float = 0.75, min_brightness: int = 20,
                  pass_through: bool = False, min_darkness: float = 0.0,
                  max_darkness_gap: float | None = None, corner_fraction: float = 0.0,
-                 optics: ScopeOptics | None = None,
+                 min_persistence: int = 1, optics: ScopeOptics | None = None,
                  optics_size: tuple[int, int] | None = None) -> None:
         lv = [float(v) for v in levels]
         if not lv or any(not 0.0 < v < 1.0 for v in lv) or any(
@@ -209,6 +222,9 @@ class LumenDetector:
         if not 0.0 <= corner_fraction < 0.5:
             raise ValueError(f"corner_fraction must be in [0, 0.5), got {corner_fraction}")
         self.corner_fraction = float(corner_fraction)
+        if min_persistence < 1:
+            raise ValueError(f"min_persistence must be at least 1 level, got {min_persistence}")
+        self.min_persistence = int(min_persistence)
         self._tracks: list[_Track] = []
         self._next_id = 1
         self._kernels: dict[int, NDArray[np.uint8]] = {}
@@ -223,17 +239,29 @@ class LumenDetector:
     def for_scope(cls, optics: ScopeOptics, optics_size: tuple[int, int]) -> LumenDetector:
         """The detector for a real scope whose ``optics`` were calibrated on frames of
         ``optics_size`` (W, H): the flat field and field of view of the optics, and
-        the real-scope priors: ``pass_through``; ``min_darkness`` = 0.5 (a real
-        scope's openings are nearly black: the openings labelled by hand on the SDU
-        phantom videos have a mean darkness of 0.52 or more, the vignetted corners
-        that passed for openings 0.41-0.48); and the robust maximum at the 80th
-        percentile instead of the 99th (a real scope over-exposes: the 99th
-        percentile is the clipped highlight, not the wall, so every threshold sat
-        too high); ``max_darkness_gap`` 0.12 and ``corner_fraction`` 0.08 (chosen on
-        the tuning frames: the openings labelled there are within 0.10 of their
-        frame's darkest one, most remaining false lumens 0.11-0.32 lighter or in a
-        corner). Measured in bench/real_lumens.py and docs/real-scopes.md."""
-        return cls(pass_through=True, min_darkness=REAL_SCOPE_MIN_DARKNESS,
+        the real-scope priors:
+
+        - ``pass_through``;
+        - ``min_darkness`` 0.5: a real scope's openings are nearly black (the
+          openings labelled by hand on the SDU phantom videos have a mean darkness of
+          0.52 or more, the vignetted corners that passed for openings 0.41-0.48);
+        - the robust maximum at the 80th percentile instead of the 99th: a real scope
+          over-exposes, and the 99th percentile is the clipped highlight, not the
+          wall, so every threshold sat too high;
+        - ``max_darkness_gap`` 0.12 and ``corner_fraction`` 0.08, chosen on the first
+          label set: the openings labelled there are within 0.10 of their frame's
+          darkest one, most remaining false lumens 0.11-0.32 lighter or in a corner;
+        - ``levels`` a geometric ladder from 0.60 down to 0.06, each level 0.75 of the
+          one above, with ``min_persistence`` 2, chosen on the first two label sets:
+          a real scope's openings go nearly black, and two of them inside one dark
+          region part only below the default's deepest level (0.10); the finer
+          ladder parts them, and the persistence keeps it from splitting off
+          shallow dips.
+
+        Measured in bench/real_lumens.py and docs/real-scopes.md."""
+        return cls(pass_through=True, levels=REAL_SCOPE_LEVELS,
+                   min_persistence=REAL_SCOPE_MIN_PERSISTENCE,
+                   min_darkness=REAL_SCOPE_MIN_DARKNESS,
                    robust_percentile=REAL_SCOPE_ROBUST_PERCENTILE,
                    max_darkness_gap=REAL_SCOPE_MAX_DARKNESS_GAP,
                    corner_fraction=REAL_SCOPE_CORNER_FRACTION, optics=optics,
@@ -398,10 +426,30 @@ class LumenDetector:
                     out.extend(kids(k + 1, c))
             return out
 
+        persists: dict[tuple[int, int], int] = {}
+
+        def levels_below(k: int, lab: int) -> int:
+            """Levels the region (k, lab) spans, itself and its darkest descendants."""
+            key = (k, lab)
+            if key not in persists:
+                persists[key] = 1 + max((levels_below(k + 1, c) for c in
+                                         (children[k].get(lab, []) if k < len(children) else [])),
+                                        default=0)
+            return persists[key]
+
+        def lumen_kids(k: int, lab: int) -> list[tuple[int, int]]:
+            """:func:`kids`, less those of a split that do not persist for
+            ``min_persistence`` levels (a shallow dip beside a deeper opening)."""
+            ch = kids(k, lab)
+            if len(ch) < 2 or self.min_persistence <= 1:
+                return ch
+            deep = [c for c in ch if levels_below(*c) >= self.min_persistence]
+            return deep or [max(ch, key=lambda c: levels_below(*c))]
+
         def emit(k: int, lab: int, depth: int, parent_idx: int | None) -> None:
             top_k, top_lab = k, lab
             while True:
-                ch = kids(k, lab)
+                ch = lumen_kids(k, lab)
                 if len(ch) != 1:
                     break
                 k, lab = ch[0]

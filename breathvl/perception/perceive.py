@@ -97,8 +97,8 @@ def _panels(index: int, frame: NDArray[np.uint8], lumens: Sequence[Lumen],
             cv2.circle(a, c, 5, (0, 0, 0), 1)
         else:
             cv2.circle(a, c, 8, (255, 200, 0), 1)
-    cv2.putText(a, f"frame {index}: {len(leaves)} lumens", (4, 14),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    title = f"frame {index}: {len(leaves)} opening{'' if len(leaves) == 1 else 's'}"
+    cv2.putText(a, title, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
     b = fit(_log_depth_image(depth))
     red = frame[..., 0] if gain is None else flat_field(frame[..., 0], gain)
     c_img = fit(np.repeat(np.where(inside, red, 0)[..., None], 3, axis=2).astype(np.uint8))

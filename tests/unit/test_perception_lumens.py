@@ -17,6 +17,7 @@ from breathvl.airway.map import VisibleLandmark
 from breathvl.errors import BadFrame
 from breathvl.perception.lumen_naming import age_factor, assign_branches
 from breathvl.perception.lumens import Lumen, LumenDetector
+from breathvl.perception.perceive import leaf_lumens
 
 W, H = 240, 200
 WALL = (235, 160, 150)
@@ -206,8 +207,39 @@ def test_an_opening_in_a_frame_corner_is_taken_for_the_vignetted_corner() -> Non
     assert (lu.x, lu.y) == pytest.approx((120, 100), abs=1.0)
 
 
+GEOMETRIC = tuple(0.6 * 0.75 ** k for k in range(9))
+
+
+def test_a_shallow_dip_beside_an_opening_is_no_branch_with_min_persistence() -> None:
+    img = bifurcation()
+    disk(img, 142, 106, 11, (95, 55, 50))  # the right "branch": 0.40 of the wall, a dip
+    assert len(leaf_lumens(LumenDetector(levels=GEOMETRIC).detect_regions(img))) == 2
+    (lu,) = LumenDetector(levels=GEOMETRIC, min_persistence=2).detect_regions(img)
+    assert (lu.x, lu.y) == pytest.approx((97, 96), abs=1.5)
+    assert lu.level == 0 and lu.parent_id is None
+
+
+def test_two_deep_openings_in_one_region_stay_a_bifurcation_with_min_persistence() -> None:
+    lumens = LumenDetector(levels=GEOMETRIC, min_persistence=2).detect_regions(bifurcation())
+    found = sorted((round(lu.x), round(lu.y)) for lu in leaf_lumens(lumens))
+    assert found == [(97, 96), (142, 106)]
+
+
+def test_two_openings_that_part_only_below_the_default_levels() -> None:
+    img = wall()
+    disk(img, 120, 100, 55, (20, 12, 12))  # a nearly black region (0.085 of the wall)
+    disk(img, 97, 96, 13, (4, 2, 2))  # holding two black openings
+    disk(img, 142, 106, 11, (4, 2, 2))
+    (one,) = LumenDetector().detect_regions(img)  # deepest default level: 0.10
+    assert one.level == 0
+    real = LumenDetector(levels=GEOMETRIC, min_persistence=2).detect_regions(img)
+    assert sorted((round(lu.x), round(lu.y)) for lu in leaf_lumens(real)) == [(97, 96), (142, 106)]
+
+
 def test_opening_test_settings_are_checked() -> None:
     with pytest.raises(ValueError, match="max_darkness_gap"):
         LumenDetector(max_darkness_gap=0.0)
     with pytest.raises(ValueError, match="corner_fraction"):
         LumenDetector(corner_fraction=0.5)
+    with pytest.raises(ValueError, match="min_persistence"):
+        LumenDetector(min_persistence=0)

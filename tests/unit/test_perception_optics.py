@@ -5,6 +5,7 @@ whose truth is known, camera.json's optics block, the lumen detector with optics
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -254,7 +255,9 @@ def test_perceive_writes_lumens_and_a_contact_sheet(tmp_path: Path, scope_video:
     first = lines[0]["lumens"]
     assert set(first[0]) == {"x", "y", "area", "level", "track_id", "parent_id"}
     leaves = [lu for lu in first if lu["track_id"] not in {o["parent_id"] for o in first}]
-    assert any(abs(lu["x"] - 120) < 4 and abs(lu["y"] - 80) < 4 for lu in leaves)
+    # the real-scope detector centres a lumen on its darkest part: on this flat disc
+    # (radius 14) after mp4 compression, that lies up to about 6 px off its centre
+    assert any(math.hypot(lu["x"] - 120.5, lu["y"] - 80.5) < 8 for lu in leaves)
     sheet = cv2.imread(str(res.contact_sheet))
     assert sheet is not None and sheet.shape[1] == 2 * 3 * 240 and sheet.std() > 10
     info = json.loads(res.summary.read_text())
