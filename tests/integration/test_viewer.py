@@ -104,6 +104,7 @@ def picture_std(png: bytes) -> float:
 
 def test_the_browser_follows_a_live_session_on_another_replica(
         stack: Stack, replica: str, tracking_case: Path, browser: object, tmp_path: Path) -> None:
+    from selenium.common.exceptions import StaleElementReferenceException
     from selenium.webdriver.common.by import By
     from selenium.webdriver.remote.webdriver import WebDriver
     from selenium.webdriver.support.ui import WebDriverWait
@@ -125,7 +126,10 @@ def test_the_browser_follows_a_live_session_on_another_replica(
     assert b.current_url.endswith("/viewer/login")
     b.find_element(By.ID, "token").send_keys("not-the-token-at-all")
     b.find_element(By.ID, "login").click()
-    assert "wrong token" in b.find_element(By.ID, "login-error").text
+    # the form posts and the answer is a new page: until it is in, the old page's
+    # elements go stale under the test
+    WebDriverWait(b, 10, 0.1, ignored_exceptions=(StaleElementReferenceException,)).until(
+        lambda d: "wrong token" in d.find_element(By.ID, "login-error").text)
     b.find_element(By.ID, "token").send_keys(TOKEN)
     b.find_element(By.ID, "login").click()
     WebDriverWait(b, 10).until(lambda d: d.current_url.endswith("/viewer"))
