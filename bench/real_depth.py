@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from breathvl.airway.real_sources import real_data_dir
 from breathvl.evaluation.depth_agreement import depth_agreement
 from breathvl.geometry import Intrinsics
-from breathvl.io.video import read_frames
+from breathvl.io.video import count_frames, read_frames
 from breathvl.perception.depth import ShadingDepthEstimator
 from breathvl.perception.onnx_models import OnnxDepthEstimator
 from breathvl.perception.optics import estimate_vignetting
@@ -85,9 +85,7 @@ def main() -> int:
         shading = ShadingDepthEstimator(Intrinsics.default_bronchoscope(), vignetting=vig,
                                         vignetting_size=(w, h))
         if args.spaced > 0:
-            cap = cv2.VideoCapture(str(folder / v["file"]))
-            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-            cap.release()
+            n = count_frames(folder / v["file"])
             idx = sorted({int(i) for i in np.linspace(0, n - 1, args.spaced + 2)[1:-1]})
         else:
             idx = sorted(int(i) for key in ("frames", "validation") for i in v[key])

@@ -39,21 +39,19 @@ import numpy as np
 from breathvl.airway.real_sources import real_data_dir
 from breathvl.evaluation.lumen_labels import label_counts
 from breathvl.io.optics import ScopeOptics
-from breathvl.io.video import read_frames
 from breathvl.metrics.landmark_metrics import LandmarkCounts
 from breathvl.perception.lumens import DEFAULT_LEVELS, LumenDetector
-from breathvl.perception.optics import estimate_fov, estimate_vignetting
+from breathvl.perception.optics import calibrate_from_video
 
 LABELS = Path(__file__).parent / "labels" / "sdu_lumens.json"
 
 
 def calibrate(video: Path, optics: ScopeOptics) -> tuple[ScopeOptics, float]:
-    """The video's optics as `breathvl camera calibrate` estimates them, and seconds."""
+    """The video's optics as `breathvl camera calibrate` estimates them (the vignetting
+    from every other frame), and seconds."""
     t0 = time.perf_counter()
-    fov, _ = estimate_fov(optics.cropped(f) for f in read_frames(video))
-    vig = estimate_vignetting((optics.cropped(f) for i, f in enumerate(read_frames(video))
-                               if i % 2 == 0), fov)
-    return ScopeOptics(crop=optics.crop, fov=fov, vignetting=vig), time.perf_counter() - t0
+    calibrated, _ = calibrate_from_video(video, optics, every=2)
+    return calibrated, time.perf_counter() - t0
 
 
 def score(video: Path, frames: dict[str, list[list[float]]], optics: ScopeOptics,
@@ -91,12 +89,13 @@ def main() -> int:
     folder = real_data_dir() / "sdu-bronchoscopy-automated"
     if not folder.is_dir():
         raise SystemExit(f"needs {folder}")
-    rows, report = [], {}
+    rows, report, optics_of = [], {}, {}
     sets = (("frames", "tuning"), ("validation", "validation"), ("test", "test"))
     sums = {(key, use): LandmarkCounts() for key, _ in sets for use in (False, True)}
     for name, v in labels["videos"].items():
         video = folder / v["file"]
         optics, seconds = calibrate(video, ScopeOptics(crop=tuple(v["crop"])))
+        optics_of[name] = optics
         entry: dict[str, Any] = {"optics": optics.to_dict(), "calibrate_s": round(seconds, 2)}
         for key, set_name in sets:
             for use in (False, True):
@@ -124,7 +123,7 @@ def main() -> int:
     (args.out / "real_lumens.md").write_text(md + "\n")
     print(md)
     if args.sweep:
-        sweep = sweep_table(labels, folder)
+        sweep = sweep_table(labels, folder, optics_of)
         (args.out / "sweep.md").write_text(sweep + "\n")
         print(sweep)
     return 0
@@ -161,11 +160,9 @@ def _sweep_f1(labels: dict[str, Any], folder: Path, optics: dict[str, ScopeOptic
     return f"{f1[0]:.3f} ({f1[1]:.3f})"
 
 
-def sweep_table(labels: dict[str, Any], folder: Path) -> str:
+def sweep_table(labels: dict[str, Any], folder: Path, optics: dict[str, ScopeOptics]) -> str:
     """F1 on the tuning set (validation in brackets): per (gap, corner), then per
-    (level ladder, min_persistence)."""
-    optics = {name: calibrate(folder / v["file"], ScopeOptics(crop=tuple(v["crop"])))[0]
-              for name, v in labels["videos"].items()}
+    (level ladder, min_persistence); ``optics``: each video's, calibrated."""
     rows = ["| gap \\ corner | " + " | ".join(f"{c:g}" for c in CORNERS) + " |",
             "|" + "---|" * (len(CORNERS) + 1)]
     for gap in GAPS:

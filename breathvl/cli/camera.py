@@ -5,13 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
-
-import numpy as np
-from numpy.typing import NDArray
 
 from breathvl.errors import InvalidCase
 
@@ -118,21 +114,12 @@ def _optics_and_base(args: argparse.Namespace) -> tuple[ScopeOptics, Path | None
     return optics, base
 
 
-def _cropped_frames(video: Path, optics: ScopeOptics, every: int = 1
-                    ) -> Iterator[NDArray[np.uint8]]:
-    from breathvl.io.video import read_frames
-
-    for i, frame in enumerate(read_frames(video)):
-        if i % every == 0:
-            yield optics.cropped(frame)
-
-
 def _cmd_fov(args: argparse.Namespace) -> int:
     from breathvl.io.optics import write_optics
-    from breathvl.perception.optics import estimate_fov
+    from breathvl.perception.optics import cropped_frames, estimate_fov
 
     optics, base = _optics_and_base(args)
-    fov, figures = estimate_fov(_cropped_frames(args.video, optics))
+    fov, figures = estimate_fov(cropped_frames(args.video, optics))
     write_optics(args.out, replace(optics, fov=fov), base)
     print(json.dumps({"fov": fov.to_dict(), **figures}))
     print(f"field of view -> {args.out}")
@@ -142,20 +129,17 @@ def _cmd_fov(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from breathvl.io.optics import write_optics
     from breathvl.io.video import count_frames
-    from breathvl.perception.optics import estimate_fov, estimate_vignetting
+    from breathvl.perception.optics import calibrate_from_video
 
     if args.max_frames < 10:
         raise InvalidCase(f"--max-frames must be at least 10, got {args.max_frames}")
     optics, base = _optics_and_base(args)
     every = max(1, count_frames(args.video) // args.max_frames)
-    fov = optics.fov
-    figures: dict[str, float] = {}
-    if fov is None:
-        fov, figures = estimate_fov(_cropped_frames(args.video, optics))
-    vig = estimate_vignetting(_cropped_frames(args.video, optics, every), fov)
-    write_optics(args.out, replace(optics, fov=fov, vignetting=vig,
-                                   not_estimated=dict(NOT_ESTIMATED)), base)
-    print(json.dumps({"fov": fov.to_dict(), **figures, "vignetting": vig.to_dict(),
+    optics, figures = calibrate_from_video(args.video, optics, every)
+    assert optics.fov is not None and optics.vignetting is not None
+    write_optics(args.out, replace(optics, not_estimated=dict(NOT_ESTIMATED)), base)
+    print(json.dumps({"fov": optics.fov.to_dict(), **figures,
+                      "vignetting": optics.vignetting.to_dict(),
                       "not_estimated": NOT_ESTIMATED}))
     print(f"optics -> {args.out}")
     return 0

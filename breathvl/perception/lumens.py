@@ -419,7 +419,7 @@ class LumenDetector:
             """The compact regions right inside (k, lab), passing through non-compact
             ones (kept only with ``pass_through``)."""
             out: list[tuple[int, int]] = []
-            for c in (children[k].get(lab, []) if k < len(children) else []):
+            for c in children[k].get(lab, []):
                 if per_level[k + 1].compact[c]:
                     out.append((k + 1, c))
                 else:
@@ -432,9 +432,8 @@ class LumenDetector:
             """Levels the region (k, lab) spans, itself and its darkest descendants."""
             key = (k, lab)
             if key not in persists:
-                persists[key] = 1 + max((levels_below(k + 1, c) for c in
-                                         (children[k].get(lab, []) if k < len(children) else [])),
-                                        default=0)
+                persists[key] = 1 + max((levels_below(k + 1, c)
+                                         for c in children[k].get(lab, [])), default=0)
             return persists[key]
 
         def lumen_kids(k: int, lab: int) -> list[tuple[int, int]]:

@@ -8,14 +8,17 @@ frame, origin at the top-left corner.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.errors import InvalidCase
-from breathvl.io.optics import FieldOfView, Vignetting
+from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
+from breathvl.io.video import read_frames
 
 #: Grey level (0-255) below which a pixel that never changes counts as outside.
 FOV_DARK_LEVEL = 24
@@ -163,6 +166,29 @@ def estimate_vignetting(frames: Iterable[NDArray[np.uint8]],
     g = g / g.max()
     return Vignetting(centre=(float(cx), float(cy)), radii=tuple(radii),
                       gain=tuple(float(v) for v in g), frames=len(stack))
+
+
+def cropped_frames(video: str | Path, optics: ScopeOptics, every: int = 1
+                   ) -> Iterator[NDArray[np.uint8]]:
+    """Every ``every``-th frame of ``video`` (frame 0 first), cut to ``optics``' crop."""
+    for i, frame in enumerate(read_frames(video)):
+        if i % every == 0:
+            yield optics.cropped(frame)
+
+
+def calibrate_from_video(video: str | Path, optics: ScopeOptics, every: int = 1
+                         ) -> tuple[ScopeOptics, dict[str, float]]:
+    """``optics`` (its crop, and its field of view if it has one) completed from the
+    scope's own video, as ``breathvl camera calibrate`` does: the field of view
+    (:func:`estimate_fov` over every frame, only where ``optics`` has none) and the
+    vignetting (:func:`estimate_vignetting` over every ``every``-th frame). Returns
+    the optics and the field-of-view figures ({} when the field of view was given)."""
+    fov = optics.fov
+    figures: dict[str, float] = {}
+    if fov is None:
+        fov, figures = estimate_fov(cropped_frames(video, optics))
+    vig = estimate_vignetting(cropped_frames(video, optics, every), fov)
+    return replace(optics, fov=fov, vignetting=vig), figures
 
 
 def _radial_profile(r: NDArray[np.float64], vals: NDArray[np.float64], bins: int

@@ -9,20 +9,16 @@ gets without the scope's optics is far below it."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
-from numpy.typing import NDArray
 
 from breathvl.airway.real_sources import real_data_dir
 from breathvl.evaluation.lumen_labels import label_counts
 from breathvl.io.optics import ScopeOptics
-from breathvl.io.video import read_frames
 from breathvl.metrics.landmark_metrics import LandmarkCounts
 from breathvl.perception.lumens import LumenDetector
-from breathvl.perception.optics import estimate_fov, estimate_vignetting
+from breathvl.perception.optics import calibrate_from_video, cropped_frames
 
 LABELS = Path(__file__).resolve().parents[2] / "bench" / "labels" / "sdu_lumens.json"
 FOLDER = real_data_dir() / "sdu-bronchoscopy-automated"
@@ -31,29 +27,15 @@ SETS = ("frames", "validation", "test")
 pytestmark = pytest.mark.skipif(not FOLDER.is_dir(), reason=f"needs {FOLDER}")
 
 
-def views(video: Path, crop: ScopeOptics, every: int, keep: set[int],
-          kept: dict[int, NDArray[np.uint8]]) -> Iterator[NDArray[np.uint8]]:
-    """Every ``every``-th cropped frame of ``video``; the frames whose index is in
-    ``keep`` also go into ``kept``."""
-    for k, f in enumerate(read_frames(video)):
-        view = crop.cropped(f)
-        if k in keep:
-            kept[k] = view
-        if k % every == 0:
-            yield view
-
-
 def test_the_real_scope_detector_finds_the_labelled_openings() -> None:
     scope, plain = LandmarkCounts(), LandmarkCounts()
     rows = []
     for name, v in json.loads(LABELS.read_text())["videos"].items():
         crop = ScopeOptics(crop=tuple(v["crop"]))
         points = {int(i): p for key in SETS for i, p in v[key].items()}
-        video = FOLDER / v["file"]
-        wanted: dict[int, NDArray[np.uint8]] = {}
-        fov, _ = estimate_fov(views(video, crop, 1, set(points), wanted))
-        optics = ScopeOptics(crop=crop.crop, fov=fov, vignetting=estimate_vignetting(
-            views(video, crop, 2, set(points), wanted), fov))
+        optics, _ = calibrate_from_video(FOLDER / v["file"], crop, every=2)
+        wanted = {k: f for k, f in enumerate(cropped_frames(FOLDER / v["file"], crop))
+                  if k in points}
         assert set(wanted) == set(points), f"{name}: labelled frames missing from the video"
         for k, frame in sorted(wanted.items()):
             h, w = frame.shape[:2]
