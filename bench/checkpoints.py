@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO / "bench"))
 from tracking import cached_case  # noqa: E402
 
 from breathvl.io.video import read_frames  # noqa: E402
+from breathvl.tracking.navigator_method import NavigatorStrategy  # noqa: E402
 from breathvl.tracking.run import TrackOptions, build_tracker  # noqa: E402
 
 
@@ -56,7 +57,8 @@ def main() -> None:
     again.restore(json.loads(blob))
     assert json.dumps(again.checkpoint(), separators=(",", ":")).encode() == blob
     again.close()
-    nav = tracker.navigator
+    strategy = tracker.strategy
+    nav = strategy.navigator if isinstance(strategy, NavigatorStrategy) else None
     row = {"seed": args.seed, "frames": len(sizes), "method": args.method,
            "belief_places": None if nav is None else nav.belief.size,
            "size_bytes": {"p50": float(np.median(sizes)),

@@ -9,9 +9,9 @@ from typing import TYPE_CHECKING
 from breathvl.errors import BreathVLError
 
 if TYPE_CHECKING:
-    from breathvl.tracking.navigator import NavigatorSettings
     from breathvl.tracking.run import TrackOptions
     from breathvl.tracking.start import StartHint
+    from breathvl.tracking.strategy import TrackerSettings
 
 
 def _add_track_options(p: argparse.ArgumentParser) -> None:
@@ -60,10 +60,7 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
 
 def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
     from breathvl.perception.providers import parse_providers
-    from breathvl.registration.options import DEFAULT_REGISTRATION as REG
-    from breathvl.registration.options import RegistrationOptions
     from breathvl.tracking.run import TrackOptions
-    from breathvl.tracking.tracker import TrackerSettings
 
     # --base-url / --model (track only): the openai backend's server, else BREATHVL_VLM_*
     vlm = {k: v for k in ("base_url", "model") if (v := getattr(args, k, None)) is not None}
@@ -76,36 +73,24 @@ def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
         depth_backend=args.depth_backend, depth_model=args.depth_model,
         landmark_model=args.landmark_model,
         providers=parse_providers(args.providers, blank_is_default=True),
-        settings=TrackerSettings(
-            use_motion_context=not args.no_motion_context,
-            registration=RegistrationOptions(
-                optimizer=args.optimizer or REG.optimizer,
-                max_evaluations=args.max_evaluations or REG.max_evaluations,
-                render_width=args.render_width or REG.render_width),
-            navigator=_navigator_settings(args, method)),
+        settings=_tracker_settings(args, method),
         frames=args.frames)
 
 
-def _navigator_settings(args: argparse.Namespace, method: str) -> NavigatorSettings:
-    """The navigator's settings with ``--max-evaluations`` / ``--render-width`` when
-    given; ``--optimizer`` is refused for it (it has one search of its own)."""
-    from dataclasses import replace
-
+def _tracker_settings(args: argparse.Namespace, method: str) -> TrackerSettings:
+    """The tracker's settings with ``--no-motion-context`` and the registration
+    options the method takes (:meth:`~breathvl.tracking.strategy.Method.with_options`:
+    ``--optimizer`` is refused for the navigator, which has one search of its own)."""
     from breathvl.tracking.methods import get_method
-    from breathvl.tracking.navigator import NavigatorSettings
+    from breathvl.tracking.strategy import UnsupportedOption
+    from breathvl.tracking.tracker import TrackerSettings
 
-    nav = NavigatorSettings()
-    if not get_method(method).navigates:
-        return nav
-    if args.optimizer is not None:
-        raise BreathVLError(f"--optimizer is an option of the paper's methods; {method} "
-                            "refines its hypotheses with its own lockstep compass search")
-    changes = {}
-    if args.max_evaluations is not None:
-        changes["max_evaluations"] = args.max_evaluations
-    if args.render_width is not None:
-        changes["render_width"] = args.render_width
-    return replace(nav, **changes)
+    settings = TrackerSettings(use_motion_context=not args.no_motion_context)
+    try:
+        return get_method(method).with_options(settings, args.optimizer, args.max_evaluations,
+                                               args.render_width)
+    except UnsupportedOption as e:
+        raise BreathVLError(f"--{e}") from None
 
 
 def _start(args: argparse.Namespace) -> StartHint | None:

@@ -10,61 +10,38 @@
 | ``navigator`` | depth term, weak centerline prior, lumen barrier | several hypotheses weighted by a place belief (:mod:`breathvl.tracking.navigator`) |
 
 The first five are the paper's (``breath-vl`` is its method, kept as the paper
-describes it); ``navigator`` is the tracker we ship.
+describes it); ``navigator`` is the tracker we ship. Each is a
+:class:`~breathvl.tracking.strategy.Method` with its strategy: what it does on each
+frame, how it registers and which options it takes.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
 from breathvl.registration.cost import CostWeights
-from breathvl.tracking.schedule import PAPER_SEMANTIC_LATENCY_S
-
-
-@dataclass(frozen=True)
-class Method:
-    """What a tracking method does on each frame.
-
-    ``semantic_interval_s`` is how often the method asks the semantic loop (live:
-    the schedule's minimum interval; replay: every ``ceil(interval · fps)`` frames)
-    and ``semantic_latency_s`` the answer's lag in replay (``ceil(latency · fps)``
-    frames). The paper's methods use the paper's 240 ms for both: a proposal
-    re-initializes their registration, and more often made them worse. The
-    ``navigator`` treats a proposal as evidence, so it asks as often as the
-    embedded atlas answers (it takes 10–30 ms on 2 cores): every 120 ms, one frame
-    of lag at 15 fps."""
-
-    name: str
-    weights: CostWeights | None  # None = no registration
-    semantic: bool
-    navigates: bool = False  # the multi-hypothesis navigator (breathvl.tracking.navigator)
-    semantic_interval_s: float = PAPER_SEMANTIC_LATENCY_S
-    semantic_latency_s: float = PAPER_SEMANTIC_LATENCY_S
-
-    @property
-    def registers(self) -> bool:
-        return self.weights is not None
-
-    @property
-    def self_context(self) -> bool:
-        """The semantic loop's motion context is made of the backend's own answers
-        (the method does not register them: ``semantic-only``)."""
-        return not self.registers
-
+from breathvl.tracking.navigator_method import NavigatorStrategy
+from breathvl.tracking.paper_methods import RegistrationStrategy, SemanticOnlyStrategy
+from breathvl.tracking.strategy import Method
 
 METHODS: dict[str, Method] = {
-    "depth-reg": Method("depth-reg", CostWeights.depth_only(), semantic=False),
-    "fam": Method("fam", CostWeights(), semantic=False),
-    "breath-vl": Method("breath-vl", CostWeights(), semantic=True),
-    "breath-vl-depth": Method("breath-vl-depth", CostWeights.depth_only(), semantic=True),
-    "semantic-only": Method("semantic-only", None, semantic=True),
+    "depth-reg": Method("depth-reg", CostWeights.depth_only(), semantic=False,
+                        strategy=RegistrationStrategy),
+    "fam": Method("fam", CostWeights(), semantic=False, strategy=RegistrationStrategy),
+    "breath-vl": Method("breath-vl", CostWeights(), semantic=True,
+                        strategy=RegistrationStrategy),
+    "breath-vl-depth": Method("breath-vl-depth", CostWeights.depth_only(), semantic=True,
+                              strategy=RegistrationStrategy),
+    "semantic-only": Method("semantic-only", None, semantic=True,
+                            strategy=SemanticOnlyStrategy),
     "navigator": Method("navigator", CostWeights(depth=0.5, landmarks=0.0, centerline=0.05,
-                                                 barrier=2.0), semantic=True, navigates=True,
+                                                 barrier=2.0), semantic=True,
+                        strategy=NavigatorStrategy,
                         semantic_interval_s=0.120, semantic_latency_s=0.060),
 }
 

@@ -15,7 +15,7 @@ import math
 import re
 import time
 import uuid
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from google.protobuf.message import DecodeError
@@ -26,13 +26,12 @@ from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
 from breathvl.registration.options import (
-    DEFAULT_REGISTRATION,
     OPTIMIZER_NAMES,
-    RegistrationOptions,
 )
 from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
-from breathvl.tracking.tracker import Tracker, TrackerSettings, registration_for
+from breathvl.tracking.strategy import UnsupportedOption
+from breathvl.tracking.tracker import Tracker, TrackerSettings
 from breathvl.v1 import (
     common_pb2,
     registration_pb2_grpc,
@@ -200,8 +199,10 @@ class SessionOptions:
         return self.schedule == "live"
 
 
-def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) -> SessionOptions:
-    """The options of ``msg``. Raises InvalidSession naming the bad field."""
+def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings,
+                    method: Method) -> SessionOptions:
+    """The options of ``msg`` for ``method``. Raises InvalidSession naming the bad
+    field (an option the method does not take among them)."""
     o = msg.options
     backpressure = o.backpressure or "drop"
     if backpressure not in BACKPRESSURE:
@@ -211,23 +212,23 @@ def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) ->
     if schedule not in SCHEDULES:
         raise InvalidSession(f"options.semantic_schedule must be one of {', '.join(SCHEDULES)}, "
                              f"got {schedule!r}")
-    optimizer = o.optimizer or DEFAULT_REGISTRATION.optimizer
-    if optimizer not in OPTIMIZERS:
+    if o.optimizer and o.optimizer not in OPTIMIZERS:
         raise InvalidSession(f"options.optimizer must be one of {', '.join(OPTIMIZERS)}, "
-                             f"got {optimizer!r}")
+                             f"got {o.optimizer!r}")
     if o.max_evaluations > 1000:
         raise InvalidSession("options.max_evaluations must be at most 1000")
     pending = o.max_pending_frames or settings.max_pending_frames
     if pending > 256:
         raise InvalidSession("options.max_pending_frames must be at most 256")
-    registration = RegistrationOptions(
-        optimizer=optimizer,
-        max_evaluations=o.max_evaluations or DEFAULT_REGISTRATION.max_evaluations)
+    try:
+        tracker = method.with_options(TrackerSettings(use_motion_context=not o.no_motion_context),
+                                      optimizer=o.optimizer or None,
+                                      max_evaluations=o.max_evaluations or None)
+    except UnsupportedOption as e:
+        raise InvalidSession(f"options.{e}") from None
     return SessionOptions(
         schedule=schedule, every=o.semantic_every or None, delay=o.semantic_delay or None,
-        max_pending=pending, backpressure=backpressure,
-        tracker=TrackerSettings(use_motion_context=not o.no_motion_context,
-                                registration=registration))
+        max_pending=pending, backpressure=backpressure, tracker=tracker)
 
 
 def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
@@ -251,13 +252,7 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
         raise InvalidSession(f"camera: {e}") from None
     if not (math.isfinite(msg.fps) and 0.0 < msg.fps <= MAX_FPS):
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
-    options = session_options(msg, settings)
-    if method.navigates and msg.options.optimizer:
-        raise InvalidSession(f"options.optimizer is an option of the paper's methods; "
-                             f"{method.name} refines its hypotheses with its own search")
-    if method.navigates and msg.options.max_evaluations:
-        options = replace(options, tracker=replace(options.tracker, navigator=replace(
-            options.tracker.navigator, max_evaluations=msg.options.max_evaluations)))
+    options = session_options(msg, settings, method)
     optics = None
     inside = None  # the field of view at the camera's size
     if msg.HasField("optics"):
@@ -292,7 +287,7 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
     optics_msg = None if optics is None else wire.optics_to_proto(optics, k.width, k.height)
     registrar = None
     if method.registers:
-        weights, registration = registration_for(method, options.tracker)
+        weights, registration = method.registration(options.tracker)
         try:
             registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
                                         settings.stage_timeout_s, registration, fov=inside)

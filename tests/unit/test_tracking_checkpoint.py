@@ -76,7 +76,7 @@ def test_a_checkpoint_of_another_method_or_map_is_refused_and_changes_nothing(
     with pytest.raises(InvalidCheckpoint, match="format"):
         fresh.restore(dict(saved, format=99))
     two = base64.b64encode(np.array([1.0, 2.0]).tobytes()).decode()
-    short = dict(saved, navigator=dict(saved["navigator"], belief=two))
+    short = dict(saved, method_state=dict(saved["method_state"], belief=two))
     with pytest.raises(InvalidCheckpoint, match="2 places"):
         fresh.restore(short)
     with pytest.raises(InvalidCheckpoint, match="malformed"):

@@ -25,6 +25,7 @@ from breathvl.tracking.navigator import (
     NavigatorSettings,
     NavigatorStep,
 )
+from breathvl.tracking.navigator_method import NavigatorStrategy
 from breathvl.tracking.quality import TrackingState
 from breathvl.tracking.schedule import ReplaySchedule
 from breathvl.tracking.start import StartHint
@@ -313,7 +314,8 @@ def test_local_tracker_navigates_shaded_frames_inside_the_airway(
     schedule = ReplaySchedule(_FixedBackend(), every=2, delay=1)
     tracker = local_tracker(small_map, K, get_method("navigator"), ShadingDepthEstimator(K),
                             schedule=schedule)
-    assert tracker.navigator is not None and tracker.navigator.lost  # no start hint
+    assert isinstance(tracker.strategy, NavigatorStrategy)
+    assert tracker.strategy.navigator.lost  # no start hint
     start = initial_pose(small_map.tree)
     updates = []
     for i in range(6):  # 1.5 mm per frame down the trachea
@@ -345,7 +347,8 @@ def test_a_frame_without_structure_holds_the_pose_with_a_quality(
                       registrar=_DistanceRegistrar(A),
                       schedule=ReplaySchedule(_FixedBackend(), every=1, delay=0),
                       start=StartHint(branch="Trachea", insertion_depth=0.5))
-    assert tracker.navigator is not None and not tracker.navigator.lost  # a known start
+    assert isinstance(tracker.strategy, NavigatorStrategy)
+    assert not tracker.strategy.navigator.lost  # a known start
     before = tracker.state.pose
     np.testing.assert_allclose(before.position, [0.0, 0.0, 20.0], atol=1e-9)
     u = tracker.process(np.full((64, 64, 3), 128, dtype=np.uint8), 0, 0.0)

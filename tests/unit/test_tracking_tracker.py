@@ -10,6 +10,7 @@ from breathvl.registration.options import RegistrationOptions
 from breathvl.semantic.consistency import REASON_UNREACHABLE
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.methods import get_method
+from breathvl.tracking.paper_methods import RegistrationStrategy
 from breathvl.tracking.tracker import Tracker, TrackerSettings, initial_pose, local_tracker
 
 
@@ -34,21 +35,26 @@ def _tracker(small_map: AirwayMap, after: int) -> Tracker:
                                                   registration=registration))
 
 
+def _strategy(t: Tracker) -> RegistrationStrategy:
+    assert isinstance(t.strategy, RegistrationStrategy)
+    return t.strategy
+
+
 def test_two_agreeing_unreachable_proposals_relocalize(small_map: AirwayMap) -> None:
     t = _tracker(small_map, after=2)
-    assert not t._relocalize(_proposal("RMB"), REASON_UNREACHABLE)
-    assert t._relocalize(_proposal("RMB"), REASON_UNREACHABLE)
+    assert not _strategy(t).relocalize(_proposal("RMB"), REASON_UNREACHABLE)
+    assert _strategy(t).relocalize(_proposal("RMB"), REASON_UNREACHABLE)
     # the streak restarts after a relocalization
-    assert not t._relocalize(_proposal("RMB"), REASON_UNREACHABLE)
+    assert not _strategy(t).relocalize(_proposal("RMB"), REASON_UNREACHABLE)
 
 
 def test_disagreeing_or_other_rejections_do_not_relocalize(small_map: AirwayMap) -> None:
     t = _tracker(small_map, after=2)
-    assert not t._relocalize(_proposal("RMB"), REASON_UNREACHABLE)
-    assert not t._relocalize(_proposal("LMB"), REASON_UNREACHABLE)  # RMB-LMB: two edges
-    assert not t._relocalize(_proposal("LMB"), "low_confidence")   # resets the streak
-    assert not t._relocalize(_proposal("LMB"), REASON_UNREACHABLE)
-    assert not _tracker(small_map, after=0)._relocalize(_proposal("RMB"), REASON_UNREACHABLE)
+    assert not _strategy(t).relocalize(_proposal("RMB"), REASON_UNREACHABLE)
+    assert not _strategy(t).relocalize(_proposal("LMB"), REASON_UNREACHABLE)  # RMB-LMB: two edges
+    assert not _strategy(t).relocalize(_proposal("LMB"), "low_confidence")   # resets the streak
+    assert not _strategy(t).relocalize(_proposal("LMB"), REASON_UNREACHABLE)
+    assert not _strategy(_tracker(small_map, after=0)).relocalize(_proposal("RMB"), REASON_UNREACHABLE)
 
 
 def test_initial_pose_looks_down_the_trachea(small_map: AirwayMap) -> None:

@@ -1,0 +1,135 @@
+"""The ``navigator`` method as a tracking strategy (:mod:`breathvl.tracking.strategy`):
+each frame is one step of the session's :class:`~breathvl.tracking.navigator.Navigator`.
+
+The proposal re-weights the place belief, the hypotheses are costed and refined,
+the motion context comes from the belief. A frame whose depth estimate has no
+structure, or whose remote stage did not answer, is held: the belief diffuses (and
+hears the proposal), the pose stays.
+
+The navigator registers with its own weights when its settings give them (the cost
+ablation) and its own depth grid width, refines its hypotheses with its own
+compass search (so the paper's ``optimizer`` option is refused) and takes the
+evaluation budget and grid width per refined hypothesis.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any, ClassVar
+
+from breathvl.errors import InvalidCheckpoint, StageUnavailable
+from breathvl.perception.lumens import Lumen
+from breathvl.registration.cost import CostWeights
+from breathvl.registration.options import RegistrationOptions
+from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.navigator import Navigator
+from breathvl.tracking.quality import TrackingQuality
+from breathvl.tracking.status import NO_STRUCTURE, OK, FrameStatus
+from breathvl.tracking.strategy import (
+    FrameInput,
+    FrameUpdate,
+    Method,
+    TrackerSettings,
+    TrackingContext,
+    UnsupportedOption,
+    with_registration,
+)
+
+
+class NavigatorStrategy:
+    """One session's ``navigator`` (see the module docstring)."""
+
+    offers_first: ClassVar[bool] = False
+
+    def __init__(self, method: Method, context: TrackingContext) -> None:
+        if context.registrar is None:
+            raise ValueError(f"method {method.name} needs a registrar")
+        self.method = method
+        self.context = context
+        self.navigator = Navigator(context.amap, context.intrinsics, context.state.pose,
+                                   context.settings.navigator,
+                                   known_start=context.start is not None)
+
+    @staticmethod
+    def registration(method: Method, settings: TrackerSettings
+                     ) -> tuple[CostWeights, RegistrationOptions]:
+        """The navigator's weights when set (``settings.navigator.weights``, the cost
+        ablation), else the method's; ``settings.registration`` at the navigator's
+        depth grid width (``settings.navigator.render_width``)."""
+        assert method.weights is not None, f"method {method.name} registers without weights"
+        nav = settings.navigator
+        return (nav.weights if nav.weights is not None else method.weights,
+                replace(settings.registration, render_width=nav.render_width))
+
+    @staticmethod
+    def with_options(method: Method, settings: TrackerSettings, optimizer: str | None,
+                     max_evaluations: int | None, render_width: int | None
+                     ) -> TrackerSettings:
+        """The budget and grid width per refined hypothesis as given (the
+        registration's too: its optimizer's reach bounds the centerline term); an
+        optimizer is refused (the navigator has one search of its own)."""
+        if optimizer is not None:
+            raise UnsupportedOption(
+                "optimizer", f"is an option of the paper's methods; {method.name} refines "
+                             "its hypotheses with its own lockstep compass search")
+        changes: dict[str, Any] = {}
+        if max_evaluations is not None:
+            changes["max_evaluations"] = max_evaluations
+        if render_width is not None:
+            changes["render_width"] = render_width
+        settings = with_registration(settings, None, max_evaluations, render_width)
+        return replace(settings, navigator=replace(settings.navigator, **changes))
+
+    def state(self) -> dict[str, Any]:
+        return self.navigator.state()
+
+    def restore(self, state: Any) -> None:
+        if not isinstance(state, dict):
+            raise InvalidCheckpoint("the checkpoint's navigator state is not an object")
+        self.navigator.restore(state)
+
+    def track(self, frame: FrameInput, proposal: SemanticProposal | None) -> FrameUpdate:
+        ctx = self.context
+        nav = self.navigator
+        assert ctx.registrar is not None
+        state = ctx.state
+        timing = frame.timing
+        t0 = time.perf_counter()
+        used = proposal if proposal is not None and proposal.branch is not None else None
+        status = OK
+        try:
+            percept = ctx.perception.perceive(frame.image)
+        except StageUnavailable as e:
+            percept = None
+            status = FrameStatus.stage_unavailable(e.stage)
+        lumens: list[Lumen] = []
+        if percept is not None:
+            k = ctx.intrinsics  # lumens are in the camera's pixels
+            lumens = ctx.lumens.track(percept.lumens, (k.height, k.width))
+        timing["perception"] = (time.perf_counter() - t0) * 1000.0
+        t1 = time.perf_counter()
+        cost: float | None = None
+        quality: TrackingQuality
+        if percept is not None and not ctx.has_structure(percept.depth):
+            status = NO_STRUCTURE
+        if status == OK:
+            assert percept is not None
+            try:
+                step = nav.step(ctx.registrar, percept.depth, percept.response, (), used,
+                                lumens)
+                pose, cost, quality = step.pose, step.cost, step.quality
+            except StageUnavailable as e:
+                status = FrameStatus.stage_unavailable(e.stage)
+        if status != OK:
+            if used is not None and nav.settings.use_belief:
+                nav.belief.observe_proposal(used)
+            quality = nav.hold()
+            pose = state.pose
+        timing["registration"] = (time.perf_counter() - t1) * 1000.0
+        state.pose = pose
+        state.history.update(nav.branch())
+        branch, p = ctx.where(pose)
+        timing["frame"] = (time.perf_counter() - frame.started) * 1000.0
+        return FrameUpdate(frame.index, frame.timestamp, pose, branch, p, used is not None, cost,
+                           timing, status, (), proposal, quality)
