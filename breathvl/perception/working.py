@@ -16,7 +16,7 @@ working camera) reduce the same way, so both give the same poses at any resoluti
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -70,6 +70,41 @@ def reduce_frame(frame: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
     return out
 
 
+@dataclass(frozen=True)
+class WorkingCamera:
+    """A scope's camera and its frames at the working resolution: the one place the
+    working resolution is decided, for the library's tracker (:class:`WorkingPerception`,
+    :func:`breathvl.tracking.run.build_tracker`) and the stack's gateway (the frames
+    and the camera it sends the perception and vlm services).
+
+    Attributes:
+        camera: the camera of the frames as sent (after a real scope's crop).
+        factor: the reduction, a power of two (:func:`working_factor`).
+        working: the camera of the reduced frames (:func:`working_intrinsics`).
+    """
+
+    camera: Intrinsics
+    factor: int
+    working: Intrinsics
+
+    @classmethod
+    def of(cls, camera: Intrinsics) -> WorkingCamera:
+        factor = working_factor(camera.width, camera.height)
+        return cls(camera, factor, working_intrinsics(camera, factor))
+
+    @property
+    def full_shape(self) -> tuple[int, int]:
+        """(H, W) of a frame at the camera's size."""
+        return self.camera.height, self.camera.width
+
+    def reduce(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """A frame at the camera's size reduced to the working size; a frame already
+        at the working size (the gateway decodes a large JPEG reduced) as it is."""
+        if self.factor == 1 or frame.shape[:2] != self.full_shape:
+            return frame
+        return reduce_frame(frame, self.factor)
+
+
 def lumens_to_frame(lumens: tuple[Lumen, ...], factor: int) -> tuple[Lumen, ...]:
     """Lumens found at the working size, in frame pixels."""
     if factor == 1:
@@ -96,14 +131,13 @@ class WorkingPerception:
 
     def __init__(self, inner: Perception, camera: Intrinsics) -> None:
         self.inner = inner
-        self.factor = working_factor(camera.width, camera.height)
-        self.full_size = (camera.height, camera.width)
+        self.working = WorkingCamera.of(camera)
+        self.factor = self.working.factor
 
     def perceive(self, frame: NDArray[np.uint8]) -> Percept:
         f = self.factor
         if f == 1:
             return self.inner.perceive(frame)
-        small = reduce_frame(frame, f) if frame.shape[:2] == self.full_size else frame
-        p = self.inner.perceive(small)
+        p = self.inner.perceive(self.working.reduce(frame))
         return replace(p, lumens=lumens_to_frame(p.lumens, f),
                        landmarks=landmarks_to_frame(p.landmarks, f))

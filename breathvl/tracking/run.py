@@ -29,7 +29,7 @@ from breathvl.metrics.summary import summarize_values
 from breathvl.perception.base import DepthEstimator, LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.shipped import resolve_landmark_model
-from breathvl.perception.working import working_factor, working_intrinsics
+from breathvl.perception.working import WorkingCamera
 from breathvl.semantic.backend import SemanticBackend
 from breathvl.semantic.working import WorkingBackend
 from breathvl.tracking.methods import (
@@ -161,8 +161,8 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
     amap = load_map(case_dir / "airway.ply", case_dir / "centerline.json", validate=False)
     # perception and the slow loop at the working resolution, with the working
     # camera (:mod:`breathvl.perception.working`; a 200x200 case is used as it is)
-    factor = working_factor(intrinsics.width, intrinsics.height)
-    working = working_intrinsics(intrinsics, factor)
+    wcam = WorkingCamera.of(intrinsics)
+    factor, working = wcam.factor, wcam.working
     depth: DepthEstimator = make_depth_estimator(
         options.depth_backend, working, options.depth_model, options.providers,
         vignetting=optics.vignetting if optics is not None else None,

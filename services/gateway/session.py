@@ -43,6 +43,7 @@ from services.common.grpc_server import channel
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
 from services.common.patients import UnknownPatient, check_patient_id
+from services.gateway.camera import SessionCamera
 from services.gateway.checkpoints import CheckpointStore
 from services.gateway.recordings import Recording
 from services.gateway.settings import GatewaySettings
@@ -51,8 +52,6 @@ from services.gateway.stages import (
     RemotePerception,
     RemoteRegistrar,
     RemoteSemanticBackend,
-    WorkingFrames,
-    scope_optics_fields,
 )
 
 SCHEDULES = ("live", "replay")
@@ -91,9 +90,8 @@ class Downstream:
     def map(self, patient_id: str, version: int) -> AirwayMap:
         return self.maps.get((patient_id, version), lambda: self.store.get(patient_id, version)[0])
 
-    def prepare(self, map_ref: common_pb2.MapRef, camera: common_pb2.CameraIntrinsics,
-                registers: bool, semantic: bool, self_context: bool,
-                optics: common_pb2.ScopeOptics | None = None) -> None:
+    def prepare(self, map_ref: common_pb2.MapRef, camera: SessionCamera, registers: bool,
+                semantic: bool, self_context: bool) -> None:
         """Ask the services to load the map and build the backend now, without
         waiting: the first frames then need not wait for it. A failure here shows
         on the first frame's own call."""
@@ -102,9 +100,8 @@ class Downstream:
                 map_ref, timeout=120)
         if semantic:  # the camera (and optics) the session's semantic calls send
             semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
-                semantic_pb2.PrepareRequest(map=map_ref, camera=WorkingFrames(camera).camera,
-                                            self_context=self_context,
-                                            **scope_optics_fields(camera, optics)),
+                semantic_pb2.PrepareRequest(map=map_ref, camera=camera.working_message,
+                                            self_context=self_context, **camera.optics_fields),
                 timeout=120)
 
     def close(self) -> None:
@@ -120,7 +117,7 @@ class Session:
     patient_id: str
     version: int
     method: Method
-    intrinsics: Intrinsics
+    camera: SessionCamera
     fps: float
     schedule: str
     max_pending: int
@@ -128,7 +125,6 @@ class Session:
     tracker: Tracker
     perception: PerceptionAhead
     semantic: RemoteSemanticBackend | None
-    optics: ScopeOptics | None = None  # a real scope's: frames are cropped to optics.crop
     frames_tracked: int = 0
     frames_dropped: int = 0
     frames_rejected: int = 0
@@ -143,6 +139,16 @@ class Session:
     checkpointed_at: int = 0  # frames_tracked at the last checkpoint
     recording: Recording | None = None  # options.record: the session's recording
     recording_state: dict[str, Any] | None = None  # a resumed session's, from its checkpoint
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera of the frames as sent (after a real scope's crop)."""
+        return self.camera.intrinsics
+
+    @property
+    def optics(self) -> ScopeOptics | None:
+        """A real scope's optics: frames are cropped to ``optics.crop``."""
+        return self.camera.optics
 
     def status(self, state: str, message: str = "") -> tracking_pb2.SessionStatus:
         return tracking_pb2.SessionStatus(
@@ -254,13 +260,11 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
     options = session_options(msg, settings, method)
     optics = None
-    inside = None  # the field of view at the camera's size
     if msg.HasField("optics"):
         try:
             optics = wire.optics_from_proto(msg.optics, k.width, k.height)
         except ValueError as e:
             raise InvalidSession(str(e)) from None
-        inside = optics.fov_mask(k.width, k.height)
         if method.semantic and optics.fov_radius(k.width, k.height, (k.cx, k.cy)) <= 0:
             # the atlas samples the field of view about the principal point
             # (breathvl.tracking.methods.scope_backend_options refuses the same)
@@ -283,14 +287,13 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
             raise InvalidSession(f"start.branch: {e} (version {version})") from None
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
-    camera = wire.intrinsics_to_proto(k)
-    optics_msg = None if optics is None else wire.optics_to_proto(optics, k.width, k.height)
+    camera = SessionCamera.of(k, optics)
     registrar = None
     if method.registers:
         weights, registration = method.registration(options.tracker)
         try:
             registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
-                                        settings.stage_timeout_s, registration, fov=inside)
+                                        settings.stage_timeout_s, registration)
         except ValueError as e:  # a field of view that leaves too few grid cells
             raise InvalidSession(f"optics.fov: {e}") from None
     semantic = None
@@ -298,26 +301,24 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
     if method.semantic:
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
-                                         self_context=method.self_context, optics=optics_msg)
+                                         self_context=method.self_context)
         # replay: the vlm service answers while the next frames are tracked
         loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
                                  every=options.every, delay=options.delay, overlap=True)
     downstream.prepare(map_ref, camera, registers=method.registers,
-                       semantic=method.semantic, self_context=method.self_context,
-                       optics=optics_msg)
+                       semantic=method.semantic, self_context=method.self_context)
     # a real scope's optics (as build_tracker applies them): the perception and vlm
     # services build the stages for them; the registrar sends the depth grid with the
     # cells outside the field of view as NaN
     perception = PerceptionAhead(
-        RemotePerception(downstream.perception, camera, settings.stage_timeout_s,
-                         optics=optics_msg),
+        RemotePerception(downstream.perception, camera, settings.stage_timeout_s),
         limit=options.max_pending)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
     return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,
-                   method=method, intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
+                   method=method, camera=camera, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,
-                   tracker=tracker, perception=perception, semantic=semantic, optics=optics,
+                   tracker=tracker, perception=perception, semantic=semantic,
                    opened_with=msg.SerializeToString(), lease=CheckpointStore.new_lease())
 
 

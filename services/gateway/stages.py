@@ -35,9 +35,6 @@ from breathvl.perception.stage import Percept
 from breathvl.perception.working import (
     landmarks_to_frame,
     lumens_to_frame,
-    reduce_frame,
-    working_factor,
-    working_intrinsics,
 )
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import fov_cells
@@ -62,6 +59,7 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
+from services.gateway.camera import SessionCamera
 
 REASON_SEMANTIC_UNAVAILABLE = "semantic service unavailable"
 
@@ -81,59 +79,25 @@ def _stage_error(stage: str, e: grpc.RpcError) -> Exception:
     return StageUnavailable(stage, f"{name}: {details}")
 
 
-class WorkingFrames:
-    """A camera's frames at the working resolution (:mod:`breathvl.perception.working`):
-    what the perception and vlm services are sent (raw RGB, with the working
-    camera), so that their cost does not grow with the scope's resolution."""
-
-    def __init__(self, camera: common_pb2.CameraIntrinsics) -> None:
-        k = wire.intrinsics_from_proto(camera)
-        self.factor = working_factor(k.width, k.height)
-        self.full_size = (k.height, k.width)
-        self.camera = camera if self.factor == 1 else wire.intrinsics_to_proto(
-            working_intrinsics(k, self.factor))
-
-    def image(self, frame: NDArray[np.uint8]) -> common_pb2.Image:
-        """A frame at the camera's size, or already at the working size (the gateway
-        decodes a JPEG reduced), as the raw working-size image."""
-        small = reduce_frame(frame, self.factor) if frame.shape[:2] == self.full_size else frame
-        return wire.encode_image(small, "raw")
-
-
-def scope_optics_fields(camera: common_pb2.CameraIntrinsics,
-                        optics: common_pb2.ScopeOptics | None) -> dict[str, Any]:
-    """The ``optics``, ``optics_width`` and ``optics_height`` fields of a perception
-    or vlm request for a real scope's optics of ``camera``'s (cropped) frames, which
-    are sent cropped (the crop left out) and reduced to the working camera; none
-    without optics."""
-    if optics is None:
-        return {}
-    msg = common_pb2.ScopeOptics()
-    msg.CopyFrom(optics)
-    msg.ClearField("crop")
-    return {"optics": msg, "optics_width": camera.width, "optics_height": camera.height}
-
-
 class RemotePerception:
     """Perception by the perception service, at the working resolution: the frame
     goes reduced, as raw RGB; lumens and landmarks come back in working pixels and
     are returned in frame pixels, the depth map at the working size. With a real
-    scope's ``optics`` (of the camera's, the cropped, frames: the frames given here
-    are cropped already) the service applies them (``PerceiveRequest.optics``, with
-    the camera's size as ``optics_width`` x ``optics_height``)."""
+    scope's optics (of the camera's, the cropped, frames: the frames given here are
+    cropped already) the service applies them (``PerceiveRequest.optics``, with the
+    camera's size as ``optics_width`` x ``optics_height``)."""
 
-    def __init__(self, channel: grpc.Channel, camera: common_pb2.CameraIntrinsics,
-                 timeout: float, optics: common_pb2.ScopeOptics | None = None) -> None:
+    def __init__(self, channel: grpc.Channel, camera: SessionCamera, timeout: float) -> None:
         self.stub = perception_pb2_grpc.PerceptionStub(channel)
-        self.working = WorkingFrames(camera)
+        self.camera = camera
         self.timeout = timeout
         self.backend = ""
-        self.optics = scope_optics_fields(camera, optics)
 
     def perceive(self, frame: NDArray[np.uint8]) -> Percept:
-        f = self.working.factor
-        request = perception_pb2.PerceiveRequest(image=self.working.image(frame),
-                                                 camera=self.working.camera, **self.optics)
+        c = self.camera
+        f = c.factor
+        request = perception_pb2.PerceiveRequest(image=c.working_image(frame),
+                                                 camera=c.working_message, **c.optics_fields)
         try:
             res = self.stub.Perceive(request, timeout=self.timeout, wait_for_ready=True)
         except grpc.RpcError as e:
@@ -195,26 +159,25 @@ class RemoteRegistrar:
 
     The depth map goes as the grid the registrar samples (:func:`depth_grid` at
     ``render_width``: the same resampling the registrar does itself, so the same
-    result), not at the frame's size. With a real scope's field of view ``fov``
-    ((H, W) bool at the camera's size) the grid's cells that do not lie wholly
-    inside it (:func:`~breathvl.registration.fam.fov_cells`) go as NaN, which the
-    service leaves out of the depth term: the comparison of
+    result), not at the frame's size. With a real scope's field of view
+    (``camera.fov``) the grid's cells that do not lie wholly inside it
+    (:func:`~breathvl.registration.fam.fov_cells`) go as NaN, which the service
+    leaves out of the depth term: the comparison of
     :class:`~breathvl.registration.stage.LocalRegistrar` with ``fov``. ValueError
     when the field of view leaves fewer than 4 cells of the grid."""
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
-                 camera: common_pb2.CameraIntrinsics, weights: CostWeights, timeout: float,
-                 options: RegistrationOptions = DEFAULT_REGISTRATION,
-                 fov: NDArray[np.bool_] | None = None) -> None:
+                 camera: SessionCamera, weights: CostWeights, timeout: float,
+                 options: RegistrationOptions = DEFAULT_REGISTRATION) -> None:
         self.stub = registration_pb2_grpc.RegistrationStub(channel)
         self.map_ref = map_ref
-        self.camera = camera
+        self.camera = camera.message
         self.weights = wire.weights_to_proto(weights)
         self.timeout = timeout
         self.options = options
         self.render_width = options.render_width
-        self.grid = grid_shape(wire.intrinsics_from_proto(camera), self.render_width)
-        self.outside = None if fov is None else ~fov_cells(fov, self.grid)
+        self.grid = grid_shape(camera.intrinsics, self.render_width)
+        self.outside = None if camera.fov is None else ~fov_cells(camera.fov, self.grid)
         self.optimizer = options.optimizer
         self.max_evaluations = options.max_evaluations
         self.reorient_rolls = options.registrar_rolls
@@ -292,21 +255,18 @@ class RemoteSemanticBackend:
     backend is built for that camera; at the bench's 200×200 both are the frame's);
     the proposed landmarks come back in frame pixels, as the library's
     :class:`~breathvl.semantic.working.WorkingBackend` gives them. A real scope's
-    ``optics`` go with every request (:func:`scope_optics_fields`)."""
+    optics go with every request (``SessionCamera.optics_fields``)."""
 
     name = "vlm-service"
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
-                 camera: common_pb2.CameraIntrinsics, timeout: float,
-                 self_context: bool = False,
-                 optics: common_pb2.ScopeOptics | None = None) -> None:
+                 camera: SessionCamera, timeout: float, self_context: bool = False) -> None:
         self.stub = semantic_pb2_grpc.SemanticStub(channel)
         self.map_ref = map_ref
-        self.working = WorkingFrames(camera)
-        self.camera = self.working.camera
+        self.session_camera = camera
+        self.camera = camera.working_message
         self.timeout = timeout
         self.self_context = self_context
-        self.optics = scope_optics_fields(camera, optics)
         self._lock = threading.Lock()
         self._available = True
         self._message = ""
@@ -323,11 +283,12 @@ class RemoteSemanticBackend:
 
     def propose(self, frame: NDArray[np.uint8], frame_index: int,
                 context: MotionContext | None) -> SemanticProposal:
+        c = self.session_camera
         request = semantic_pb2.ProposeRequest(
-            map=self.map_ref, camera=self.camera, image=self.working.image(frame),
+            map=self.map_ref, camera=self.camera, image=c.working_image(frame),
             frame=frame_index, has_context=context is not None,
             context=wire.context_to_proto(context or MotionContext()),
-            self_context=self.self_context, **self.optics)
+            self_context=self.self_context, **c.optics_fields)
         try:
             res = self.stub.Propose(request, timeout=self.timeout)
         except grpc.RpcError as e:
@@ -338,4 +299,4 @@ class RemoteSemanticBackend:
                                                    backend=self.name)
             return SemanticUnavailable(**vars(rejection))
         self._set(True, "")
-        return proposal_to_frame(wire.proposal_from_proto(res), self.working.factor)
+        return proposal_to_frame(wire.proposal_from_proto(res), c.factor)

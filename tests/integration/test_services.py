@@ -8,6 +8,7 @@ import math
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import grpc
@@ -36,6 +37,7 @@ from breathvl.v1 import (
 from services.common.grpc_server import channel, start_server
 from services.common.maps import MapStore
 from services.common.patients import UnknownPatient
+from services.gateway.camera import SessionCamera
 from services.perception.server import PerceptionServicer
 from services.perception.settings import PerceptionSettings
 from services.registration.server import RegistrationServicer
@@ -180,8 +182,7 @@ def test_perception_with_optics_equals_the_librarys_stage() -> None:
     server, ch = _serve(lambda s: perception_pb2_grpc.add_PerceptionServicer_to_server(servicer, s),
                         "breathvl.v1.Perception")
     try:
-        remote = RemotePerception(ch, wire.intrinsics_to_proto(k), timeout=30,
-                                  optics=wire.optics_to_proto(optics, 400, 400))
+        remote = RemotePerception(ch, SessionCamera.of(k, optics), timeout=30)
         got = remote.perceive(frame)
         assert got.depth.tobytes() == expected.depth.tobytes()
         assert got.lumens == expected.lumens and got.lumens
@@ -191,7 +192,7 @@ def test_perception_with_optics_equals_the_librarys_stage() -> None:
         assert all(20 <= d.x <= 300 and 20 <= d.y <= 300 for d in got.landmarks)
         stub = perception_pb2_grpc.PerceptionStub(ch)
         bad = perception_pb2.PerceiveRequest(
-            image=wire.encode_image(frame[::2, ::2]), camera=remote.working.camera,
+            image=wire.encode_image(frame[::2, ::2]), camera=remote.camera.working_message,
             optics=common_pb2.ScopeOptics(fov=common_pb2.FieldOfView(kind="circle")),
             optics_width=400, optics_height=400)
         for fix, words in ((lambda r: None, "optics.fov.circle"),
@@ -286,7 +287,7 @@ def test_remote_hypotheses_equal_the_local_registrars(store: MapStore,
         depth, response, landmarks, poses, prior, refine=3, max_evaluations=30)
     with _registration(store) as ch:
         remote_registrar = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P5"),
-                                           wire.intrinsics_to_proto(K), weights, timeout=30)
+                                           SessionCamera.of(K), weights, timeout=30)
         remote = remote_registrar.register_hypotheses(depth, response, landmarks, poses, prior,
                                                       refine=3, max_evaluations=30)
         no_prior = remote_registrar.register_hypotheses(depth, response, landmarks, poses,
@@ -308,7 +309,7 @@ def test_remote_hypotheses_equal_the_local_registrars(store: MapStore,
     # (here not at all: 5 of 6)
     with _registration(store) as ch:
         ruled_out = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P5"),
-                                    wire.intrinsics_to_proto(K), weights, timeout=30
+                                    SessionCamera.of(K), weights, timeout=30
                                     ).register_hypotheses(depth, response, landmarks, poses,
                                                           np.array([np.inf] + [0.0] * 5),
                                                           refine=5, max_evaluations=5)
@@ -338,7 +339,7 @@ def test_remote_registration_inside_a_field_of_view_equals_the_local_registrars(
                                            max_evaluations=20)
     with _registration(store) as ch:
         remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P6"),
-                                 wire.intrinsics_to_proto(K), weights, timeout=30, fov=fov)
+                                 replace(SessionCamera.of(K), fov=fov), weights, timeout=30)
         got = remote.register(depth, response, [], poses[1], reorient=True)
         got_h = remote.register_hypotheses(depth, response, [], poses, None, refine=2,
                                            max_evaluations=20)
@@ -352,8 +353,8 @@ def test_remote_registration_inside_a_field_of_view_equals_the_local_registrars(
     assert np.abs(whole.costs - expected_h.costs).max() > 1e-3  # the corners counted there
     with pytest.raises(ValueError, match="fewer than 4 cells"):
         RemoteRegistrar(channel("127.0.0.1:1"), common_pb2.MapRef(patient_id="P6"),
-                        wire.intrinsics_to_proto(K), weights, timeout=1,
-                        fov=np.zeros((64, 64), bool))
+                        replace(SessionCamera.of(K), fov=np.zeros((64, 64), bool)), weights,
+                        timeout=1)
 
 
 def test_register_hypotheses_refusals_and_an_unreachable_service(
@@ -390,14 +391,14 @@ def test_register_hypotheses_refusals_and_an_unreachable_service(
             assert words in (err.value.details() or ""), err.value.details()
         # through the gateway's registrar a refusal holds the frame, as for Register
         remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P6"),
-                                 wire.intrinsics_to_proto(K), CostWeights(), timeout=10)
+                                 SessionCamera.of(K), CostWeights(), timeout=10)
         with pytest.raises(StageUnavailable) as unavailable:
             remote.register_hypotheses(_tube_depth(), DepthResponse(1.0, 0.0, 0.0), [],
                                        _hypotheses(), np.zeros(2), refine=1, max_evaluations=10)
         assert unavailable.value.stage == "registration"
     with channel("127.0.0.1:1") as dead:  # nothing listens: the wait runs out
         remote = RemoteRegistrar(dead, common_pb2.MapRef(patient_id="P6"),
-                                 wire.intrinsics_to_proto(K), CostWeights(), timeout=0.3)
+                                 SessionCamera.of(K), CostWeights(), timeout=0.3)
         with pytest.raises(StageUnavailable, match="registration unavailable: DEADLINE_EXCEEDED"):
             remote.register_hypotheses(_tube_depth(), DepthResponse(1.0, 0.0, 0.0), [],
                                        _hypotheses(), None, refine=1, max_evaluations=10)

@@ -352,17 +352,18 @@ def test_a_real_scopes_optics_give_the_poses_of_breathvl_track(
     gateway crops, the services apply the field of view and the vignetting, and the
     poses and costs are ``breathvl track``'s on the same case folder."""
     from breathvl.v1 import semantic_pb2, semantic_pb2_grpc
-    from services.gateway.stages import WorkingFrames, scope_optics_fields
+    from services.gateway.camera import SessionCamera
 
     recorded = list(read_frames(scope_case / "video.mp4"))
     opened = scope_open(scope_case)
+    k = wire.intrinsics_from_proto(opened.open.camera)
+    camera = SessionCamera.of(k, wire.optics_from_proto(opened.open.optics, k.width, k.height))
     # the vlm service builds the atlas for these optics (seconds) before the stream,
     # so that no proposal of the replay schedule waits past its deadline
     with grpc.insecure_channel(f"127.0.0.1:{stack.ports['vlm']}") as ch:
         semantic_pb2_grpc.SemanticStub(ch).Prepare(semantic_pb2.PrepareRequest(
             map=common_pb2.MapRef(patient_id=PATIENT),
-            camera=WorkingFrames(opened.open.camera).camera,
-            **scope_optics_fields(opened.open.camera, opened.open.optics)), timeout=120)
+            camera=camera.working_message, **camera.optics_fields), timeout=120)
     requests = [opened] + [frame_request(f, i, "png") for i, f in enumerate(recorded)]
     responses = track(stack, requests)
     poses = kinds(responses, "pose")

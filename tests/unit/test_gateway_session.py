@@ -19,9 +19,9 @@ from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import OK
 from breathvl.tracking.tracker import FrameUpdate, initial_pose
 from breathvl.v1 import common_pb2, tracking_pb2
+from services.gateway.pipeline import pose_update
 from services.gateway.session import Downstream, InvalidSession, open_session
 from services.gateway.settings import GatewaySettings
-from services.gateway.track import pose_update
 from tests.protos import camera_proto
 
 
@@ -130,8 +130,8 @@ def test_a_sessions_optics_crop_its_frames_and_mask_its_depth_grid(
         downstream: Downstream) -> None:
     from breathvl.errors import BadFrame
     from breathvl.io.optics import FieldOfView, ScopeOptics
+    from services.gateway.pipeline import decode_ahead
     from services.gateway.stages import RemoteRegistrar
-    from services.gateway.track import decode_ahead
 
     optics = ScopeOptics(crop=(10, 6, 200, 200), fov=FieldOfView("circle",
                                                                  circle=(100.0, 100.0, 90.0)))
