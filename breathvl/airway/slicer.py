@@ -93,11 +93,15 @@ def export_slicer(amap: AirwayMap, out: str | Path) -> dict[str, Any]:
         written[b.name] = f"centerline/{fname}"
     record = {"from_orientation": orientation, "coordinate_system": "RAS", "units": "mm",
               "model": "airway.stl", "triangles": int(len(faces)), "curves": written,
-              "igtl": {"transform": "Scope (camera-to-RAS, mm)",
+              "igtl": {"transform": "Scope (camera-to-RAS, mm, OpenCV camera: y down, "
+                                    "looking along +z)",
+                       "camera": "ScopeCamera (the same pose as SlicerIGT's Viewpoint "
+                                 "wants it: y up, looking along -z)",
                        "string": "Branch (branch, insertion depth, tracking state)",
                        "port": 18944},
               "how_to_load": "Slicer: drag airway.stl and centerline/*.mrk.json into the "
                              "window (or File > Add Data); OpenIGTLinkIF listens on 18944; "
-                             "put a model under the 'Scope' transform to see the scope move"}
+                             "put a model under the 'Scope' transform to see the scope "
+                             "move; drive Viewpoint with 'ScopeCamera' to see what it sees"}
     (out / "slicer.json").write_text(json.dumps(record, indent=2) + "\n")
     return record

@@ -1,9 +1,10 @@
 """OpenIGTLink out (breathvl_client.igtl): a real OpenIGTLink server (sockets, every
-message decoded by pyigtl) receives one TRANSFORM ``Scope`` and one STRING
-``Branch`` per tracked frame from the client's Track loop (the fake tracker of
-test_client_track), the transforms converted to RAS for an LPS map and unchanged
-for a RAS map; a server that closes mid-stream or is not there never stops
-tracking."""
+message decoded by pyigtl) receives the TRANSFORMs ``Scope`` and ``ScopeCamera`` and
+the STRING ``Branch`` per tracked frame from the client's Track loop (the fake
+tracker of test_client_track), the transforms converted to RAS for an LPS map and
+unchanged for a RAS map; ``ScopeCamera`` drives SlicerIGT's Viewpoint (its camera
+derived as Viewpoint.py derives it) to look along the scope's view; a server that
+closes mid-stream or is not there never stops tracking."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import pyigtl
 import pytest
 from breathvl_client.errors import UsageError
 from breathvl_client.grpc_track import TrackConfig, TrackStream
-from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
+from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target, scope_camera
 
 from breathvl.geometry import LPS_TO_RAS, points_to_ras, to_ras
 from tests.unit.test_client_track import TOKEN, EchoTracker, camera, echo_pose, frames
@@ -83,6 +84,32 @@ class IgtlReceiver:
         self.sock.close()
 
 
+def viewpoint_camera(tool_camera_to_ras: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray]:
+    """(position, unit view direction, view-up) in RAS of the 3D view's camera that
+    SlicerIGT's Viewpoint module ("bullseye" mode, 6 DoF, camera offsets 0: its
+    defaults) sets from a transform node, as written in SlicerIGT's
+    Viewpoint/Viewpoint.py (SlicerIGT/SlicerIGT at 47c8b3a5eb0e):
+
+    - line 998, ``bullseyeUpdate``: the node's transform to world is the
+      ``toolCameraToRASTransform``;
+    - line 1108: the camera position is that transform applied to camera point
+      ``[XPos, YPos, ZPos]`` = (0, 0, 0);
+    - line 1119: the focal point is camera point ``[XPos, YPos, ZPos - 200]``, "lies in
+      -z (which is the direction that the camera is facing)";
+    - lines 1161-1163: the view-up is camera vector ``[0, 1, 0]`` ("standard up
+      direction in OpenGL") through ``TransformVectorAtPoint``;
+    - lines 1186-1188: ``camera.SetPosition``, ``SetFocalPoint``, ``SetViewUp`` of the
+      vtkCamera (whose direction of projection is focal point minus position).
+    """
+    m = np.asarray(tool_camera_to_ras, dtype=np.float64)
+    position = (m @ [0.0, 0.0, 0.0, 1.0])[:3]
+    focal = (m @ [0.0, 0.0, -200.0, 1.0])[:3]
+    up = m[:3, :3] @ [0.0, 1.0, 0.0]
+    direction = focal - position
+    return position, direction / np.linalg.norm(direction), up
+
+
 def _track(target: str, n: int, sender: IgtlSender) -> Any:
     cfg = TrackConfig(patient_id="P", camera=camera(), fps=10.0, image_format="raw", fast=True)
     with grpc.insecure_channel(target) as ch:
@@ -120,18 +147,24 @@ def test_one_transform_per_tracked_frame_in_ras(tracker_server: Any, orientation
         sender = IgtlSender("127.0.0.1", receiver.port, warn=lambda m: None)
         assert sender.wait_connected(5.0)
         out = _track(tracker_server(EchoTracker(orientation=orientation)), n, sender)
-        receiver.wait_for(2 * n)
+        receiver.wait_for(3 * n)
     finally:
         receiver.close()
     assert out.error is None and len(out.collector.poses) == n
     transforms = receiver.of("Scope")
+    cameras = receiver.of("ScopeCamera")
     strings = receiver.of("Branch")
-    assert [m.message_type for m in transforms] == ["TRANSFORM"] * n
+    assert [m.device_name for m in receiver.messages[:3]] == ["Scope", "ScopeCamera", "Branch"]
+    assert [m.message_type for m in transforms + cameras] == ["TRANSFORM"] * (2 * n)
     assert len(strings) == n and sender.stats.sent == n and sender.stats.skipped == 0
     flip = LPS_TO_RAS if orientation == "LPS" else np.eye(4)
-    for k, (t, s) in enumerate(zip(transforms, strings, strict=True)):
+    for k, (t, c, s) in enumerate(zip(transforms, cameras, strings, strict=True)):
         expected = flip @ echo_pose(k).matrix
         np.testing.assert_allclose(t.matrix, expected, atol=1e-5)
+        position, direction, up = viewpoint_camera(c.matrix)
+        np.testing.assert_allclose(position, expected[:3, 3], atol=1e-4)
+        np.testing.assert_allclose(direction, expected[:3, 2], atol=1e-5)  # Scope's +z
+        np.testing.assert_allclose(up, -expected[:3, 1], atol=1e-5)  # Scope's -y
         fields = dict(kv.split("=", 1) for kv in s.string.split(";"))
         assert fields["frame"] == str(k)
         assert fields["branch"] == ("Trachea" if k < 3 else "RMB")
@@ -140,9 +173,34 @@ def test_one_transform_per_tracked_frame_in_ras(tracker_server: Any, orientation
         np.testing.assert_allclose(transforms[5].matrix[:3, 3], [-5.0, -10.0, 3.0], atol=1e-5)
 
 
+def test_viewpoint_on_scope_camera_looks_along_the_scopes_z_with_its_minus_y_up() -> None:
+    """Viewpoint's camera (derived as SlicerIGT's Viewpoint.py does, see
+    :func:`viewpoint_camera`) on ``ScopeCamera`` sits at the scope's position, looks
+    along the Scope pose's +z (the OpenCV view direction) and has the Scope pose's -y
+    (the image's up) as view-up; on ``Scope`` itself it would look backwards."""
+    rng = np.random.default_rng(29)
+    for _ in range(20):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot = q * np.sign(np.diag(r))
+        if np.linalg.det(rot) < 0:
+            rot[:, 0] = -rot[:, 0]
+        scope = np.eye(4)
+        scope[:3, :3], scope[:3, 3] = rot, rng.uniform(-150.0, 150.0, 3)
+        camera = scope_camera(scope)
+        np.testing.assert_allclose(camera[:3, :3] @ camera[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(camera[:3, :3]) == pytest.approx(1.0)  # a rotation, no mirror
+        position, direction, up = viewpoint_camera(camera)
+        np.testing.assert_allclose(position, scope[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(direction, rot[:, 2], atol=1e-9)
+        np.testing.assert_allclose(up, -rot[:, 1], atol=1e-9)
+        _, backwards, upside_down = viewpoint_camera(scope)
+        np.testing.assert_allclose(backwards, -rot[:, 2], atol=1e-9)
+        np.testing.assert_allclose(upside_down, rot[:, 1], atol=1e-9)
+
+
 def test_a_server_that_closes_mid_stream_does_not_stop_tracking(tracker_server: Any) -> None:
     n = 40
-    receiver = IgtlReceiver(close_after=10)  # 5 poses, then the connection closes
+    receiver = IgtlReceiver(close_after=15)  # 5 poses, then the connection closes
     warnings: list[str] = []
     try:
         sender = IgtlSender("127.0.0.1", receiver.port, warn=warnings.append)
@@ -202,9 +260,12 @@ def test_pyigtls_own_server_receives_the_scope_and_branch(tracker_server: Any) -
         assert sender.wait_connected(5.0)
         out = _track(tracker_server(EchoTracker(orientation="LPS")), 6, sender)
         scope = server.wait_for_message("Scope", timeout=5)
+        camera_msg = server.wait_for_message("ScopeCamera", timeout=5)
         branch = server.wait_for_message("Branch", timeout=5)
     finally:
         server.stop()
     assert out.error is None and scope is not None and branch is not None
     np.testing.assert_allclose(scope.matrix, LPS_TO_RAS @ echo_pose(5).matrix, atol=1e-5)
+    assert camera_msg is not None
+    np.testing.assert_allclose(camera_msg.matrix, scope_camera(scope.matrix), atol=1e-5)
     assert branch.string.startswith("branch=RMB;") and branch.string.endswith("frame=5")

@@ -176,9 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--igtl", metavar="HOST:PORT", default=None,
                     help="also send every pose over OpenIGTLink to this server (3D Slicer's "
                          "OpenIGTLinkIF listens on port 18944): TRANSFORM 'Scope' "
-                         "(camera-to-RAS, mm; an LPS map's poses are converted) and STRING "
-                         "'Branch'; tracking never waits for it, and it reconnects with "
-                         "backoff")
+                         "(camera-to-RAS, mm; an LPS map's poses are converted), TRANSFORM "
+                         "'ScopeCamera' (the same pose as SlicerIGT's Viewpoint wants it: "
+                         "y up, looking along -z) and STRING 'Branch'; tracking never "
+                         "waits for it, and it reconnects with backoff")
     tr.add_argument("--record", action="store_true",
                     help="ask the gateway to record the session (the frames as sent, the "
                          "poses, the proposals and the settings, within its disk quota): "

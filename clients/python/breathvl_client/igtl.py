@@ -1,13 +1,17 @@
 """Poses out over OpenIGTLink, to 3D Slicer (SlicerIGT's OpenIGTLinkIF) or any
 OpenIGTLink server (``breathvl-client track --igtl HOST:PORT``).
 
-Per tracked frame, in frame order, two messages (packed by ``pyigtl``, the
+Per tracked frame, in frame order, three messages (packed by ``pyigtl``, the
 maintained Python OpenIGTLink library):
 
 - ``TRANSFORM``, device name ``Scope``: the 4×4 camera-to-patient transform, mm, in
   **RAS** (Slicer's scene frame): a pose on an LPS map is flipped
   (:func:`breathvl.geometry.to_ras`), a RAS map's is sent as it is. The camera frame
   is OpenCV's (x right, y down, z forward along the scope's view).
+- ``TRANSFORM``, device name ``ScopeCamera``: the same pose in the camera convention
+  of SlicerIGT's Viewpoint module (and of VTK/OpenGL cameras): x right, y up, looking
+  along -z, i.e. ``Scope · diag(1, -1, -1, 1)`` (:func:`scope_camera`). Viewpoint
+  driven by it looks where the scope looks, with the image's up as the view's up.
 - ``STRING``, device name ``Branch``:
   ``branch=<name>;insertion_depth=<0..1>;tracking_state=<state>;frame=<index>``
   (``tracking_state`` is empty for methods that do not estimate it).
@@ -28,7 +32,9 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import pyigtl
+from numpy.typing import NDArray
 
 from breathvl.geometry import to_ras
 from breathvl.v1 import tracking_pb2
@@ -38,7 +44,13 @@ from breathvl_client.errors import UsageError
 IGTL_PORT = 18944
 """3D Slicer's OpenIGTLinkIF listens here by default."""
 TRANSFORM_DEVICE = "Scope"
+CAMERA_DEVICE = "ScopeCamera"
 STRING_DEVICE = "Branch"
+OPENCV_TO_VIEWPOINT = np.diag([1.0, -1.0, -1.0, 1.0])
+"""From a Viewpoint camera frame (x right, y up, looking along -z: SlicerIGT's
+Viewpoint.py puts the focal point at camera (0, 0, -200) and the view-up at camera
+(0, 1, 0)) to an OpenCV camera frame (x right, y down, looking along +z): a half turn
+about x, its own inverse."""
 MAX_QUEUED = 64
 """Messages waiting for the socket at most (a slow server: the oldest go first)."""
 
@@ -52,6 +64,14 @@ def parse_igtl_target(text: str) -> tuple[str, int]:
         raise UsageError(f"--igtl must be HOST:PORT (3D Slicer's OpenIGTLinkIF: port "
                          f"{IGTL_PORT}), got {text!r}")
     return host, int(port)
+
+
+def scope_camera(scope: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The ``ScopeCamera`` transform from the ``Scope`` one: (4, 4) float64, camera-to-RAS,
+    mm, with the camera frame turned from OpenCV's to Viewpoint's (x kept, y and z
+    negated): its -z is the scope's view direction, its +y the image's up (the
+    scope's -y); position unchanged."""
+    return np.asarray(scope, dtype=np.float64) @ OPENCV_TO_VIEWPOINT
 
 
 def branch_string(branch: str, insertion_depth: float, tracking_state: str, frame: int) -> str:
@@ -236,9 +256,9 @@ def _peer_closed(sock: socket.socket) -> bool:
 
 class IgtlPoses:
     """The ``Track`` stream's answers as OpenIGTLink messages: the session's map
-    orientation from its SessionStatus, then one TRANSFORM + STRING per pose, in
-    frame order (a pose for a frame at or before the last one sent, as after a
-    resume, is not sent again)."""
+    orientation from its SessionStatus, then per pose the TRANSFORMs ``Scope`` and
+    ``ScopeCamera`` and the STRING ``Branch``, in frame order (a pose for a frame at or
+    before the last one sent, as after a resume, is not sent again)."""
 
     def __init__(self, sender: IgtlSender) -> None:
         self.sender = sender
@@ -263,7 +283,9 @@ class IgtlPoses:
         matrix = to_ras(pose_from_proto(p.pose).matrix, self.orientation)
         t = float(time.time())
         transform = pyigtl.TransformMessage(matrix, timestamp=t, device_name=TRANSFORM_DEVICE)
+        camera = pyigtl.TransformMessage(scope_camera(matrix), timestamp=t,
+                                         device_name=CAMERA_DEVICE)
         text = pyigtl.StringMessage(branch_string(p.branch, p.insertion_depth,
                                                   p.tracking_state, int(p.frame)),
                                     timestamp=t, device_name=STRING_DEVICE)
-        self.sender.send([transform.pack(), text.pack()])
+        self.sender.send([transform.pack(), camera.pack(), text.pack()])
