@@ -3,7 +3,9 @@ the resolution of the gateway addresses, token and TLS."""
 
 from __future__ import annotations
 
+import http.server
 import json
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -11,7 +13,14 @@ from typing import Any
 import httpx
 import pytest
 from breathvl_client import cli
-from breathvl_client.connection import Tls, resolve_token, rest_base_url
+from breathvl_client.connection import (
+    Tls,
+    default_gateway,
+    default_rest,
+    resolve_token,
+    rest_base_url,
+    token_file_candidates,
+)
 from breathvl_client.errors import ApiError, ServerError, UsageError
 from breathvl_client.rest import RestClient, error_message, safe_result_name
 
@@ -276,16 +285,104 @@ def test_token_resolution_order(tmp_path: Path) -> None:
     default.write_text("from-default-file\n")
     named = tmp_path / "named"
     named.write_text("from-named-file")
-    assert resolve_token("explicit", {"BREATHVL_API_TOKEN": "env"}, default) == "explicit"
+    assert resolve_token("explicit", {"BREATHVL_API_TOKEN": "env"}, [default]) == "explicit"
     assert resolve_token(None, {"BREATHVL_API_TOKEN": "env",
-                                "BREATHVL_API_TOKEN_FILE": str(named)}, default) == "env"
-    assert resolve_token(None, {"BREATHVL_API_TOKEN_FILE": str(named)}, default) == \
+                                "BREATHVL_API_TOKEN_FILE": str(named)}, [default]) == "env"
+    assert resolve_token(None, {"BREATHVL_API_TOKEN_FILE": str(named)}, [default]) == \
         "from-named-file"
-    assert resolve_token(None, {}, default) == "from-default-file"
+    assert resolve_token(None, {}, [default]) == "from-default-file"
+    assert resolve_token(None, {}, [tmp_path / "absent", default]) == "from-default-file"
     with pytest.raises(UsageError, match="no API token"):
-        resolve_token(None, {}, tmp_path / "absent")
+        resolve_token(None, {}, [tmp_path / "absent"])
     with pytest.raises(UsageError, match="cannot read"):
-        resolve_token(None, {"BREATHVL_API_TOKEN_FILE": str(tmp_path / "absent")}, default)
+        resolve_token(None, {"BREATHVL_API_TOKEN_FILE": str(tmp_path / "absent")}, [default])
+
+
+def test_the_token_file_is_found_from_a_case_folder_below_the_stacks_out(
+        tmp_path: Path) -> None:
+    """`make up` writes out/stack/api-token at the checkout's root; the client run from
+    a case folder below it (out/c7, or any sub folder) finds it: the nearest wins."""
+    repo, elsewhere = tmp_path / "repo", tmp_path / "elsewhere"
+    token = repo / "out" / "stack" / "api-token"
+    token.parent.mkdir(parents=True)
+    token.write_text("stack-token\n")
+    case = repo / "out" / "cases" / "P1"
+    case.mkdir(parents=True)
+    found = token_file_candidates(case, checkout=elsewhere)
+    assert found[:4] == [case / "out/stack/api-token", case.parent / "out/stack/api-token",
+                         repo / "out/out/stack/api-token", token]
+    assert found[-1] == elsewhere / "out/stack/api-token"
+    assert resolve_token(None, {}, found) == "stack-token"
+    # from a folder outside the checkout, the checkout the client runs from
+    elsewhere.mkdir()
+    assert resolve_token(None, {}, token_file_candidates(elsewhere, checkout=repo)) == \
+        "stack-token"
+
+
+def test_no_token_says_where_it_looked_in_one_line(tmp_path: Path) -> None:
+    case = tmp_path / "cases" / "P1"
+    case.mkdir(parents=True)
+    with pytest.raises(UsageError) as e:
+        resolve_token(None, {}, token_file_candidates(case, checkout=tmp_path / "repo"))
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert f"out/stack/api-token in {case} and each of its parents" in msg
+    assert str(tmp_path / "repo" / "out" / "stack" / "api-token") in msg
+
+
+def test_the_default_ports_follow_make_ups_port_variables() -> None:
+    assert default_gateway({}) == "127.0.0.1:50051"
+    assert default_rest({}) == "http://127.0.0.1:8080"
+    env = {"BREATHVL_GRPC_PORT": "21051", "BREATHVL_REST_PORT": "21080"}
+    assert default_gateway(env) == "127.0.0.1:21051"
+    assert default_rest(env) == "http://127.0.0.1:21080"
+    env |= {"BREATHVL_GATEWAY": "gw:1", "BREATHVL_REST": "http://gw:2"}  # explicit wins
+    assert (default_gateway(env), default_rest(env)) == ("gw:1", "http://gw:2")
+    for bad in ("http", "0", "70000", "-1"):
+        with pytest.raises(UsageError, match=f"BREATHVL_GRPC_PORT='{bad}' is not a port"):
+            default_gateway({"BREATHVL_GRPC_PORT": bad})
+
+
+def test_the_client_reaches_make_ups_rest_port_with_its_token_from_a_case_folder(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """No option, no BREATHVL_REST or token variable: the REST port from
+    BREATHVL_REST_PORT and the token from out/stack/api-token above the folder the
+    client runs in, against a real HTTP server."""
+    seen: list[tuple[str, str | None]] = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            seen.append((self.path, self.headers.get("Authorization")))
+            body = json.dumps({"patients": [{"patient_id": "P1", "version": 3}]}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: Any) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    token = tmp_path / "out" / "stack" / "api-token"
+    token.parent.mkdir(parents=True)
+    token.write_text(TOKEN + "\n")
+    case = tmp_path / "out" / "cases" / "P1"
+    case.mkdir(parents=True)
+    for var in ("BREATHVL_REST", "BREATHVL_GATEWAY", "BREATHVL_API_TOKEN",
+                "BREATHVL_API_TOKEN_FILE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("BREATHVL_REST_PORT", str(server.server_address[1]))
+    monkeypatch.chdir(case)
+    try:
+        rc = cli.main(["patients", "list"])
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert rc == 0 and capsys.readouterr().out.startswith("P1  version 3")
+    assert seen == [("/v1/patients", f"Bearer {TOKEN}")]
 
 
 def test_tls_turns_the_rest_url_to_https(tmp_path: Path) -> None:

@@ -82,12 +82,18 @@ def _connection_options(p: argparse.ArgumentParser, suppress: bool) -> None:
     d = argparse.SUPPRESS if suppress else None
     g = p.add_argument_group("connection")
     g.add_argument("--gateway", metavar="HOST:PORT", default=d,
-                   help="gateway gRPC address (default $BREATHVL_GATEWAY or 127.0.0.1:50051)")
+                   help="gateway gRPC address (default $BREATHVL_GATEWAY, else "
+                        "127.0.0.1:$BREATHVL_GRPC_PORT as `make up` uses it, else "
+                        "127.0.0.1:50051)")
     g.add_argument("--rest", metavar="URL", default=d,
-                   help="REST base URL (default $BREATHVL_REST or http://127.0.0.1:8080)")
+                   help="REST base URL (default $BREATHVL_REST, else "
+                        "http://127.0.0.1:$BREATHVL_REST_PORT as `make up` uses it, else "
+                        "http://127.0.0.1:8080)")
     g.add_argument("--token", default=d,
-                   help="API token (default $BREATHVL_API_TOKEN, the file in "
-                        "$BREATHVL_API_TOKEN_FILE, or out/stack/api-token)")
+                   help="API token (default $BREATHVL_API_TOKEN, else the file in "
+                        "$BREATHVL_API_TOKEN_FILE, else out/stack/api-token, what `make up` "
+                        "writes, in the working folder or the nearest parent that has one, "
+                        "else in the checkout this client runs from)")
     g.add_argument("--tls", action="store_true", default=d,
                    help="TLS for gRPC and REST, verified against the system's roots")
     g.add_argument("--tls-ca", metavar="FILE", type=Path, default=d,
