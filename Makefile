@@ -43,8 +43,9 @@ up: setup
 down:
 	@$(BIN)/python scripts/stack.py down --out $(OUT)
 
+# exit code 3 is stack.py's "nothing runs": an answer, not a failure
 status:
-	@$(BIN)/python scripts/stack.py status --out $(OUT)
+	@$(BIN)/python scripts/stack.py status --out $(OUT) || [ $$? -eq 3 ]
 
 # The generated code is committed (a fresh clone works without this step);
 # tests/unit/test_protos_generated.py fails when it is stale.

@@ -5,7 +5,7 @@
 
     python scripts/stack.py up     [--out OUT] [--timeout S]
     python scripts/stack.py down   [--out OUT]
-    python scripts/stack.py status [--out OUT]
+    python scripts/stack.py status [--out OUT] [--json]
     python scripts/stack.py token  [--out OUT]   (the token; its copy and a Redis password for compose)
 
 ``up`` starts redis-server (127.0.0.1, port ``$BREATHVL_STACK_REDIS_PORT``, default
@@ -20,6 +20,12 @@ registered in Redis, and prints what runs where. When a process exits or the wai
 times out (``--timeout``, default ``$BREATHVL_STACK_TIMEOUT`` or 120 s), it says
 which process failed, shows the end of its log, and stops everything it started.
 ``up`` on a running stack says so and does nothing.
+
+``status`` lists each process and the gateway's ``/readyz``. Its exit code: 0 when
+the whole stack runs and ``/readyz`` is 200; 3 (``NOT_RUNNING``, as ``systemctl status``
+of a stopped unit) when nothing of it runs, which ``make status`` reports as a plain
+answer and exits 0 on; 1 when it is partly up or not ready (``make status`` then
+fails).
 
 ``down`` stops exactly what ``up`` started: for each pid file, it checks that the
 process is still that one (``/proc/<pid>/stat`` start time and ``cmdline``) before
@@ -56,6 +62,8 @@ if str(REPO) not in sys.path:  # services.common.healthcheck, for the readiness 
     sys.path.insert(0, str(REPO))
 SERVICES = ("perception", "registration", "vlm", "gateway", "worker")
 ALL = ("redis", *SERVICES)
+NOT_RUNNING = 3
+"""``status``'s exit code when nothing of the stack runs (see the module docstring)."""
 PORT_DEFAULTS = {"BREATHVL_GRPC_PORT": 50051, "BREATHVL_REST_PORT": 8080,
                  "BREATHVL_PERCEPTION_PORT": 50052, "BREATHVL_REGISTRATION_PORT": 50053,
                  "BREATHVL_VLM_PORT": 50054, "BREATHVL_STACK_REDIS_PORT": 6380}
@@ -456,7 +464,7 @@ def cmd_up(layout: Layout, timeout: float, say: Callable[[str], None]) -> int:
     for f in started:
         say(f"  {f.name:<13} pid {f.pid:<8} {layout.where(f.name)}")
     say(f"  logs          {layout.logs}/")
-    say(f"  API token     {layout.token_file}")
+    say(f"  API token     {layout.token_file.resolve()}")
     say(f"  stop with     make down (python scripts/stack.py down --out {layout.out})")
     return 0
 
@@ -504,6 +512,12 @@ def cmd_down(layout: Layout, grace: float, say: Callable[[str], None]) -> int:
 
 def cmd_status(layout: Layout, say: Callable[[str], None]) -> int:
     files = pid_files(layout)
+    if not any(f is not None and f.owned() for f in files.values()):
+        stale = [n for n, f in files.items() if f is not None]
+        say(f"not running ({layout.run}); start it with `make up`"
+            + (f" (stale pid files of {', '.join(stale)}: make up removes them)"
+               if stale else ""))
+        return NOT_RUNNING
     healthy = True
     for name in ALL:
         f = files[name]
@@ -567,10 +581,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.json:
             files = pid_files(layout)
-            status, body = readyz(layout)
-            print(json.dumps({"processes": {n: (f.pid if f is not None and f.owned() else None)
-                                            for n, f in files.items()},
-                              "readyz": status}, indent=2))
+            processes = {n: (f.pid if f is not None and f.owned() else None)
+                         for n, f in files.items()}
+            status = readyz(layout)[0] if any(processes.values()) else None
+            print(json.dumps({"processes": processes, "readyz": status}, indent=2))
+            if not any(processes.values()):
+                return NOT_RUNNING
             return 0 if status == 200 else 1
         return cmd_status(layout, say)
     except StackError as e:

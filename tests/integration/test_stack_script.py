@@ -141,6 +141,34 @@ def test_down_with_nothing_up_says_so(tmp_path: Path, stack_env: dict[str, str])
     assert res.returncode == 0 and "not running" in res.stdout
 
 
+def test_status_with_nothing_up_says_so_and_exits_3(tmp_path: Path,
+                                                   stack_env: dict[str, str]) -> None:
+    res = run(stack_env, "status", "--out", str(tmp_path))
+    assert res.returncode == stack.NOT_RUNNING == 3
+    assert res.stdout == f"stack: not running ({tmp_path / 'stack'}); start it with `make up`\n"
+    as_json = run(stack_env, "status", "--out", str(tmp_path), "--json")
+    assert as_json.returncode == 3 and '"readyz": null' in as_json.stdout
+
+
+def test_make_status_with_nothing_up_exits_0_without_makes_error_line(
+        tmp_path: Path, stack_env: dict[str, str]) -> None:
+    """`make status` on a stopped stack answers, and make does not end in
+    `make: *** [...] Error 1` (BIN points make at this interpreter's folder)."""
+    res = subprocess.run(["make", "-s", "status", f"OUT={tmp_path}",
+                          f"BIN={Path(sys.executable).parent}"], cwd=REPO, env=stack_env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "not running" in res.stdout and "Error" not in res.stderr and res.stderr == ""
+
+
+def test_status_of_a_partly_up_stack_exits_1(tmp_path: Path, stack_env: dict[str, str],
+                                            stand_ins: list[subprocess.Popen[bytes]]) -> None:
+    p = stand_in(stand_ins, "services.gateway")
+    stack.PidFile.write("gateway", tmp_path / "stack" / "pids" / "gateway.pid", p.pid)
+    res = run(stack_env, "status", "--out", str(tmp_path))
+    assert res.returncode == 1 and f"running, pid {p.pid}" in res.stdout
+
+
 def test_up_refuses_ports_in_use_and_starts_nothing(tmp_path: Path,
                                                     stack_env: dict[str, str]) -> None:
     with socket.socket() as s:
@@ -196,4 +224,4 @@ def test_up_readyz_status_down_leaves_no_process(tmp_path: Path,
         time.sleep(0.1)
     assert not [n for n, pid in pids.items() if alive(pid)]
     assert not list((tmp_path / "stack" / "pids").glob("*.pid"))
-    assert run(stack_env, "status", "--out", str(tmp_path)).returncode == 1
+    assert run(stack_env, "status", "--out", str(tmp_path)).returncode == stack.NOT_RUNNING
