@@ -17,13 +17,15 @@
 
 The connection options may come before or after the subcommand. Errors are one line
 on stderr; exit code 2 for bad input and refused requests (4xx), 1 for server and
-transport failures.
+transport failures; a stdout closed by its reader (``... | head``) ends the command
+quietly with 141 (128 + SIGPIPE, as a shell reports it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from collections.abc import Iterator, Sequence
@@ -609,7 +611,44 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 # -- entry point -------------------------------------------------------------------
+STDOUT_CLOSED = 141
+"""The exit code when stdout's reader went away (128 + SIGPIPE, as a shell reports)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        try:
+            return _main(argv)
+        except SystemExit as e:  # argparse's --help swallows a failed write
+            if e.code in (0, None) and _stdout_has_no_reader():
+                raise BrokenPipeError from None
+            raise
+        finally:
+            sys.stdout.flush()  # a closed pipe shows here, not as noise at exit
+    except BrokenPipeError:  # Python's recipe: stdout to /dev/null, no traceback
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        except (OSError, ValueError):  # no file descriptor (a captured stdout)
+            pass
+        return STDOUT_CLOSED
+
+
+def _stdout_has_no_reader() -> bool:
+    """Whether stdout is a pipe whose reader has gone (poll says POLLERR; False
+    where poll cannot tell)."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
@@ -619,6 +658,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("breathvl-client: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        raise  # stdout's reader went away: main ends quietly
     except OSError as e:  # a folder that cannot be written, a file gone meanwhile
         where = f"{e.filename}: " if e.filename else ""
         print(f"breathvl-client: error: {where}{e.strerror or e}", file=sys.stderr)
