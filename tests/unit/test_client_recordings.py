@@ -1,23 +1,37 @@
 """breathvl-client's recordings commands without a network: `recordings fetch`
 unpacks the archive into the folder and refuses an entry outside it; `jobs submit
---recording` sends the folder's files for its patient; the options of `replay`,
-`recordings` and `track --record` are the ones the docs name."""
+--recording` sends the folder's files for its patient; `replay` of a live recording
+says why its poses differ (against the fake tracker of test_client_track); the
+options of `replay`, `recordings` and `track --record` are the ones the docs name."""
 
 from __future__ import annotations
 
 import io
+import json
 import re
 import tarfile
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
 from breathvl_client import cli
 from breathvl_client.errors import ServerError
+from breathvl_client.replay import LIVE_SCHEDULE_NOTE
 from breathvl_client.rest import RestClient
+from google.protobuf import json_format
 
-from breathvl.io.recording import RecordingInfo, write_recording_info
+from breathvl import wire
+from breathvl.geometry import Pose
+from breathvl.io.case import write_camera
+from breathvl.io.recording import RecordingInfo, frame_record, write_recording_info
+from breathvl.io.tum import write_tum
+from breathvl.v1 import tracking_pb2
+from tests.unit.test_client_track import TOKEN as ECHO_TOKEN
+from tests.unit.test_client_track import EchoTracker, echo_pose
+from tests.unit.test_client_track import camera as echo_camera
+from tests.unit.test_client_track import frames as echo_frames
 
 REPO = Path(__file__).resolve().parents[2]
 RID = "ab" * 16
@@ -102,3 +116,57 @@ def test_the_help_names_the_options_the_docs_name() -> None:
     assert "--recording" in options("jobs", "submit")
     assert "jobs submit --recording DIR" in usage.group(1)
     assert "recordings list | fetch ID --out DIR | delete ID" in usage.group(1)
+
+
+def recording_folder(folder: Path, schedule: str, method: str, n: int,
+                     proposals: int = 0) -> Path:
+    """A fetched recording of ``n`` raw frames whose recorded poses are the
+    EchoTracker's (test_client_track) moved 51.7 mm along x, with ``proposals``
+    lines in proposals.jsonl."""
+    folder.mkdir(parents=True)
+    write_camera(folder / "camera.json", echo_camera(), 10.0)
+    opened = tracking_pb2.OpenSession(patient_id="P7", method=method, fps=10.0)
+    write_recording_info(folder, RecordingInfo(
+        recording_id=RID, session_id="cd" * 16, patient_id="P7", map_version=3,
+        method=method, schedule=schedule, fps=10.0, created=time.time(), state="complete",
+        frames=n, open=json_format.MessageToDict(opened)))
+    with (folder / "frames.bin").open("wb") as f:
+        for k, image in enumerate(echo_frames(n)):
+            frame = tracking_pb2.Frame(image=wire.encode_image(image, "raw"), index=k,
+                                       timestamp=k / 10.0)
+            f.write(frame_record(frame.SerializeToString()))
+    moved = [Pose(p.rotation, p.position + [51.7, 0.0, 0.0])
+             for p in (echo_pose(k) for k in range(n))]
+    write_tum(folder / "poses.tum", [k / 10.0 for k in range(n)], moved)
+    (folder / "frames.jsonl").write_text("".join(json.dumps({"t": k / 10.0, "frame": k}) + "\n"
+                                                 for k in range(n)))
+    (folder / "proposals.jsonl").write_text(
+        "".join(json.dumps({"frame": k, "branch": "RMB"}) + "\n" for k in range(proposals)))
+    return folder
+
+
+@pytest.mark.parametrize(("schedule", "method", "recorded_proposals", "proposals_before",
+                          "note"), [
+    ("live", "navigator", 3, (2,), True),       # the case of the issue: timing explains it
+    ("live", "navigator", 0, (2,), True),       # proposals in the replay only
+    ("replay", "breath-vl", 3, (2,), False),    # deterministic: a difference is a fault
+    ("live", "fam", 0, (), False),              # no semantic loop: no timing to blame
+])
+def test_replay_of_a_live_recording_says_its_poses_are_not_expected_to_match(
+        tracker_server: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        schedule: str, method: str, recorded_proposals: int,
+        proposals_before: tuple[int, ...], note: bool) -> None:
+    folder = recording_folder(tmp_path / "rec", schedule, method, 6, recorded_proposals)
+    target = tracker_server(EchoTracker(proposals_before=proposals_before))
+    rc = cli.main(["--gateway", target, "--token", ECHO_TOKEN, "--no-progress", "replay",
+                   "--recording", str(folder)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "largest pose difference to the recording over 6 frames: 51.7 mm, 0 deg" in out
+    said = [line for line in out.splitlines() if line.startswith("note: ")]
+    assert said == ([f"note: {LIVE_SCHEDULE_NOTE}"] if note else [])
+    if note:
+        assert "schedule is live" in said[0] and "--schedule replay" in said[0]
+    difference = json.loads((folder / "replay" / "track.json").read_text())["pose_difference"]
+    assert difference["expected_to_match"] is (not note)
+    assert difference["position_mm"] == pytest.approx(51.7, abs=1e-6)

@@ -217,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
               "with the recorded settings (method, schedule, camera, fps, options, map "
               "version), as fast as the gateway answers, write the result folder and "
               "report the largest pose difference to the recording's poses.tum (none "
-              "with the replay schedule).")
+              "with the replay schedule; with the live schedule the proposals depend "
+              "on timing, so the poses are not expected to match).")
     rp.add_argument("--recording", type=Path, required=True, metavar="DIR",
                     help="the recording folder (recordings fetch)")
     rp.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -568,7 +569,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     )
     from breathvl_client.grpc_track import TrackStream
     from breathvl_client.progress import TrackBar
-    from breathvl_client.replay import compare_poses, read_recording, replay_config
+    from breathvl_client.replay import (
+        LIVE_SCHEDULE_NOTE,
+        compare_poses,
+        poses_expected_to_match,
+        read_recording,
+        replay_config,
+    )
     from breathvl_client.results import write_track_result
 
     folder: Path = args.recording
@@ -588,11 +595,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             bar.close()
     c = outcome.collector
     diff = compare_poses(folder, [f.frame for f in c.frames], c.poses)
+    expected = poses_expected_to_match(folder, info.schedule, c.proposals)
     error = outcome.error
     summary = c.summary(
         outcome.wall_s, outcome.frames_sent, patient_id=info.patient_id, method=info.method,
         schedule=info.schedule, fast=True, gateway=target, replay_of=info.recording_id,
-        pose_difference=diff.to_dict(),
+        pose_difference={**diff.to_dict(), "expected_to_match": expected},
         stream_error=None if error is None else {"code": error.code, "message": error.details})
     if c.poses or c.statuses:
         write_track_result(out, c, summary)
@@ -606,6 +614,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"largest pose difference to the recording over {diff.frames} frames: "
               f"{diff.position_mm:.3g} mm, {diff.rotation_deg:.3g} deg"
               + (f" ({diff.missing} recorded frames without a pose)" if diff.missing else ""))
+    if not expected:
+        print(f"note: {LIVE_SCHEDULE_NOTE}")
     print(f"result -> {out}")
     return 0
 

@@ -6,6 +6,7 @@ with their own indices and timestamps, as fast as the gateway answers
 recorded ``OpenSession`` (method, schedule, camera, fps, options, start; the map
 version the recording used; not recorded again). With the ``replay`` schedule the
 poses equal the recorded ones; :func:`compare_poses` says by how much they differ.
+With the ``live`` schedule they are not expected to (:data:`LIVE_SCHEDULE_NOTE`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from breathvl.geometry import Pose
 from breathvl.io.case import read_scope
 from breathvl.io.recording import (
     CAMERA_JSON,
+    PROPOSALS_JSONL,
     RecordingInfo,
     read_recorded_poses,
     read_recording_info,
@@ -28,6 +30,26 @@ from breathvl.io.recording import (
 from breathvl.v1 import tracking_pb2
 from breathvl_client.errors import UsageError
 from breathvl_client.grpc_track import TrackConfig
+
+LIVE_SCHEDULE_NOTE = (
+    "the recording's schedule is live: a live session's semantic proposals depend on "
+    "when frames and answers arrive, so a replay's poses are not expected to match the "
+    "recording's (a difference is no fault); for a reproducible recording track with "
+    "--record --schedule replay")
+"""What ``replay`` says of a live recording's pose difference."""
+
+
+def poses_expected_to_match(folder: Path, schedule: str, proposals: int) -> bool:
+    """Whether a replay of the recording in ``folder`` reproduces its poses: yes with
+    the ``replay`` schedule (deterministic), and with the ``live`` one (or none given)
+    only when no semantic proposal came, neither in the recording
+    (``proposals.jsonl``) nor in the replay (``proposals``): a method without a
+    semantic loop does not depend on timing."""
+    if schedule == "replay":
+        return True
+    path = folder / PROPOSALS_JSONL
+    recorded = path.is_file() and any(line.strip() for line in path.read_text().splitlines())
+    return proposals == 0 and not recorded
 
 
 def replay_config(folder: Path, info: RecordingInfo, max_pending_frames: int = 4
