@@ -54,6 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return stdout_closed()
 
 
+def one_line(message: str) -> str:
+    """An error message as the one line the CLI prints (lines joined by "; ")."""
+    return "; ".join(line.strip() for line in message.splitlines() if line.strip())
+
+
 def stdout_has_no_reader() -> bool:
     """Whether stdout is a pipe whose reader has gone (poll says POLLERR; False
     where poll cannot tell)."""
@@ -89,7 +94,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         return int(args.func(args))
     except BreathVLError as e:
-        print(f"breathvl: error: {e}", file=sys.stderr)
+        print(f"breathvl: error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -150,20 +150,74 @@ def write_camera(path: str | Path, intrinsics: Intrinsics, fps: float) -> None:
     Path(path).write_text(json.dumps(d, indent=2) + "\n")
 
 
+CAMERA_FIELDS = ("K", "width", "height", "fps")
+"""What a camera.json needs for tracking (``distortion`` defaults to none)."""
+HOW_TO_GET_K = ("measure K with `breathvl camera calibrate --checkerboard IMAGES_OR_VIDEO "
+                "--out camera.json`, or merge the optics into the case's camera.json with "
+                "`breathvl camera calibrate --video V --into camera.json` (docs/real-scopes.md)")
+
+
+def validation_problems(e: ValidationError) -> str:
+    """A pydantic ValidationError as one line: the missing fields together, then each
+    other problem as ``field: message``."""
+    missing = [".".join(str(v) for v in err["loc"]) for err in e.errors()
+               if err["type"] == "missing"]
+    others = [f"{'.'.join(str(v) for v in err['loc']) or '(file)'}: {err['msg']}"
+              for err in e.errors() if err["type"] != "missing"]
+    parts = ([f"missing {', '.join(missing)}"] if missing else []) + others
+    return "; ".join(parts)
+
+
+def update_camera(path: str | Path, intrinsics: Intrinsics, fps: float,
+                  base: str | Path | None = None) -> None:
+    """Write ``path`` as ``base``'s camera description (default ``path`` itself when it
+    exists; its optics block and other fields are kept) with K, distortion, width,
+    height and fps replaced."""
+    p = Path(path)
+    src = Path(base) if base is not None else p
+    d: dict[str, Any] = {}
+    if src.is_file():
+        try:
+            d = json.loads(read_utf8(src, InvalidCase))
+        except ValueError as e:
+            raise InvalidCase(f"{src}: not JSON: {e}") from None
+        if not isinstance(d, dict):
+            raise InvalidCase(f"{src}: a camera description is a JSON object")
+    d.update(intrinsics.to_dict())
+    d["fps"] = float(fps)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(d, indent=2) + "\n")
+
+
 def _camera_model(p: Path) -> CameraModel:
     if not p.is_file():
         raise InvalidCase(f"{p} does not exist")
     try:
-        return CameraModel.model_validate_json(p.read_text())
-    except (ValidationError, ValueError) as e:
-        raise InvalidCase(f"{p}: invalid camera description: {e}") from None
+        doc = json.loads(read_utf8(p, InvalidCase))
+    except ValueError as e:
+        raise InvalidCase(f"{p}: not JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise InvalidCase(f"{p}: a camera description is a JSON object")
+    if not any(k in doc for k in CAMERA_FIELDS):
+        what = "only a scope's optics block" if "optics" in doc else "no camera"
+        raise InvalidCase(f"{p} holds {what} (no K, width, height, fps), and tracking needs "
+                          f"the camera matrix: {HOW_TO_GET_K}")
+    try:
+        return CameraModel.model_validate(doc)
+    except ValidationError as e:
+        raise InvalidCase(f"{p}: invalid camera description: {validation_problems(e)}"
+                          ) from None
 
 
 def _intrinsics(p: Path, cam: CameraModel) -> Intrinsics:
     try:
         return Intrinsics.from_dict(cam.model_dump())
-    except (ValidationError, ValueError) as e:
-        raise InvalidCase(f"{p}: invalid camera description: {e}") from None
+    except ValidationError as e:
+        raise InvalidCase(f"{p}: invalid camera description: {validation_problems(e)}"
+                          ) from None
+    except ValueError as e:
+        raise InvalidCase(f"{p}: invalid camera description: {' '.join(str(e).split())}"
+                          ) from None
 
 
 def read_camera(path: str | Path) -> tuple[Intrinsics, float]:

@@ -45,6 +45,17 @@ def count_frames(path: str | Path) -> int:
         cap.release()
 
 
+def video_fps(path: str | Path) -> float:
+    """The frame rate the container declares, frames/s; 0 when it declares none or
+    OpenCV cannot open it."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS)) if cap.isOpened() else 0.0
+    finally:
+        cap.release()
+    return fps if np.isfinite(fps) and fps > 0 else 0.0
+
+
 def write_video(path: str | Path, frames: Iterable[NDArray[np.uint8]], fps: float,
                 width: int, height: int) -> int:
     """Write (H, W, 3) uint8 RGB frames of ``width`` x ``height`` px to an mp4 (mp4v,
