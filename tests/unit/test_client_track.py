@@ -356,6 +356,18 @@ def test_bad_start_options_are_usage_errors(case_files: tuple[Path, Path], tmp_p
     assert "must be in [0, 1], got 1.5" in capsys.readouterr().err
 
 
+def test_a_camera_json_with_only_optics_is_one_line_naming_the_fix(
+        case_files: tuple[Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    video, _ = case_files
+    cam = tmp_path / "optics-only.json"
+    cam.write_text(json.dumps({"optics": {"fov": {"kind": "full"}}}))
+    assert cli.main(track_args("127.0.0.1:1", video, cam, tmp_path / "r")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("breathvl-client: error: ")
+    assert "holds only a scope's optics block" in err and "--checkerboard" in err
+
+
 def test_frame_errors_are_warned_counted_and_the_stream_goes_on(
         tracker_server: Any, case_files: tuple[Path, Path], tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:

@@ -678,7 +678,9 @@ def _main(argv: Sequence[str] | None) -> int:
         from breathvl.errors import BreathVLError
 
         if isinstance(e, BreathVLError):
-            print(f"breathvl-client: error: {e}", file=sys.stderr)
+            lines = (line.strip() for line in str(e).splitlines())
+            print(f"breathvl-client: error: {'; '.join(s for s in lines if s)}",
+                  file=sys.stderr)
             return 2
         raise
 
