@@ -17,13 +17,15 @@
 
 The connection options may come before or after the subcommand. Errors are one line
 on stderr; exit code 2 for bad input and refused requests (4xx), 1 for server and
-transport failures.
+transport failures; a stdout closed by its reader (``... | head``) ends the command
+quietly with 141 (128 + SIGPIPE, as a shell reports it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from collections.abc import Iterator, Sequence
@@ -82,12 +84,18 @@ def _connection_options(p: argparse.ArgumentParser, suppress: bool) -> None:
     d = argparse.SUPPRESS if suppress else None
     g = p.add_argument_group("connection")
     g.add_argument("--gateway", metavar="HOST:PORT", default=d,
-                   help="gateway gRPC address (default $BREATHVL_GATEWAY or 127.0.0.1:50051)")
+                   help="gateway gRPC address (default $BREATHVL_GATEWAY, else "
+                        "127.0.0.1:$BREATHVL_GRPC_PORT as `make up` uses it, else "
+                        "127.0.0.1:50051)")
     g.add_argument("--rest", metavar="URL", default=d,
-                   help="REST base URL (default $BREATHVL_REST or http://127.0.0.1:8080)")
+                   help="REST base URL (default $BREATHVL_REST, else "
+                        "http://127.0.0.1:$BREATHVL_REST_PORT as `make up` uses it, else "
+                        "http://127.0.0.1:8080)")
     g.add_argument("--token", default=d,
-                   help="API token (default $BREATHVL_API_TOKEN, the file in "
-                        "$BREATHVL_API_TOKEN_FILE, or out/stack/api-token)")
+                   help="API token (default $BREATHVL_API_TOKEN, else the file in "
+                        "$BREATHVL_API_TOKEN_FILE, else out/stack/api-token, what `make up` "
+                        "writes, in the working folder or the nearest parent that has one, "
+                        "else in the checkout this client runs from)")
     g.add_argument("--tls", action="store_true", default=d,
                    help="TLS for gRPC and REST, verified against the system's roots")
     g.add_argument("--tls-ca", metavar="FILE", type=Path, default=d,
@@ -176,9 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--igtl", metavar="HOST:PORT", default=None,
                     help="also send every pose over OpenIGTLink to this server (3D Slicer's "
                          "OpenIGTLinkIF listens on port 18944): TRANSFORM 'Scope' "
-                         "(camera-to-RAS, mm; an LPS map's poses are converted) and STRING "
-                         "'Branch'; tracking never waits for it, and it reconnects with "
-                         "backoff")
+                         "(camera-to-RAS, mm; an LPS map's poses are converted), TRANSFORM "
+                         "'ScopeCamera' (the same pose as SlicerIGT's Viewpoint wants it: "
+                         "y up, looking along -z) and STRING 'Branch'; tracking never "
+                         "waits for it, and it reconnects with backoff")
     tr.add_argument("--record", action="store_true",
                     help="ask the gateway to record the session (the frames as sent, the "
                          "poses, the proposals and the settings, within its disk quota): "
@@ -208,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
               "with the recorded settings (method, schedule, camera, fps, options, map "
               "version), as fast as the gateway answers, write the result folder and "
               "report the largest pose difference to the recording's poses.tum (none "
-              "with the replay schedule).")
+              "with the replay schedule; with the live schedule the proposals depend "
+              "on timing, so the poses are not expected to match).")
     rp.add_argument("--recording", type=Path, required=True, metavar="DIR",
                     help="the recording folder (recordings fetch)")
     rp.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -559,7 +569,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     )
     from breathvl_client.grpc_track import TrackStream
     from breathvl_client.progress import TrackBar
-    from breathvl_client.replay import compare_poses, read_recording, replay_config
+    from breathvl_client.replay import (
+        LIVE_SCHEDULE_NOTE,
+        compare_poses,
+        poses_expected_to_match,
+        read_recording,
+        replay_config,
+    )
     from breathvl_client.results import write_track_result
 
     folder: Path = args.recording
@@ -579,11 +595,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             bar.close()
     c = outcome.collector
     diff = compare_poses(folder, [f.frame for f in c.frames], c.poses)
+    expected = poses_expected_to_match(folder, info.schedule, c.proposals)
     error = outcome.error
     summary = c.summary(
         outcome.wall_s, outcome.frames_sent, patient_id=info.patient_id, method=info.method,
         schedule=info.schedule, fast=True, gateway=target, replay_of=info.recording_id,
-        pose_difference=diff.to_dict(),
+        pose_difference={**diff.to_dict(), "expected_to_match": expected},
         stream_error=None if error is None else {"code": error.code, "message": error.details})
     if c.poses or c.statuses:
         write_track_result(out, c, summary)
@@ -597,12 +614,51 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"largest pose difference to the recording over {diff.frames} frames: "
               f"{diff.position_mm:.3g} mm, {diff.rotation_deg:.3g} deg"
               + (f" ({diff.missing} recorded frames without a pose)" if diff.missing else ""))
+    if not expected:
+        print(f"note: {LIVE_SCHEDULE_NOTE}")
     print(f"result -> {out}")
     return 0
 
 
 # -- entry point -------------------------------------------------------------------
+STDOUT_CLOSED = 141
+"""The exit code when stdout's reader went away (128 + SIGPIPE, as a shell reports)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        try:
+            return _main(argv)
+        except SystemExit as e:  # argparse's --help swallows a failed write
+            if e.code in (0, None) and _stdout_has_no_reader():
+                raise BrokenPipeError from None
+            raise
+        finally:
+            sys.stdout.flush()  # a closed pipe shows here, not as noise at exit
+    except BrokenPipeError:  # Python's recipe: stdout to /dev/null, no traceback
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        except (OSError, ValueError):  # no file descriptor (a captured stdout)
+            pass
+        return STDOUT_CLOSED
+
+
+def _stdout_has_no_reader() -> bool:
+    """Whether stdout is a pipe whose reader has gone (poll says POLLERR; False
+    where poll cannot tell)."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
@@ -612,6 +668,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("breathvl-client: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        raise  # stdout's reader went away: main ends quietly
     except OSError as e:  # a folder that cannot be written, a file gone meanwhile
         where = f"{e.filename}: " if e.filename else ""
         print(f"breathvl-client: error: {where}{e.strerror or e}", file=sys.stderr)
@@ -620,7 +678,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         from breathvl.errors import BreathVLError
 
         if isinstance(e, BreathVLError):
-            print(f"breathvl-client: error: {e}", file=sys.stderr)
+            lines = (line.strip() for line in str(e).splitlines())
+            print(f"breathvl-client: error: {'; '.join(s for s in lines if s)}",
+                  file=sys.stderr)
             return 2
         raise
 
