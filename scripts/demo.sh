@@ -48,8 +48,8 @@ t_upload=$(date +%s.%N)
 "$BIN/breathvl-client" patients upload --id "$PATIENT" \
     --mesh "$CASE/airway.ply" --centerline "$CASE/centerline.json"
 rm -rf "$RESULT"
-# straight after the upload, as a procedure that starts at once: the first pose waits
-# for the map's cache job only if it is not done yet (the vlm service renders then)
+# straight after the upload, as a procedure that starts at once: the upload waited for
+# the map's cache job (its semantic atlas), so the first frames get their proposals
 t_track=$(date +%s.%N)
 "$BIN/breathvl-client" track --patient "$PATIENT" --video "$CASE/video.mp4" \
     --camera "$CASE/camera.json" --out "$RESULT" --fast --schedule replay --format png

@@ -28,7 +28,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from typing import Any
+import time
+from typing import Any, Literal
 
 import redis
 
@@ -40,6 +41,9 @@ CACHE_QUEUE = "breathvl-maps"
 CACHE_JOB = "services.worker.map_caches.build_map_caches"
 CACHE_JOB_TIMEOUT_S = 600
 MAX_CAMERAS = 16
+CacheState = Literal["done", "pending", "none"]
+PENDING_STATES = ("queued", "started", "deferred", "scheduled")
+"""The cache job's RQ states in which it will still store atlases."""
 """Cameras a cache job renders for at most."""
 ATLAS_TTL_S = 14 * 24 * 3600
 """An atlas not used for this long expires (each read renews it): about 50 MB per map
@@ -112,6 +116,43 @@ class MapCaches:
 
     def done(self, patient_id: str, version: int) -> bool:
         return self.redis.exists(self._key(patient_id, version, "caches")) > 0
+
+    def state(self, patient_id: str, version: int) -> CacheState:
+        """``done`` (the cache job finished), ``pending`` (queued or running) or
+        ``none`` (no job: it failed, expired or was never enqueued; a vlm service
+        renders what it misses)."""
+        if self.done(patient_id, version):
+            return "done"
+        return "pending" if self.job_pending(patient_id, version) else "none"
+
+    def job_pending(self, patient_id: str, version: int) -> bool:
+        """Whether the version's cache job is queued or running (not finished, failed
+        or gone)."""
+        from rq.exceptions import NoSuchJobError
+        from rq.job import Job
+
+        try:
+            job = Job.fetch(cache_job_id(patient_id, version), connection=self.redis)
+        except NoSuchJobError:
+            return False
+        status = job.get_status()
+        return getattr(status, "value", status) in PENDING_STATES
+
+    def wait_atlas(self, patient_id: str, version: int, digest: str, timeout_s: float,
+                   poll_s: float = 0.1) -> bytes | None:
+        """The atlas the version's cache job is rendering, once it is stored: a vlm
+        replica that misses it while the job runs waits instead of rendering the same
+        views beside it (on a small machine both would take twice as long). None when
+        no job is pending, the job ended without it, or ``timeout_s`` passed."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            data = self.atlas(patient_id, version, digest)
+            if data is not None:
+                return data
+            if self.done(patient_id, version) or not self.job_pending(patient_id, version) \
+                    or time.monotonic() >= deadline:
+                return None
+            time.sleep(poll_s)
 
     def enqueue(self, patient_id: str, version: int) -> None:
         """Enqueue the version's cache job; a failure is logged, never raised (the

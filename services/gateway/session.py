@@ -18,6 +18,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
+import grpc
 from google.protobuf.message import DecodeError
 
 from breathvl import wire
@@ -59,6 +60,9 @@ BACKPRESSURE = ("drop", "wait")
 OPTIMIZERS = OPTIMIZER_NAMES
 MAX_FPS = 240.0
 CHECKPOINT_FORMAT = 1
+PREPARE_TIMEOUT_S = 120.0
+"""How long the vlm service may take to build a session's semantic backend (the
+atlas of a map it has no cache of: seconds to tens of seconds)."""
 _SESSION_ID = re.compile(r"[0-9a-f]{32}")
 
 class InvalidSession(BreathVLError, ValueError):
@@ -91,18 +95,24 @@ class Downstream:
         return self.maps.get((patient_id, version), lambda: self.store.get(patient_id, version)[0])
 
     def prepare(self, map_ref: common_pb2.MapRef, camera: SessionCamera, registers: bool,
-                semantic: bool, self_context: bool) -> None:
+                semantic: bool, self_context: bool) -> grpc.Future | None:
         """Ask the services to load the map and build the backend now, without
-        waiting: the first frames then need not wait for it. A failure here shows
-        on the first frame's own call."""
+        waiting: the first frames then need not wait for it. Returns the vlm
+        service's Prepare call (None without a semantic loop): done when the
+        session's semantic backend is built (:class:`RemoteSemanticBackend` holds
+        its proposals until then). A failure here shows on the first frame's own
+        call."""
         if registers:
             registration_pb2_grpc.RegistrationStub(self.registration).Prepare.future(
                 map_ref, timeout=120)
-        if semantic:  # the camera (and optics) the session's semantic calls send
-            semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
-                semantic_pb2.PrepareRequest(map=map_ref, camera=camera.working_message,
-                                            self_context=self_context, **camera.optics_fields),
-                timeout=120)
+        if not semantic:
+            return None
+        # the camera (and optics) the session's semantic calls send
+        future: grpc.Future = semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
+            semantic_pb2.PrepareRequest(map=map_ref, camera=camera.working_message,
+                                        self_context=self_context, **camera.optics_fields),
+            timeout=PREPARE_TIMEOUT_S)
+        return future
 
     def close(self) -> None:
         for ch in (self.perception, self.registration, self.vlm):
@@ -296,17 +306,20 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
                                         settings.stage_timeout_s, registration)
         except ValueError as e:  # a field of view that leaves too few grid cells
             raise InvalidSession(f"optics.fov: {e}") from None
+    ready = downstream.prepare(map_ref, camera, registers=method.registers,
+                               semantic=method.semantic, self_context=method.self_context)
     semantic = None
     loop = None
     if method.semantic:
+        # live: no proposal (a status says why) until the vlm service has built the
+        # backend; replay: its proposals wait for it (the poses are breathvl track's)
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
-                                         self_context=method.self_context)
+                                         self_context=method.self_context, ready=ready,
+                                         wait_ready=not options.live)
         # replay: the vlm service answers while the next frames are tracked
         loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
                                  every=options.every, delay=options.delay, overlap=True)
-    downstream.prepare(map_ref, camera, registers=method.registers,
-                       semantic=method.semantic, self_context=method.self_context)
     # a real scope's optics (as build_tracker applies them): the perception and vlm
     # services build the stages for them; the registrar sends the depth grid with the
     # cells outside the field of view as NaN

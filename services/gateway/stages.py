@@ -12,7 +12,11 @@ Failure policy:
 - the semantic service is never waited for: a call that fails becomes a rejected
   proposal, a :class:`SemanticUnavailable` (its ``rejected`` starts with
   :data:`REASON_SEMANTIC_UNAVAILABLE`), and ``available`` turns False until a call
-  succeeds again.
+  succeeds again;
+- while the vlm service is still building the session's backend (a map whose
+  atlas it has no cache of), a live session's proposals are such rejections
+  (:data:`REASON_WARMING_UP`, without calling the service); a replay session's
+  wait for the backend, so that its poses stay the library's.
 """
 
 from __future__ import annotations
@@ -62,6 +66,10 @@ from breathvl.v1 import (
 from services.gateway.camera import SessionCamera
 
 REASON_SEMANTIC_UNAVAILABLE = "semantic service unavailable"
+REASON_WARMING_UP = (f"{REASON_SEMANTIC_UNAVAILABLE}: warming up: the vlm service is building "
+                     "the semantic atlas of this map for this camera; tracking goes on "
+                     "without proposals until it is ready")
+"""Why a live session has no proposal yet (its stream's status says it)."""
 
 
 class SemanticUnavailable(SemanticProposal):
@@ -260,8 +268,11 @@ class RemoteSemanticBackend:
     name = "vlm-service"
 
     def __init__(self, channel: grpc.Channel, map_ref: common_pb2.MapRef,
-                 camera: SessionCamera, timeout: float, self_context: bool = False) -> None:
+                 camera: SessionCamera, timeout: float, self_context: bool = False,
+                 ready: grpc.Future | None = None, wait_ready: bool = False) -> None:
         self.stub = semantic_pb2_grpc.SemanticStub(channel)
+        self.ready = ready
+        self.wait_ready = wait_ready
         self.map_ref = map_ref
         self.session_camera = camera
         self.camera = camera.working_message
@@ -281,8 +292,32 @@ class RemoteSemanticBackend:
         with self._lock:
             self._available, self._message = ok, message
 
+    def _warming(self) -> bool:
+        """Whether the session's backend is still being built (the vlm service's
+        Prepare call, :meth:`Downstream.prepare`, not done): with ``wait_ready`` (the
+        replay schedule) this waits for it instead; a Prepare that failed is done
+        (the calls then fail, or succeed, on their own)."""
+        ready = self.ready
+        if ready is None or ready.done():
+            return False
+        if not self.wait_ready:
+            return True
+        try:
+            ready.result()
+        except grpc.RpcError:
+            pass
+        return False
+
+    def _unavailable(self, message: str, frame_index: int) -> SemanticProposal:
+        self._set(False, message)
+        rejection = SemanticProposal.rejection(message, frame=frame_index, latency_ms=0.0,
+                                               backend=self.name)
+        return SemanticUnavailable(**vars(rejection))
+
     def propose(self, frame: NDArray[np.uint8], frame_index: int,
                 context: MotionContext | None) -> SemanticProposal:
+        if self._warming():
+            return self._unavailable(REASON_WARMING_UP, frame_index)
         c = self.session_camera
         request = semantic_pb2.ProposeRequest(
             map=self.map_ref, camera=self.camera, image=c.working_image(frame),
@@ -294,9 +329,6 @@ class RemoteSemanticBackend:
         except grpc.RpcError as e:
             code = e.code().name if hasattr(e, "code") else "UNKNOWN"
             message = f"{REASON_SEMANTIC_UNAVAILABLE}: {code}: {e.details() if hasattr(e, 'details') else e}"
-            self._set(False, message)
-            rejection = SemanticProposal.rejection(message, frame=frame_index, latency_ms=0.0,
-                                                   backend=self.name)
-            return SemanticUnavailable(**vars(rejection))
+            return self._unavailable(message, frame_index)
         self._set(True, "")
         return proposal_to_frame(wire.proposal_from_proto(res), c.factor)

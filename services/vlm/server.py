@@ -43,7 +43,7 @@ from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache
-from services.common.map_caches import MapCaches
+from services.common.map_caches import MapCaches, camera_digest
 from services.common.maps import MapStore, RecentVersions
 from services.common.metrics import PROPOSALS, STAGE_LATENCY, VLM_STATS
 from services.common.patients import check_patient_id, patient_tag
@@ -137,8 +137,14 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
         digest = atlas_digest(k, options)
         data = None
         try:
+            # the map's cache job renders for the cameras known when it starts
+            known = camera_digest(k) in {camera_digest(c) for c in caches.cameras()}
             caches.remember_camera(k)
-            data = caches.atlas(patient_id, version, digest) if digest else None
+            if digest:
+                data = caches.atlas(patient_id, version, digest)
+                if data is None and known:
+                    data = caches.wait_atlas(patient_id, version, digest,
+                                             self.settings.atlas_wait_s)
         except redis.RedisError as e:
             log.warning("map cache unreadable", extra={"error": str(e)})
         if data is not None:

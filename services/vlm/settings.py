@@ -22,9 +22,13 @@ class VlmSettings(CommonSettings, OpenAISettings):
             ``vlm_base_url`` and ``vlm_model``).
         backend_cache_size: per-patient backends (the atlas of each map) kept, LRU.
         workers: concurrent requests.
+        atlas_wait_s: a map's atlas that its cache job is still rendering (a session
+            opened right after the upload) is waited for up to this long instead
+            of being rendered a second time beside the job.
     """
 
     vlm_port: int = Field(default=50054, ge=0, le=65535)
     semantic_backend: str = "atlas"
     backend_cache_size: int = Field(default=4, ge=1, le=256)
     workers: int = Field(default=2, ge=1, le=64)
+    atlas_wait_s: float = Field(default=120.0, ge=0.0, le=600.0)

@@ -5,6 +5,8 @@ takes the atlas from there instead of rendering it."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import pytest
 import redis
@@ -12,7 +14,8 @@ from rq import Queue
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
-from breathvl.semantic.atlas_cache import atlas_digest
+from breathvl.semantic.atlas import AtlasBackend
+from breathvl.semantic.atlas_cache import atlas_digest, descriptors_to_bytes
 from services.common.map_caches import CACHE_JOB, CACHE_QUEUE, MapCaches, cache_job_id
 from services.common.maps import MapStore
 from services.vlm.server import SemanticServicer
@@ -69,3 +72,47 @@ def test_a_vlm_that_misses_renders_and_stores_for_the_next(client: redis.Redis,
     assert MapCaches(client).atlas("P3", version, atlas_digest(K, {})) is not None
     _, cached = SemanticServicer(VlmSettings(), store)._atlas("P3", version, small_map, K, {})
     assert cached
+
+
+def test_a_vlm_waits_for_the_atlas_its_cache_job_is_rendering(client: redis.Redis,
+                                                              small_map: AirwayMap) -> None:
+    """A session opened right after the upload: the job renders the atlas of a camera
+    it knows; the vlm takes the job's atlas when it is stored instead of rendering
+    the same views beside it."""
+    store = MapStore(client)
+    caches = MapCaches(client)
+    caches.remember_camera(K)
+    version = store.put("P4", small_map, "blob").version  # queued, no worker: pending
+    assert caches.state("P4", version) == "pending"
+    digest = atlas_digest(K, {})
+    rendered = descriptors_to_bytes(AtlasBackend(small_map, K))
+
+    def job() -> None:
+        time.sleep(0.5)
+        caches.put_atlas("P4", version, digest, rendered)
+        caches.mark_done("P4", version, atlases=1)
+
+    writer = threading.Thread(target=job)
+    writer.start()
+    t0 = time.monotonic()
+    backend, cached = SemanticServicer(VlmSettings(), store)._atlas("P4", version, small_map,
+                                                                   K, {})
+    writer.join()
+    assert cached and time.monotonic() - t0 >= 0.5
+    assert backend._desc.tobytes() == rendered  # type: ignore[attr-defined]
+    assert caches.state("P4", version) == "done"
+
+
+def test_a_vlm_renders_itself_when_the_cache_job_is_gone(client: redis.Redis,
+                                                        small_map: AirwayMap) -> None:
+    store = MapStore(client)
+    caches = MapCaches(client)
+    caches.remember_camera(K)
+    version = store.put("P5", small_map, "blob").version
+    Queue(CACHE_QUEUE, connection=client).empty()  # the job is gone (failed, expired)
+    client.delete(f"rq:job:{cache_job_id('P5', version)}")
+    assert caches.state("P5", version) == "none"
+    settings = VlmSettings(atlas_wait_s=30.0)
+    t0 = time.monotonic()
+    _, cached = SemanticServicer(settings, store)._atlas("P5", version, small_map, K, {})
+    assert not cached and time.monotonic() - t0 < 20.0  # rendered, not waited for

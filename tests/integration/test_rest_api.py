@@ -282,6 +282,29 @@ def test_an_unknown_patient_is_404_naming_the_problem(client: TestClient, pid: s
         assert pid not in r.json()["detail"]
 
 
+def test_a_maps_caches_are_pending_until_the_worker_has_built_them(
+        client: TestClient, pid: str, y_files: tuple[Path, Path],
+        worker: ServiceProcess) -> None:
+    """GET .../map/caches: what ``breathvl-client patients upload`` waits for, so that
+    a session opened after it gets proposals from its first frames."""
+    version = upload(client, pid, *y_files).json()["version"]
+    states = []
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH)
+        assert r.status_code == 200, r.text
+        states.append(r.json())
+        if states[-1]["state"] != "pending":
+            break
+        time.sleep(0.2)
+    assert states[-1] == {"patient_id": pid, "version": version, "state": "done"}, states
+    assert {s["state"] for s in states} <= {"pending", "done"}
+    r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH, params={"version": 99})
+    assert r.status_code == 404
+    r = client.get("/v1/patients/nobody-here/map/caches", headers=AUTH)
+    assert r.status_code == 404
+
+
 def test_delete_removes_every_version_and_versions_keep_growing(
         client: TestClient, pid: str, y_files: tuple[Path, Path]) -> None:
     upload(client, pid, *y_files)

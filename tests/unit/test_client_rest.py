@@ -238,6 +238,41 @@ def test_patients_upload_of_an_invalid_map_exits_2_with_one_line(
     assert err == "breathvl-client: error: HTTP 422: mesh has 14 open edges\n"
 
 
+def test_patients_upload_waits_for_the_maps_caches_unless_told_not_to(
+        cli_api: FakeApi, map_files: tuple[Path, Path],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    cli_api.routes[("POST", "/v1/patients/P/map")] = lambda r: httpx.Response(
+        201, json={"patient_id": "P", "version": 3})
+    states = iter(["pending", "pending", "done"])
+    cli_api.routes[("GET", "/v1/patients/P/map/caches")] = lambda r: httpx.Response(
+        200, json={"patient_id": "P", "version": int(r.url.params["version"]),
+                   "state": next(states)})
+    mesh, cl = map_files
+    args = ["patients", "upload", "--id", "P", "--mesh", str(mesh), "--centerline", str(cl)]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("patient P: map version 3 stored; its caches built (")
+    asked = [r for r in cli_api.requests if r.url.path.endswith("/caches")]
+    assert len(asked) == 3 and all(r.url.params["version"] == "3" for r in asked)
+    cli_api.requests.clear()
+    assert cli.main([*args, "--no-wait"]) == 0
+    assert capsys.readouterr().out == "patient P: map version 3 stored\n"
+    assert not [r for r in cli_api.requests if r.url.path.endswith("/caches")]
+
+
+def test_waiting_for_the_caches_gives_up_after_its_timeout(api: FakeApi) -> None:
+    api.routes[("GET", "/v1/patients/P/map/caches")] = lambda r: httpx.Response(
+        200, json={"patient_id": "P", "version": 1, "state": "pending"})
+    now = [0.0]
+
+    def sleep(s: float) -> None:
+        now[0] += s
+
+    state = api.client().wait_map_caches("P", 1, timeout_s=3.0, interval_s=1.0, sleep=sleep,
+                                         clock=lambda: now[0])
+    assert state == "pending" and now[0] == 3.0
+
+
 def test_patients_list_show_and_delete(cli_api: FakeApi,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     cli_api.routes[("GET", "/v1/patients")] = lambda r: httpx.Response(200, json={

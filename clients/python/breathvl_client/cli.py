@@ -28,6 +28,7 @@ import json
 import os
 import re
 import sys
+import time
 from collections.abc import Iterator, Sequence
 from itertools import chain, islice
 from pathlib import Path
@@ -132,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--mesh", type=existing_file, help="airway mesh (PLY, STL, OBJ, VTK, ...)")
     up.add_argument("--centerline", type=existing_file, help="centerline.json")
     up.add_argument("--blob", type=existing_file, help="a map blob instead of mesh + centerline")
+    up.add_argument("--no-wait", action="store_true",
+                    help="return once the map is stored; by default wait until its caches "
+                         "(the semantic atlas of every camera the stack knows) are built, so "
+                         "that a session opened next gets proposals from its first frames")
+    up.add_argument("--wait-timeout", type=float, default=120.0, metavar="S",
+                    help="wait at most S seconds for the caches (default 120)")
     up.set_defaults(func=cmd_patients_upload)
     ls = leaf(pat_sub, "list", "list the patients with a map")
     ls.set_defaults(func=cmd_patients_list)
@@ -294,8 +301,18 @@ def cmd_patients_upload(args: argparse.Namespace) -> int:
         raise UsageError("patients upload takes --blob or --mesh + --centerline, not both")
     with _rest(args) as api:
         info = api.upload_map(args.patient, args.mesh, args.centerline, args.blob)
-    version = info.get("version") if isinstance(info, dict) else None
-    _print(args, info, f"patient {args.patient}: map version {version} stored")
+        version = info.get("version") if isinstance(info, dict) else None
+        text = f"patient {args.patient}: map version {version} stored"
+        if not args.no_wait and isinstance(version, int):
+            t0 = time.monotonic()
+            state = api.wait_map_caches(args.patient, version, args.wait_timeout)
+            info = {**info, "caches": state}
+            text += {"done": f"; its caches built ({time.monotonic() - t0:.1f} s)",
+                     "pending": f"; its caches still building after {args.wait_timeout:g} s "
+                                "(a session opened now waits for its semantic atlas)",
+                     "none": "; no cache job ran (the vlm service renders its semantic "
+                             "atlas when the first session opens)"}[state]
+    _print(args, info, text)
     return 0
 
 

@@ -151,6 +151,28 @@ class RestClient:
             return self._json(self._request("POST", f"/v1/patients/{quote(patient_id)}/map",
                                             files=files))
 
+    def map_caches(self, patient_id: str, version: int = 0) -> dict[str, Any]:
+        """Whether a map version's caches are built: ``{"state": "done" | "pending" |
+        "none", "version": ...}``."""
+        body = self._json(self._request("GET", f"/v1/patients/{quote(patient_id)}/map/caches",
+                                        params={"version": version}))
+        if not isinstance(body, dict) or "state" not in body:
+            raise ServerError(f"the map caches of {patient_id} came back as {body!r}")
+        return body
+
+    def wait_map_caches(self, patient_id: str, version: int, timeout_s: float,
+                        interval_s: float = 0.5,
+                        sleep: Callable[[float], None] = time.sleep,
+                        clock: Callable[[], float] = time.monotonic) -> str:
+        """Poll the version's caches until they are no longer ``pending`` or
+        ``timeout_s`` passed; returns the last state."""
+        deadline = clock() + timeout_s
+        while True:
+            state = str(self.map_caches(patient_id, version)["state"])
+            if state != "pending" or clock() >= deadline:
+                return state
+            sleep(interval_s)
+
     def list_patients(self) -> Any:
         return self._json(self._request("GET", "/v1/patients"))
 

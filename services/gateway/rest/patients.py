@@ -17,6 +17,7 @@ from breathvl.airway.io import MESH_SUFFIXES, load_map, map_from_blob
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.validation import validate_map
 from breathvl.errors import InvalidAirwayMap
+from services.common.map_caches import CacheState, MapCaches
 from services.common.maps import MapInfo
 from services.common.metrics import ERRORS
 from services.common.patients import UnknownPatient, check_patient_id, patient_tag
@@ -203,6 +204,30 @@ def download_map(patient_id: str, state: State,
     return Response(content=blob, media_type="application/octet-stream", headers={
         "X-Map-Version": str(v), "X-Map-Sha256": hashlib.sha256(blob).hexdigest(),
         "Content-Disposition": f'attachment; filename="{patient_id}-v{v}.bvlmap"'})
+
+
+class MapCachesOut(BaseModel):
+    """Whether a map version's caches are built (services.common.map_caches)."""
+
+    patient_id: str
+    version: int
+    state: CacheState = Field(
+        description="done: the map's cache job has finished: the semantic atlas of every "
+                    "known camera (the default bronchoscope and every camera a session "
+                    "used) is stored, so a session opened now gets proposals from its "
+                    "first frames; pending: the job is queued or running; none: no job "
+                    "(it failed or expired): the vlm service renders on first use")
+
+
+@router.get("/{patient_id}/map/caches", response_model=MapCachesOut,
+            summary="Whether a map version's caches (its semantic atlases) are built",
+            responses={404: problem("no such patient or version"), 422: BAD_ID})
+def map_caches(patient_id: str, state: State,
+               version: Annotated[int, Query(ge=0, description="0 = latest")] = 0
+               ) -> MapCachesOut:
+    v = state.store.resolve(check_patient_id(patient_id), version)
+    caches = MapCaches(state.store.redis, state.store.prefix)
+    return MapCachesOut(patient_id=patient_id, version=v, state=caches.state(patient_id, v))
 
 
 @router.delete("/{patient_id}", status_code=204, response_class=Response,
