@@ -21,7 +21,7 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.working import working_factor
 from breathvl.registration.cost import CostWeights
-from breathvl.registration.fam import FamCost, FrameObservation
+from breathvl.registration.fam import FamCost, FrameObservation, fov_cells
 from breathvl.registration.optimizer import Optimizer, optimizer_for, refine_many
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 
@@ -158,6 +158,8 @@ class LocalRegistrar:
         threads: threads per render call.
         fov: (H, W) bool, the scope's field of view at the camera's size
             (:class:`~breathvl.registration.fam.FamCost`); None = the whole frame.
+            ValueError when it leaves too few cells of the depth grid
+            (:func:`~breathvl.registration.fam.fov_cells`).
     """
 
     def __init__(self, amap: AirwayMap, intrinsics: Intrinsics, weights: CostWeights,
@@ -169,6 +171,8 @@ class LocalRegistrar:
         self.weights = weights
         self.options = options
         self.render_width = int(options.render_width)
+        if fov is not None:  # refused now, not at the first frame's cost
+            fov_cells(fov, grid_shape(intrinsics, self.render_width))
         self.optimizer: Optimizer = optimizer_for(options)
         self.reorient_rolls = options.registrar_rolls
         self.threads = int(threads)

@@ -48,7 +48,7 @@ from breathvl.tracking.strategy import (
 )
 
 __all__ = ["CHECKPOINT_FORMAT", "FrameUpdate", "Tracker", "TrackerSettings", "initial_pose",
-           "local_tracker", "root_branch", "tree_digest"]
+           "local_stages", "local_tracker", "root_branch", "tree_digest"]
 
 CHECKPOINT_FORMAT = 2
 """2: the method's own state under ``method_state`` (1 had the navigator's and the
@@ -232,17 +232,18 @@ class Tracker:
             self.schedule.close()
 
 
-def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
-                  depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
-                  landmark_detector: LandmarkDetector | None = None,
-                  settings: TrackerSettings | None = None,
-                  start: StartHint | None = None, render_threads: int = 1,
-                  working_resolution: bool = False,
-                  optics: ScopeOptics | None = None) -> Tracker:
-    """A tracker whose perception and registration run in this process; the
-    registration as ``settings.registration`` says, its render calls split over
-    ``render_threads`` threads (the same depth maps, sooner on several cores).
-    With ``working_resolution`` perception runs at the camera's working resolution
+def local_stages(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
+                 depth_estimator: DepthEstimator,
+                 landmark_detector: LandmarkDetector | None = None,
+                 settings: TrackerSettings | None = None, render_threads: int = 1,
+                 working_resolution: bool = False, optics: ScopeOptics | None = None
+                 ) -> tuple[Perception, Registrar | None]:
+    """The perception and registration stages of a tracker that runs them in this
+    process (:func:`local_tracker`; the stack's gateway when it co-locates them):
+    the registration as ``method`` registers with ``settings``, its render calls
+    split over ``render_threads`` threads (the same depth maps, sooner on several
+    cores); None for a method that does not register. With ``working_resolution``
+    perception runs at the camera's working resolution
     (:class:`~breathvl.perception.working.WorkingPerception`): ``depth_estimator``
     and ``landmark_detector`` are then those of the working camera. With a real
     scope's ``optics`` (frames already cropped to the camera), the lumens are those of
@@ -265,5 +266,21 @@ def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
         perception = WorkingPerception(perception, intrinsics)
     if fov is not None:
         perception = FovPerception(perception, fov)
+    return perception, registrar
+
+
+def local_tracker(amap: AirwayMap, intrinsics: Intrinsics, method: Method,
+                  depth_estimator: DepthEstimator, schedule: SemanticSchedule | None = None,
+                  landmark_detector: LandmarkDetector | None = None,
+                  settings: TrackerSettings | None = None,
+                  start: StartHint | None = None, render_threads: int = 1,
+                  working_resolution: bool = False,
+                  optics: ScopeOptics | None = None) -> Tracker:
+    """A tracker whose perception and registration run in this process
+    (:func:`local_stages`), with the semantic loop ``schedule``."""
+    settings = settings or TrackerSettings()
+    perception, registrar = local_stages(amap, intrinsics, method, depth_estimator,
+                                         landmark_detector, settings, render_threads,
+                                         working_resolution, optics)
     return Tracker(amap, intrinsics, method, perception,
                    registrar=registrar, schedule=schedule, settings=settings, start=start)

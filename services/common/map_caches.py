@@ -41,9 +41,9 @@ CACHE_QUEUE = "breathvl-maps"
 CACHE_JOB = "services.worker.map_caches.build_map_caches"
 CACHE_JOB_TIMEOUT_S = 600
 MAX_CAMERAS = 16
-CacheState = Literal["done", "pending", "none"]
-PENDING_STATES = ("queued", "started", "deferred", "scheduled")
-"""The cache job's RQ states in which it will still store atlases."""
+CacheState = Literal["done", "building", "queued", "none"]
+QUEUED_STATES = ("queued", "deferred", "scheduled")
+"""The cache job's RQ states before a worker runs it."""
 """Cameras a cache job renders for at most."""
 ATLAS_TTL_S = 14 * 24 * 3600
 """An atlas not used for this long expires (each read renews it): about 50 MB per map
@@ -118,38 +118,47 @@ class MapCaches:
         return self.redis.exists(self._key(patient_id, version, "caches")) > 0
 
     def state(self, patient_id: str, version: int) -> CacheState:
-        """``done`` (the cache job finished), ``pending`` (queued or running) or
-        ``none`` (no job: it failed, expired or was never enqueued; a vlm service
-        renders what it misses)."""
+        """``done`` (the cache job finished), ``building`` (a worker runs it now),
+        ``queued`` (it waits for a live worker) or ``none`` (no job, or no live worker
+        to run it: it failed, expired or was never enqueued; a vlm service renders
+        what it misses)."""
         if self.done(patient_id, version):
             return "done"
-        return "pending" if self.job_pending(patient_id, version) else "none"
+        status = self._job_status(patient_id, version)
+        if status == "started":
+            return "building"
+        if status in QUEUED_STATES:
+            from services.common.healthcheck import check_job_workers
 
-    def job_pending(self, patient_id: str, version: int) -> bool:
-        """Whether the version's cache job is queued or running (not finished, failed
-        or gone)."""
+            alive, _ = check_job_workers(self.redis, CACHE_QUEUE)
+            return "queued" if alive else "none"
+        return "none"
+
+    def _job_status(self, patient_id: str, version: int) -> str | None:
+        """The RQ status of the version's cache job, None when there is none."""
         from rq.exceptions import NoSuchJobError
         from rq.job import Job
 
         try:
             job = Job.fetch(cache_job_id(patient_id, version), connection=self.redis)
         except NoSuchJobError:
-            return False
+            return None
         status = job.get_status()
-        return getattr(status, "value", status) in PENDING_STATES
+        return str(getattr(status, "value", status))
 
     def wait_atlas(self, patient_id: str, version: int, digest: str, timeout_s: float,
                    poll_s: float = 0.1) -> bytes | None:
-        """The atlas the version's cache job is rendering, once it is stored: a vlm
-        replica that misses it while the job runs waits instead of rendering the same
-        views beside it (on a small machine both would take twice as long). None when
-        no job is pending, the job ended without it, or ``timeout_s`` passed."""
+        """The atlas the version's cache job is rendering right now, once it is
+        stored: a vlm replica that misses it while a worker runs the job waits instead
+        of rendering the same views beside it (on a small machine both would take
+        twice as long). None when the job is not running (queued behind others, done,
+        failed, no worker) or ``timeout_s`` passed: the caller renders."""
         deadline = time.monotonic() + timeout_s
         while True:
             data = self.atlas(patient_id, version, digest)
             if data is not None:
                 return data
-            if self.done(patient_id, version) or not self.job_pending(patient_id, version) \
+            if self._job_status(patient_id, version) != "started" \
                     or time.monotonic() >= deadline:
                 return None
             time.sleep(poll_s)

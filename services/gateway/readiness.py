@@ -70,15 +70,19 @@ def check_jobs(url: str, timeout: float = READY_TIMEOUT_S) -> str:
 def check_ready(settings: GatewaySettings, timeout: float = READY_TIMEOUT_S,
                 jobs: bool = False) -> dict[str, str]:
     """``{"redis", "perception", "registration", "vlm"}`` -> ``ok`` or the reason, and
-    with ``jobs`` also ``"jobs"`` (:func:`check_jobs`), in the same deadline."""
+    with ``jobs`` also ``"jobs"`` (:func:`check_jobs`), in the same deadline. With
+    ``stages`` ``local`` the gateway perceives and registers itself: perception and
+    registration are not checked (nor needed)."""
     checks: dict[str, Callable[[], str]] = {
         "redis": lambda: check_redis(settings.redis_url, timeout),
     }
     if jobs:
         checks["jobs"] = lambda: check_jobs(settings.redis_url, timeout)
-    for name, target in (("perception", settings.perception_target),
-                         ("registration", settings.registration_target),
-                         ("vlm", settings.vlm_target)):
+    services = [("vlm", settings.vlm_target)]
+    if settings.stages == "remote":
+        services[:0] = [("perception", settings.perception_target),
+                        ("registration", settings.registration_target)]
+    for name, target in services:
         checks[name] = partial(check_grpc_health, target, timeout,
                                tls=settings.internal_tls, ca=settings.tls_ca)
     with ThreadPoolExecutor(max_workers=len(checks)) as pool:

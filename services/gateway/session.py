@@ -26,9 +26,11 @@ from breathvl.airway.map import AirwayMap
 from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
+from breathvl.perception.stage import Perception
 from breathvl.registration.options import (
     OPTIMIZER_NAMES,
 )
+from breathvl.registration.stage import Registrar
 from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
 from breathvl.tracking.strategy import UnsupportedOption
@@ -46,6 +48,7 @@ from services.common.maps import MapStore
 from services.common.patients import UnknownPatient, check_patient_id
 from services.gateway.camera import SessionCamera
 from services.gateway.checkpoints import CheckpointStore
+from services.gateway.local_stages import LocalStages
 from services.gateway.recordings import Recording
 from services.gateway.settings import GatewaySettings
 from services.gateway.stages import (
@@ -90,6 +93,7 @@ class Downstream:
         self.registration = channel(settings.registration_target, tls=tls, ca=ca)
         self.vlm = channel(settings.vlm_target, tls=tls, ca=ca)
         self.maps: BuildCache[AirwayMap] = BuildCache(4)
+        self.local = LocalStages(settings) if settings.stages == "local" else None
 
     def map(self, patient_id: str, version: int) -> AirwayMap:
         return self.maps.get((patient_id, version), lambda: self.store.get(patient_id, version)[0])
@@ -298,15 +302,24 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
     camera = SessionCamera.of(k, optics)
-    registrar = None
-    if method.registers:
-        weights, registration = method.registration(options.tracker)
+    inner: Perception
+    registrar: Registrar | None = None
+    if downstream.local is not None:
         try:
-            registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
-                                        settings.stage_timeout_s, registration)
+            inner, registrar = downstream.local.build(amap, camera, method, options.tracker)
         except ValueError as e:  # a field of view that leaves too few grid cells
             raise InvalidSession(f"optics.fov: {e}") from None
-    ready = downstream.prepare(map_ref, camera, registers=method.registers,
+    else:
+        if method.registers:
+            weights, registration = method.registration(options.tracker)
+            try:
+                registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
+                                            settings.stage_timeout_s, registration)
+            except ValueError as e:  # a field of view that leaves too few grid cells
+                raise InvalidSession(f"optics.fov: {e}") from None
+        inner = RemotePerception(downstream.perception, camera, settings.stage_timeout_s)
+    ready = downstream.prepare(map_ref, camera,
+                               registers=method.registers and downstream.local is None,
                                semantic=method.semantic, self_context=method.self_context)
     semantic = None
     loop = None
@@ -323,9 +336,7 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
     # a real scope's optics (as build_tracker applies them): the perception and vlm
     # services build the stages for them; the registrar sends the depth grid with the
     # cells outside the field of view as NaN
-    perception = PerceptionAhead(
-        RemotePerception(downstream.perception, camera, settings.stage_timeout_s),
-        limit=options.max_pending)
+    perception = PerceptionAhead(inner, limit=options.max_pending)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
     return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 
@@ -19,6 +20,14 @@ class GatewaySettings(JobSettings):
         api_token, api_token_file: the bearer token clients must send (the file wins).
         perception_target, registration_target, vlm_target: ``host:port`` of the
             internal services.
+        stages: where a session's perception and registration run: ``remote``
+            (the default: the perception and registration services, the path that
+            scales out) or ``local`` (inside the gateway, for a stack on one
+            machine: the same poses for less CPU, :mod:`services.gateway.local_stages`).
+        depth_backend, depth_model, landmark_model, onnx_providers: with ``stages``
+            ``local``, the perception service's settings of the same names.
+        render_threads: with ``stages`` ``local``, the registration service's
+            setting of the same name (threads per render call).
         stage_timeout_s: deadline of one perception or registration call.
         semantic_timeout_s: deadline of one semantic proposal call.
         max_sessions: concurrent ``Track`` streams.
@@ -57,6 +66,12 @@ class GatewaySettings(JobSettings):
     perception_target: str = "127.0.0.1:50052"
     registration_target: str = "127.0.0.1:50053"
     vlm_target: str = "127.0.0.1:50054"
+    stages: Literal["remote", "local"] = "remote"
+    depth_backend: str = "auto"
+    depth_model: str | None = None
+    landmark_model: str | None = None
+    onnx_providers: str = ""
+    render_threads: int = Field(default=1, ge=1, le=64)
     stage_timeout_s: float = Field(default=5.0, gt=0)
     semantic_timeout_s: float = Field(default=10.0, gt=0)
     max_sessions: int = Field(default=8, ge=1, le=256)

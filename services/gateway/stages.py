@@ -35,7 +35,7 @@ from breathvl import wire
 from breathvl.errors import BadFrame, StageUnavailable
 from breathvl.geometry import Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
-from breathvl.perception.stage import Percept
+from breathvl.perception.stage import Percept, Perception
 from breathvl.perception.working import (
     landmarks_to_frame,
     lumens_to_frame,
@@ -127,16 +127,12 @@ class PerceptionAhead:
     at most ``limit`` frames ahead (older ones are forgotten). Perception of a frame
     depends on that frame alone, so the results are those of the serial stream."""
 
-    def __init__(self, inner: RemotePerception, limit: int) -> None:
+    def __init__(self, inner: Perception, limit: int) -> None:
         self.inner = inner
         self.limit = max(1, int(limit))
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception-ahead")
         self._lock = threading.Lock()
         self._ahead: OrderedDict[int, tuple[NDArray[np.uint8], Future[Percept]]] = OrderedDict()
-
-    @property
-    def backend(self) -> str:
-        return self.inner.backend
 
     def ahead(self, frame: NDArray[np.uint8]) -> None:
         """Start perceiving ``frame`` (the very array later given to :meth:`perceive`)."""

@@ -11,6 +11,7 @@ import time
 import pytest
 import redis
 from rq import Queue
+from rq.job import Job, JobStatus
 
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
@@ -76,14 +77,17 @@ def test_a_vlm_that_misses_renders_and_stores_for_the_next(client: redis.Redis,
 
 def test_a_vlm_waits_for_the_atlas_its_cache_job_is_rendering(client: redis.Redis,
                                                               small_map: AirwayMap) -> None:
-    """A session opened right after the upload: the job renders the atlas of a camera
-    it knows; the vlm takes the job's atlas when it is stored instead of rendering
-    the same views beside it."""
+    """A session opened right after the upload: a worker's job renders the atlas of a
+    camera it knows; the vlm takes the job's atlas when it is stored instead of
+    rendering the same views beside it."""
     store = MapStore(client)
     caches = MapCaches(client)
     caches.remember_camera(K)
-    version = store.put("P4", small_map, "blob").version  # queued, no worker: pending
-    assert caches.state("P4", version) == "pending"
+    version = store.put("P4", small_map, "blob").version
+    assert caches.state("P4", version) == "none"  # queued, but no worker runs it
+    job = Job.fetch(cache_job_id("P4", version), connection=client)
+    job.set_status(JobStatus.STARTED)  # a worker takes it: it renders the known cameras
+    assert caches.state("P4", version) == "building"
     digest = atlas_digest(K, {})
     rendered = descriptors_to_bytes(AtlasBackend(small_map, K))
 
@@ -103,14 +107,16 @@ def test_a_vlm_waits_for_the_atlas_its_cache_job_is_rendering(client: redis.Redi
     assert caches.state("P4", version) == "done"
 
 
-def test_a_vlm_renders_itself_when_the_cache_job_is_gone(client: redis.Redis,
-                                                        small_map: AirwayMap) -> None:
+@pytest.mark.parametrize("job", ["queued, no worker", "gone"])
+def test_a_vlm_renders_itself_when_no_worker_runs_the_cache_job(
+        client: redis.Redis, small_map: AirwayMap, job: str) -> None:
     store = MapStore(client)
     caches = MapCaches(client)
     caches.remember_camera(K)
     version = store.put("P5", small_map, "blob").version
-    Queue(CACHE_QUEUE, connection=client).empty()  # the job is gone (failed, expired)
-    client.delete(f"rq:job:{cache_job_id('P5', version)}")
+    if job == "gone":  # failed, expired
+        Queue(CACHE_QUEUE, connection=client).empty()
+        client.delete(f"rq:job:{cache_job_id('P5', version)}")
     assert caches.state("P5", version) == "none"
     settings = VlmSettings(atlas_wait_s=30.0)
     t0 = time.monotonic()

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import redis
 import trimesh
 from fastapi.testclient import TestClient
 from rq import Queue
@@ -28,7 +29,9 @@ from breathvl.io.tum import read_tum
 from breathvl.sim.case import CaseSettings, generate_case
 from breathvl.tracking.run import TrackOptions, track_case
 from services.common.grpc_server import start_server
+from services.common.healthcheck import check_job_workers
 from services.common.jobs import JOB_FUNCTION, QUEUE_NAME, JobPaths
+from services.common.map_caches import CACHE_QUEUE
 from services.gateway.rest import create_app
 from services.gateway.settings import GatewaySettings
 from tests.stack.processes import ServiceProcess, free_port, redis_server
@@ -282,11 +285,16 @@ def test_an_unknown_patient_is_404_naming_the_problem(client: TestClient, pid: s
         assert pid not in r.json()["detail"]
 
 
-def test_a_maps_caches_are_pending_until_the_worker_has_built_them(
+def test_a_maps_caches_are_queued_or_building_until_the_worker_has_built_them(
         client: TestClient, pid: str, y_files: tuple[Path, Path],
         worker: ServiceProcess) -> None:
     """GET .../map/caches: what ``breathvl-client patients upload`` waits for, so that
     a session opened after it gets proposals from its first frames."""
+    conn = redis.Redis.from_url(worker.env["BREATHVL_REDIS_URL"])
+    deadline = time.monotonic() + 60.0
+    while not check_job_workers(conn, CACHE_QUEUE)[0]:  # the worker has registered
+        assert time.monotonic() < deadline, "the worker never registered"
+        time.sleep(0.2)
     version = upload(client, pid, *y_files).json()["version"]
     states = []
     deadline = time.monotonic() + 120.0
@@ -294,11 +302,11 @@ def test_a_maps_caches_are_pending_until_the_worker_has_built_them(
         r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH)
         assert r.status_code == 200, r.text
         states.append(r.json())
-        if states[-1]["state"] != "pending":
+        if states[-1]["state"] not in ("queued", "building"):
             break
         time.sleep(0.2)
     assert states[-1] == {"patient_id": pid, "version": version, "state": "done"}, states
-    assert {s["state"] for s in states} <= {"pending", "done"}
+    assert {s["state"] for s in states} <= {"queued", "building", "done"}
     r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH, params={"version": 99})
     assert r.status_code == 404
     r = client.get("/v1/patients/nobody-here/map/caches", headers=AUTH)

@@ -243,7 +243,7 @@ def test_patients_upload_waits_for_the_maps_caches_unless_told_not_to(
         capsys: pytest.CaptureFixture[str]) -> None:
     cli_api.routes[("POST", "/v1/patients/P/map")] = lambda r: httpx.Response(
         201, json={"patient_id": "P", "version": 3})
-    states = iter(["pending", "pending", "done"])
+    states = iter(["queued", "building", "done"])
     cli_api.routes[("GET", "/v1/patients/P/map/caches")] = lambda r: httpx.Response(
         200, json={"patient_id": "P", "version": int(r.url.params["version"]),
                    "state": next(states)})
@@ -262,7 +262,7 @@ def test_patients_upload_waits_for_the_maps_caches_unless_told_not_to(
 
 def test_waiting_for_the_caches_gives_up_after_its_timeout(api: FakeApi) -> None:
     api.routes[("GET", "/v1/patients/P/map/caches")] = lambda r: httpx.Response(
-        200, json={"patient_id": "P", "version": 1, "state": "pending"})
+        200, json={"patient_id": "P", "version": 1, "state": "building"})
     now = [0.0]
 
     def sleep(s: float) -> None:
@@ -270,7 +270,7 @@ def test_waiting_for_the_caches_gives_up_after_its_timeout(api: FakeApi) -> None
 
     state = api.client().wait_map_caches("P", 1, timeout_s=3.0, interval_s=1.0, sleep=sleep,
                                          clock=lambda: now[0])
-    assert state == "pending" and now[0] == 3.0
+    assert state == "building" and now[0] == 3.0
 
 
 def test_patients_list_show_and_delete(cli_api: FakeApi,

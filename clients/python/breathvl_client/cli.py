@@ -307,11 +307,12 @@ def cmd_patients_upload(args: argparse.Namespace) -> int:
             t0 = time.monotonic()
             state = api.wait_map_caches(args.patient, version, args.wait_timeout)
             info = {**info, "caches": state}
+            late = (f"; its caches not built after {args.wait_timeout:g} s ({state}: a "
+                    "session opened now waits for its semantic atlas)")
             text += {"done": f"; its caches built ({time.monotonic() - t0:.1f} s)",
-                     "pending": f"; its caches still building after {args.wait_timeout:g} s "
-                                "(a session opened now waits for its semantic atlas)",
-                     "none": "; no cache job ran (the vlm service renders its semantic "
-                             "atlas when the first session opens)"}[state]
+                     "building": late, "queued": late,
+                     "none": "; no cache job runs (no live worker: the vlm service renders "
+                             "the semantic atlas when the first session opens)"}.get(state, late)
     _print(args, info, text)
     return 0
 

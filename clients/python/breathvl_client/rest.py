@@ -152,8 +152,8 @@ class RestClient:
                                             files=files))
 
     def map_caches(self, patient_id: str, version: int = 0) -> dict[str, Any]:
-        """Whether a map version's caches are built: ``{"state": "done" | "pending" |
-        "none", "version": ...}``."""
+        """Whether a map version's caches are built: ``{"state": "done" | "building" |
+        "queued" | "none", "version": ...}``."""
         body = self._json(self._request("GET", f"/v1/patients/{quote(patient_id)}/map/caches",
                                         params={"version": version}))
         if not isinstance(body, dict) or "state" not in body:
@@ -164,12 +164,12 @@ class RestClient:
                         interval_s: float = 0.5,
                         sleep: Callable[[float], None] = time.sleep,
                         clock: Callable[[], float] = time.monotonic) -> str:
-        """Poll the version's caches until they are no longer ``pending`` or
-        ``timeout_s`` passed; returns the last state."""
+        """Poll the version's caches while they are ``building`` or ``queued``, at most
+        ``timeout_s``; returns the last state."""
         deadline = clock() + timeout_s
         while True:
             state = str(self.map_caches(patient_id, version)["state"])
-            if state != "pending" or clock() >= deadline:
+            if state not in ("building", "queued") or clock() >= deadline:
                 return state
             sleep(interval_s)
 

@@ -215,8 +215,9 @@ class MapCachesOut(BaseModel):
         description="done: the map's cache job has finished: the semantic atlas of every "
                     "known camera (the default bronchoscope and every camera a session "
                     "used) is stored, so a session opened now gets proposals from its "
-                    "first frames; pending: the job is queued or running; none: no job "
-                    "(it failed or expired): the vlm service renders on first use")
+                    "first frames; building: a worker runs the job; queued: it waits for "
+                    "a live worker; none: no job, or no live worker to run it: the vlm "
+                    "service renders the atlas when a session first needs it")
 
 
 @router.get("/{patient_id}/map/caches", response_model=MapCachesOut,
