@@ -3,7 +3,7 @@ sessions paced like live video, until the latency or the drops pass their limits
 
     python bench/load.py --out out/bench [--fps 15] [--duration 20] [--max-n 8]
                          [--p95-ms 100] [--max-drop-pct 1] [--max-total-s 600]
-                         [--keep-going]
+                         [--keep-going] [--stages remote|local] [--min-n 1]
 
 Starts the stack on free loopback ports (redis-server, perception, registration,
 vlm and the gateway as local processes, tests/stack/services.py, with
@@ -198,12 +198,15 @@ def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any
     }
 
 
-def start(workdir: Path, max_n: int) -> Stack:
-    stack = start_stack(workdir, names=("perception", "registration", "vlm"))
+def start(workdir: Path, max_n: int, stages: str = "remote") -> Stack:
+    """The stack; with ``stages`` ``local`` the gateway perceives and registers itself
+    (``BREATHVL_STAGES``) and no perception or registration service runs."""
+    services = ("perception", "registration", "vlm") if stages == "remote" else ("vlm",)
+    stack = start_stack(workdir, names=services)
     try:
         gateway = stack.service("gateway")
         gateway.env = dict(gateway.env, BREATHVL_MAX_SESSIONS=str(max_n),
-                           BREATHVL_LOG_LEVEL="WARNING")
+                           BREATHVL_LOG_LEVEL="WARNING", BREATHVL_STAGES=stages)
         gateway.start()
     except Exception:
         stack.stop()
@@ -243,6 +246,10 @@ def main() -> None:
                     help="the sessions' options.max_pending_frames (0 = the gateway's "
                          "default, BREATHVL_MAX_PENDING_FRAMES)")
     ap.add_argument("--format", default="jpeg", choices=("jpeg", "png", "raw"))
+    ap.add_argument("--stages", default="remote", choices=("remote", "local"),
+                    help="the gateway's BREATHVL_STAGES: perception and registration in "
+                         "their services (remote, default) or inside the gateway (local)")
+    ap.add_argument("--min-n", type=int, default=1, help="the first N measured")
     ap.add_argument("--keep-going", action="store_true",
                     help="go on past the first N that fails the limits (up to --max-n): "
                          "the stack's total frame rate as it saturates")
@@ -258,14 +265,14 @@ def main() -> None:
         method=args.method,
         options=tracking_pb2.SessionOptions(max_pending_frames=args.max_pending)))
     rows: list[dict[str, Any]] = []
-    stack = start(out / "stack", args.max_n)
+    stack = start(out / "stack", args.max_n, args.stages)
     try:
         with RestClient(stack.rest, TOKEN) as api:
             api.upload_map(PATIENT, mesh=case / "airway.ply",
                            centerline=case / "centerline.json")
         warm = run_level(stack.gateway, open_req, images, 1, args.fps, 3.0, 3.0)
         print(f"warm-up session: {warm['poses']} poses", flush=True)
-        for n in range(1, args.max_n + 1):
+        for n in range(args.min_n, args.max_n + 1):
             if time.perf_counter() - t_begin + args.duration + 30 > args.max_total_s:
                 print(f"stopping before N={n}: --max-total-s {args.max_total_s:g} s", flush=True)
                 break
