@@ -10,7 +10,8 @@ vlm and the gateway as local processes, tests/stack/services.py, with
 ``BREATHVL_MAX_SESSIONS`` = ``--max-n``; files in OUT/load/stack), uploads a phantom
 case's map through the REST API (case seed ``--seed``, ``--frames`` frames at
 200x200, cached in OUT/cases), runs one unmeasured warm-up session (the services
-build the patient's map and atlas on their first call), then for N = 1, 2, ...:
+build the patient's map on their first call; the vlm service's atlas is built before
+it, by a ``Prepare`` call), then for N = 1, 2, ...:
 N sessions at once, each on its own channel, the defaults of a live client
 (``--method breath-vl``, the ``live`` semantic schedule, back-pressure ``drop``,
 JPEG frames), each sending one frame every 1/``--fps`` s on its own clock (starts
@@ -61,7 +62,13 @@ from breathvl import wire  # noqa: E402
 from breathvl.io.case import read_camera  # noqa: E402
 from breathvl.io.video import read_frames  # noqa: E402
 from breathvl.metrics.summary import summarize_values  # noqa: E402
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from breathvl.v1 import (  # noqa: E402
+    common_pb2,
+    semantic_pb2,
+    semantic_pb2_grpc,
+    tracking_pb2,
+    tracking_pb2_grpc,
+)
 from tests.stack.services import TOKEN, Stack, start_stack  # noqa: E402
 
 PATIENT = "load-phantom"
@@ -270,6 +277,13 @@ def main() -> None:
         with RestClient(stack.rest, TOKEN) as api:
             api.upload_map(PATIENT, mesh=case / "airway.ply",
                            centerline=case / "centerline.json")
+        # the atlas is built before anything is measured (no worker runs the map's
+        # cache job here; the vlm service renders it on this call)
+        with grpc.insecure_channel(f"127.0.0.1:{stack.ports['vlm']}") as ch:
+            built = semantic_pb2_grpc.SemanticStub(ch).Prepare(semantic_pb2.PrepareRequest(
+                map=common_pb2.MapRef(patient_id=PATIENT), camera=wire.intrinsics_to_proto(k),
+                self_context=False), timeout=300)
+        print(f"semantic atlas built in {built.build_ms / 1000:.1f} s", flush=True)
         warm = run_level(stack.gateway, open_req, images, 1, args.fps, 3.0, 3.0)
         print(f"warm-up session: {warm['poses']} poses", flush=True)
         for n in range(args.min_n, args.max_n + 1):
