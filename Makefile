@@ -7,7 +7,6 @@ PYTEST_ARGS ?=
 # test processes (pytest-xdist; each test module stays in one process, so its
 # module fixtures, a stack or a redis-server, are started once); 0 = in this process
 TEST_WORKERS ?= 2
-PROTOS := $(wildcard protos/breathvl/v1/*.proto)
 
 .PHONY: setup demo up down status protos test lint unit bench models clean help
 
@@ -18,7 +17,8 @@ help:
 	@echo "make up      - redis-server, perception, registration, vlm, gateway and the job"
 	@echo "               worker as local processes (logs: $(OUT)/stack/logs); waits for /readyz"
 	@echo "make down    - stop exactly what make up started; make status - what runs"
-	@echo "make protos  - regenerate breathvl/v1 (the wire code) from protos/ (grpcio-tools)"
+	@echo "make protos  - regenerate protos/python/breathvl_wire/v1 (the gRPC stubs) from"
+	@echo "               protos/ (grpcio-tools; the stubs' imports made relative)"
 	@echo "make test    - lint (ruff, mypy) and the whole test suite"
 	@echo "make models  - retrain the shipped perception models from scratch (cases, torch"
 	@echo "               training, ONNX export + cards, held-out evaluation) -> $(OUT)/models,"
@@ -47,10 +47,11 @@ status:
 	@$(BIN)/python scripts/stack.py status --out $(OUT)
 
 # The generated code is committed (a fresh clone works without this step);
-# tests/unit/test_protos_generated.py fails when it is stale.
+# tests/unit/test_protos_generated.py fails when it is stale. protoc writes stubs
+# that import each other as `breathvl.v1`; generate.py makes those imports relative
+# (they live in breathvl_wire.v1).
 protos: setup
-	$(BIN)/python -m grpc_tools.protoc -I protos --python_out=. --grpc_python_out=. \
-	  --pyi_out=. $(PROTOS)
+	$(BIN)/python protos/python/generate.py
 
 lint: setup
 	$(BIN)/ruff check breathvl services clients/python scripts tests bench

@@ -3,8 +3,8 @@
 import grpc
 import warnings
 
-from breathvl.v1 import common_pb2 as breathvl_dot_v1_dot_common__pb2
-from breathvl.v1 import registration_pb2 as breathvl_dot_v1_dot_registration__pb2
+from . import common_pb2 as breathvl_dot_v1_dot_common__pb2
+from . import registration_pb2 as breathvl_dot_v1_dot_registration__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__

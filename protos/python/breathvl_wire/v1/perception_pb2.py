@@ -22,7 +22,7 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
-from breathvl.v1 import common_pb2 as breathvl_dot_v1_dot_common__pb2
+from . import common_pb2 as breathvl_dot_v1_dot_common__pb2
 
 
 DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1c\x62reathvl/v1/perception.proto\x12\x0b\x62reathvl.v1\x1a\x18\x62reathvl/v1/common.proto\"\xba\x01\n\x0fPerceiveRequest\x12!\n\x05image\x18\x01 \x01(\x0b\x32\x12.breathvl.v1.Image\x12-\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12(\n\x06optics\x18\x03 \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\x12\x14\n\x0coptics_width\x18\x04 \x01(\r\x12\x15\n\roptics_height\x18\x05 \x01(\r\"\xe5\x01\n\x10PerceiveResponse\x12$\n\x05\x64\x65pth\x18\x01 \x01(\x0b\x32\x15.breathvl.v1.DepthMap\x12\x32\n\x0e\x64\x65pth_response\x18\x02 \x01(\x0b\x32\x1a.breathvl.v1.DepthResponse\x12\x15\n\rdepth_backend\x18\x03 \x01(\t\x12\"\n\x06lumens\x18\x04 \x03(\x0b\x32\x12.breathvl.v1.Lumen\x12(\n\tlandmarks\x18\x05 \x03(\x0b\x32\x15.breathvl.v1.Landmark\x12\x12\n\nlatency_ms\x18\x06 \x01(\x01\x32U\n\nPerception\x12G\n\x08Perceive\x12\x1c.breathvl.v1.PerceiveRequest\x1a\x1d.breathvl.v1.PerceiveResponseb\x06proto3')

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from breathvl.v1 import perception_pb2 as breathvl_dot_v1_dot_perception__pb2
+from . import perception_pb2 as breathvl_dot_v1_dot_perception__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
