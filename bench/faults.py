@@ -51,12 +51,12 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import redis  # noqa: E402
 
-from breathvl import wire  # noqa: E402
 from breathvl.airway.io import load_map  # noqa: E402
 from breathvl.io.case import read_camera  # noqa: E402
 from breathvl.io.video import read_frames  # noqa: E402
 from breathvl.tracking.status import FrameStatus  # noqa: E402
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from services.common import wire  # noqa: E402
 from services.common.maps import MapStore  # noqa: E402
 from tests.stack.processes import RedisServer, free_port  # noqa: E402
 from tests.stack.services import TOKEN, Stack  # noqa: E402

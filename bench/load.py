@@ -54,14 +54,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
-from breathvl_client.rest import RestClient  # noqa: E402
 from tracking import cached_case  # noqa: E402
 
-from breathvl import wire  # noqa: E402
 from breathvl.io.case import read_camera  # noqa: E402
 from breathvl.io.video import read_frames  # noqa: E402
 from breathvl.metrics.summary import summarize_values  # noqa: E402
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from breathvl_client.rest import RestClient  # noqa: E402
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from services.common import wire  # noqa: E402
 from tests.stack.services import TOKEN, Stack, start_stack  # noqa: E402
 
 PATIENT = "load-phantom"

@@ -60,10 +60,10 @@ sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 from tracking import cached_case  # noqa: E402
 
-from breathvl import wire  # noqa: E402
 from breathvl.io.case import read_camera, write_camera  # noqa: E402
 from breathvl.io.tum import read_tum  # noqa: E402
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
+from services.common import wire  # noqa: E402
 from services.common.map_caches import caches_done  # noqa: E402
 
 PORTS = {"BREATHVL_GRPC_PORT": "50161", "BREATHVL_REST_PORT": "8181",

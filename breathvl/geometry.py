@@ -103,7 +103,7 @@ class Pose:
     def quaternion_wxyz_as_computed(self) -> FloatArray:
         """(4,) unit quaternion (w, x, y, z) as scipy computes it from the rotation
         matrix, without choosing a sign (w may be negative; ``q`` and ``-q`` are the
-        same rotation). The wire sends this one (:func:`breathvl.wire.pose_to_proto`);
+        same rotation). The wire sends this one (``services.common.wire.pose_to_proto``);
         :attr:`quaternion_wxyz` is its canonical form."""
         x, y, z, w = Rotation.from_matrix(self.rotation).as_quat()
         return np.array([w, x, y, z])

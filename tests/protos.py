@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from breathvl import wire
 from breathvl.geometry import Intrinsics
-from breathvl.v1 import common_pb2
+from breathvl_wire.v1 import common_pb2
+from services.common import wire
 
 
 def camera_proto(k: Intrinsics | None = None, **fields: object) -> common_pb2.CameraIntrinsics:

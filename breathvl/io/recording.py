@@ -9,7 +9,10 @@ and the folder ``breathvl-client recordings fetch`` writes)::
                                   mask field of view)
     frames.bin                    the frames as the client sent them (no re-encoding):
                                   records of a 4-byte little-endian length and a
-                                  serialized breathvl.v1.Frame, appended per frame
+                                  serialized ``Frame`` message of the wire contract
+                                  (protos/breathvl/v1/tracking.proto), appended per
+                                  frame; this module reads the records as bytes
+                                  (the services and the client parse them)
     poses.tum, frames.jsonl       the session's poses and FrameEstimate records, as
                                   the client writes them (appended per frame)
     proposals.jsonl               one line per semantic proposal: {"frame", ...}
@@ -36,7 +39,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from google.protobuf.message import DecodeError
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field, ValidationError
 
@@ -44,7 +46,6 @@ from breathvl.errors import InvalidCase
 from breathvl.geometry import Pose
 from breathvl.io.case import read_scope
 from breathvl.io.video import write_video
-from breathvl.v1 import tracking_pb2
 
 FRAMES_BIN = "frames.bin"
 RECORDING_JSON = "recording.json"
@@ -103,15 +104,6 @@ def iter_frame_records(path: str | Path) -> Iterator[bytes]:
                 return
             offset += RECORD_HEADER.size + n
             yield body
-
-
-def read_frames_bin(path: str | Path) -> Iterator[tracking_pb2.Frame]:
-    """The recorded frames (``breathvl.v1.Frame``: image as sent, index, timestamp)."""
-    for i, data in enumerate(iter_frame_records(path)):
-        try:
-            yield tracking_pb2.Frame.FromString(data)
-        except DecodeError as e:
-            raise InvalidRecording(f"{path}: record {i} is not a Frame ({e})") from None
 
 
 def complete_frames_length(path: str | Path) -> int:
@@ -188,20 +180,19 @@ def folder_bytes(folder: str | Path) -> int:
 
 # -- video.mp4 -----------------------------------------------------------------------
 def write_recording_video(folder: str | Path,
-                          decode: Callable[[tracking_pb2.Frame, int, int], NDArray[np.uint8]]
-                          ) -> int:
-    """Build ``video.mp4`` from ``frames.bin`` (the frames decoded by ``decode(frame,
-    width, height)`` -> (H, W, 3) uint8 RGB of the camera's size, e.g.
-    ``breathvl.wire.decode_image`` on its image, cropped to the session's optics'
-    crop when it had one) at the camera's fps, so that the folder is a case a QA job
-    takes (camera.json's optics, which have no crop, applied); returns the frames
-    written. Written to a temporary file, then renamed."""
+                          decode: Callable[[bytes, int, int], NDArray[np.uint8]]) -> int:
+    """Build ``video.mp4`` from ``frames.bin`` (each record decoded by ``decode(record,
+    width, height)`` -> (H, W, 3) uint8 RGB of the camera's size: the gateway parses
+    the ``Frame`` and decodes its image, cropped to the session's optics' crop when
+    it had one) at the camera's fps, so that the folder is a case a QA job takes
+    (camera.json's optics, which have no crop, applied); returns the frames written.
+    Written to a temporary file, then renamed."""
     p = Path(folder)
     k, fps, _ = read_scope(p / CAMERA_JSON)
     tmp = p / (VIDEO_MP4 + ".tmp.mp4")
     try:
-        n = write_video(tmp, (decode(f, k.width, k.height)
-                              for f in read_frames_bin(p / FRAMES_BIN)),
+        n = write_video(tmp, (decode(r, k.width, k.height)
+                              for r in iter_frame_records(p / FRAMES_BIN)),
                         fps, k.width, k.height)
         os.replace(tmp, p / VIDEO_MP4)
     finally:

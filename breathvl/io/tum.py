@@ -15,6 +15,10 @@ from numpy.typing import NDArray
 from breathvl.errors import InvalidCase
 from breathvl.geometry import Pose
 from breathvl.io.text import read_utf8
+from breathvl_wire import records
+from breathvl_wire.records import TUM_HEADER
+
+__all__ = ["TUM_HEADER", "read_tum", "tum_line", "write_tum"]
 
 
 def write_tum(path: str | Path, timestamps: Sequence[float] | NDArray[np.float64],
@@ -27,14 +31,11 @@ def write_tum(path: str | Path, timestamps: Sequence[float] | NDArray[np.float64
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-TUM_HEADER = "# t tx ty tz qx qy qz qw (camera-to-world, mm, s)"
-
-
 def tum_line(t: float, pose: Pose) -> str:
-    """One pose as a line of a TUM file (no newline), as :func:`write_tum` writes it."""
-    w, x, y, z = pose.quaternion_wxyz
-    tx, ty, tz = pose.position
-    return f"{float(t):.9f} {tx:.9g} {ty:.9g} {tz:.9g} {x:.12g} {y:.12g} {z:.12g} {w:.12g}"
+    """One pose as a line of a TUM file (no newline), as :func:`write_tum` writes it
+    (the format is :func:`breathvl_wire.records.tum_line`'s, which the client writes
+    too)."""
+    return records.tum_line(t, pose.position, pose.quaternion_wxyz)
 
 
 def read_tum(path: str | Path) -> tuple[NDArray[np.float64], list[Pose]]:

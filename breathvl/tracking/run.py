@@ -19,7 +19,6 @@ from breathvl.airway.io import load_map
 from breathvl.errors import InvalidCase
 from breathvl.io.case import (
     FrameEstimate,
-    LandmarkModel,
     count_tracking_states,
     read_scope,
     write_result,
@@ -46,8 +45,8 @@ from breathvl.tracking.schedule import (
     frames_spanned,
 )
 from breathvl.tracking.start import StartHint
-from breathvl.tracking.status import SEMANTIC_ONLY
 from breathvl.tracking.tracker import FrameUpdate, Tracker, TrackerSettings, local_tracker
+from breathvl_wire.records import frame_record
 
 
 @dataclass(frozen=True)
@@ -194,21 +193,16 @@ def build_tracker(case_dir: Path, options: TrackOptions) -> tuple[Tracker, float
 
 
 def frame_estimate(u: FrameUpdate) -> FrameEstimate:
-    """The ``frames.jsonl`` record of one tracked frame (``tracking_state``,
-    ``confidence``, ``position_spread_mm`` null when ``u.quality`` is None)."""
-    proposal = u.proposal
-    quality: dict[str, Any] = {} if u.quality is None else u.quality.to_dict()
-    if u.status == SEMANTIC_ONLY:
-        lms = [] if proposal is None else [
-            LandmarkModel(name=lm.name, x=lm.x, y=lm.y) for lm in proposal.landmarks]
-    else:
-        lms = [LandmarkModel(name=d.name, x=d.x, y=d.y) for d in u.landmarks]
-    return FrameEstimate(
+    """The ``frames.jsonl`` record of one tracked frame
+    (:func:`breathvl_wire.records.frame_record`, which the gateway's recordings and
+    the client use too; ``tracking_state``, ``confidence``, ``position_spread_mm``
+    null when ``u.quality`` is None)."""
+    return FrameEstimate.model_validate(frame_record(
         t=u.timestamp, frame=u.frame, branch=u.branch, insertion_depth=u.insertion_depth,
-        landmarks=lms, semantic_valid=u.semantic_valid, status=str(u.status),
-        cost=u.cost, timing_ms={k: round(v, 3) for k, v in u.timing_ms.items()},
-        proposal=None if proposal is None else proposal.to_dict(),
-        **quality)
+        landmarks=u.landmarks, semantic_valid=u.semantic_valid, status=str(u.status),
+        cost=u.cost, timing_ms=u.timing_ms,
+        proposal=None if u.proposal is None else u.proposal.to_dict(),
+        quality=None if u.quality is None else u.quality.to_dict()))
 
 
 def track_case(case_dir: str | Path, out_dir: str | Path,

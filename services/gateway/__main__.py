@@ -14,7 +14,7 @@ from types import FrameType
 import redis
 import uvicorn
 
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import tracking_pb2
 from services.common.auth import BearerTokenInterceptor, MissingToken, load_token
 from services.common.grpc_server import Server, start_server
 from services.common.logs import configure_logging

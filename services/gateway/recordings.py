@@ -23,16 +23,17 @@ import shutil
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
 from google.protobuf import json_format
+from google.protobuf.message import DecodeError
 
-from breathvl import wire
 from breathvl.airway.io import save_map
 from breathvl.airway.map import AirwayMap
-from breathvl.io.case import FrameEstimate, LandmarkModel, write_scope
+from breathvl.io.case import FrameEstimate, write_scope
 from breathvl.io.recording import (
     APPENDED_FILES,
     CAMERA_JSON,
@@ -53,8 +54,9 @@ from breathvl.io.recording import (
     write_track_summary,
 )
 from breathvl.io.tum import TUM_HEADER, tum_line
-from breathvl.tracking.status import FrameState
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.tracking import pose_update_record
+from breathvl_wire.v1 import common_pb2, tracking_pb2
+from services.common import wire
 from services.common.patients import patient_tag
 
 log = logging.getLogger("breathvl.gateway.recordings")
@@ -109,21 +111,19 @@ class RecordingQuota:
 def frame_estimate(msg: tracking_pb2.PoseUpdate, proposal: dict[str, Any] | None
                    ) -> FrameEstimate:
     """The ``frames.jsonl`` record of a PoseUpdate, as the client's
-    ``TrackCollector`` writes it (``proposal``: the one that reached this frame)."""
-    q = wire.quality_from_proto(msg)
-    quality: dict[str, Any] = {} if q is None else q.to_dict()
-    if msg.status == FrameState.SEMANTIC_ONLY and proposal is not None:
-        lms = [LandmarkModel(**d) for d in proposal["landmarks"]]
-    else:
-        lms = [LandmarkModel(**d) for d in wire.landmark_dicts(msg.landmarks)]
-    latency = {k: float(v) for k, v in msg.latency_ms.items()}
-    return FrameEstimate(
-        t=float(msg.timestamp), frame=int(msg.frame), branch=msg.branch or None,
-        insertion_depth=wire.finite_or_none(msg.insertion_depth), landmarks=lms,
-        semantic_valid=bool(msg.semantic_valid), status=msg.status or None,
-        cost=wire.finite_or_none(msg.cost),
-        timing_ms={k: round(v, 3) for k, v in latency.items()}, proposal=proposal,
-        **quality)
+    ``TrackCollector`` writes it (``proposal``: the one that reached this frame;
+    :func:`breathvl_wire.tracking.pose_update_record`, validated)."""
+    return FrameEstimate.model_validate(pose_update_record(msg, proposal))
+
+
+def read_frames_bin(path: str | Path) -> Iterator[tracking_pb2.Frame]:
+    """The recorded frames of a ``frames.bin`` (``Frame``: image as sent, index,
+    timestamp); InvalidRecording for a record that is not one."""
+    for i, data in enumerate(iter_frame_records(path)):
+        try:
+            yield tracking_pb2.Frame.FromString(data)
+        except DecodeError as e:
+            raise InvalidRecording(f"{path}: record {i} is not a Frame ({e})") from None
 
 
 class Recording:
@@ -349,7 +349,12 @@ def build_video(folder: Path) -> int:
     camera.json's optics have no crop then)."""
     crop = recorded_crop(folder)
 
-    def decode(f: tracking_pb2.Frame, width: int, height: int) -> Any:
+    def decode(record: bytes, width: int, height: int) -> Any:
+        try:
+            f = tracking_pb2.Frame.FromString(record)
+        except DecodeError as e:
+            raise InvalidRecording(f"{folder / FRAMES_BIN}: a record is not a Frame ({e})"
+                                   ) from None
         if crop is not None:
             return wire.decode_image_cropped(f.image, crop)
         return wire.decode_image(f.image, width, height)

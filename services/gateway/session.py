@@ -20,7 +20,6 @@ from typing import Any
 
 from google.protobuf.message import DecodeError
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
@@ -33,13 +32,14 @@ from breathvl.registration.options import (
 from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
 from breathvl.tracking.tracker import Tracker, TrackerSettings, registration_for
-from breathvl.v1 import (
+from breathvl_wire.v1 import (
     common_pb2,
     registration_pb2_grpc,
     semantic_pb2,
     semantic_pb2_grpc,
     tracking_pb2,
 )
+from services.common import wire
 from services.common.grpc_server import channel
 from services.common.lru import BuildCache
 from services.common.maps import MapStore

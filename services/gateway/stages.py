@@ -27,7 +27,6 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl import wire
 from breathvl.errors import BadFrame, StageUnavailable
 from breathvl.geometry import Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
@@ -53,7 +52,7 @@ from breathvl.registration.stage import (
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.semantic.working import proposal_to_frame
-from breathvl.v1 import (
+from breathvl_wire.v1 import (
     common_pb2,
     perception_pb2,
     perception_pb2_grpc,
@@ -62,6 +61,7 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
+from services.common import wire
 
 REASON_SEMANTIC_UNAVAILABLE = "semantic service unavailable"
 

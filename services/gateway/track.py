@@ -27,11 +27,11 @@ import redis
 from google.protobuf.message import DecodeError
 from numpy.typing import NDArray
 
-from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.perception.working import working_factor
 from breathvl.tracking.tracker import FrameUpdate
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from services.common.metrics import (
     CHECKPOINTS,
     ERRORS,

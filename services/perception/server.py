@@ -15,14 +15,14 @@ from dataclasses import dataclass
 
 import grpc
 
-from breathvl import wire
 from breathvl.geometry import Intrinsics
 from breathvl.perception.base import LandmarkDetector
 from breathvl.perception.depth import make_depth_estimator
 from breathvl.perception.lumens import LumenDetector
 from breathvl.perception.shipped import resolve_landmark_model
 from breathvl.perception.stage import FovPerception, LocalPerception, Perception
-from breathvl.v1 import perception_pb2, perception_pb2_grpc
+from breathvl_wire.v1 import perception_pb2, perception_pb2_grpc
+from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache

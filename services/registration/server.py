@@ -20,7 +20,6 @@ import grpc
 import numpy as np
 import redis
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
 from breathvl.registration.cost import CostWeights
@@ -30,7 +29,8 @@ from breathvl.registration.options import (
     RegistrationOptions,
 )
 from breathvl.registration.stage import LocalRegistrar
-from breathvl.v1 import common_pb2, registration_pb2, registration_pb2_grpc
+from breathvl_wire.v1 import common_pb2, registration_pb2, registration_pb2_grpc
+from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache

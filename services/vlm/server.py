@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING, Any
 import grpc
 import redis
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
@@ -39,7 +38,8 @@ from breathvl.semantic.backend import (
     make_backend,
 )
 from breathvl.tracking.methods import scope_backend_options, semantic_backend_options
-from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
+from breathvl_wire.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
+from services.common import wire
 from services.common.grpc_errors import abort_for
 from services.common.grpc_server import INTERNAL_CONNECTION_AGE_S, Server, start_server
 from services.common.lru import BuildCache

@@ -21,19 +21,20 @@ import grpc
 import httpx
 import numpy as np
 import pytest
-from breathvl_client.cli import main
-from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
-from breathvl_client.replay import replay_config
 
-from breathvl import wire
 from breathvl.io.case import read_camera
 from breathvl.io.recording import (
     FRAMES_BIN,
-    read_frames_bin,
     read_recorded_poses,
     read_recording_info,
 )
 from breathvl.io.video import read_frames
+from breathvl_client.cli import main
+from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
+from breathvl_client.recording import read_recording
+from breathvl_client.replay import replay_config
+from services.common import wire
+from services.gateway.recordings import read_frames_bin
 from tests.stack.processes import ServiceProcess, free_port
 from tests.stack.services import TOKEN, Stack, running_stack
 
@@ -121,9 +122,9 @@ def test_the_fetched_recording_is_a_case_with_the_frames_as_sent(
     assert read_camera(fetched / "camera.json") == read_camera(tracking_case / "camera.json")
     recorded_poses = read_recorded_poses(fetched)
     _, poses, recs = out.collector.records()
-    assert sorted(recorded_poses) == [r.frame for r in recs]
+    assert sorted(recorded_poses) == [r["frame"] for r in recs]
     for rec, pose in zip(recs, poses, strict=True):  # poses.tum: 9 significant digits
-        assert np.linalg.norm(recorded_poses[rec.frame][1].position - pose.position) < 1e-5
+        assert np.linalg.norm(recorded_poses[rec["frame"]][1].position - pose.position) < 1e-5
     proposals = [json.loads(s) for s in (fetched / "proposals.jsonl").read_text().splitlines()]
     assert len(proposals) == out.collector.proposals > 0
 
@@ -132,13 +133,13 @@ def test_the_replay_gives_the_poses_of_the_original_session(
         stack: Stack, fetched: Path, recorded: tuple[TrackOutcome, str], tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
     original, _ = recorded
-    info = read_recording_info(fetched)
+    info = read_recording(fetched)
     replayed, rid = run(stack.gateway, replay_config(fetched, info),
                         read_frames_bin(fetched / FRAMES_BIN))
     assert replayed.error is None and rid is None  # a replay is not recorded again
     _, a, ra = replayed.collector.records()
     _, b, rb = original.collector.records()
-    assert [r.frame for r in ra] == [r.frame for r in rb] == list(range(FRAMES))
+    assert [r["frame"] for r in ra] == [r["frame"] for r in rb] == list(range(FRAMES))
     for pa, pb in zip(a, b, strict=True):
         assert np.linalg.norm(pa.position - pb.position) < 1e-6
         assert np.abs(pa.rotation - pb.rotation).max() < 1e-9

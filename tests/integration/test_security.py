@@ -31,11 +31,11 @@ import grpc
 import httpx
 import pytest
 
-from breathvl import wire
 from breathvl.airway.io import BLOB_MAGIC, load_map, map_to_blob
 from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from services.common.patients import patient_tag
 from tests.stack.processes import REPO, free_port
 from tests.stack.services import TOKEN, Stack, start_stack

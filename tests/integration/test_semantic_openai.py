@@ -35,13 +35,13 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
 from breathvl.semantic.backend import make_backend
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.openai.backend import OpenAIBackend
-from breathvl.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
+from breathvl_wire.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
+from services.common import wire
 from services.common.grpc_server import channel, start_server
 from services.common.maps import MapStore
 from services.vlm.server import SemanticServicer

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import redis
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.errors import InvalidAirwayMap
 from breathvl.geometry import Intrinsics, Pose
@@ -24,7 +23,7 @@ from breathvl.perception.shipped import shipped_model_path
 from breathvl.semantic.backend import register_backend
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
-from breathvl.v1 import (
+from breathvl_wire.v1 import (
     common_pb2,
     perception_pb2,
     perception_pb2_grpc,
@@ -33,6 +32,7 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
+from services.common import wire
 from services.common.grpc_server import channel, start_server
 from services.common.maps import MapStore
 from services.common.patients import UnknownPatient

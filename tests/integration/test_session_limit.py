@@ -19,10 +19,10 @@ import grpc
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow

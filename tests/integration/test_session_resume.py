@@ -20,13 +20,13 @@ import grpc
 import numpy as np
 import pytest
 import redis
-from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
 
-from breathvl import wire
 from breathvl.airway.io import load_map
 from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from services.common.maps import MapStore
 from tests.stack.processes import ServiceProcess, free_port
 from tests.stack.services import TOKEN, Stack, start_stack
@@ -81,7 +81,7 @@ def acting_at(frames: list[np.ndarray], at: int, action: Callable[[], None]
 def assert_same_poses(got: TrackOutcome, expected: TrackOutcome) -> None:
     _, a, ra = got.collector.records()
     _, b, rb = expected.collector.records()
-    assert [r.frame for r in ra] == [r.frame for r in rb] == list(range(FRAMES))
+    assert [r["frame"] for r in ra] == [r["frame"] for r in rb] == list(range(FRAMES))
     for pa, pb in zip(a, b, strict=True):
         assert np.linalg.norm(pa.position - pb.position) < 1e-6
         assert np.abs(pa.rotation - pb.rotation).max() < 1e-9

@@ -35,10 +35,10 @@ import numpy as np
 import pytest
 import redis
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.v1 import common_pb2, tracking_pb2
+from services.common import wire
 from services.common.grpc_server import MAX_MESSAGE_BYTES
 from services.common.maps import MapStore
 from tests.conftest import y_mesh, y_tree

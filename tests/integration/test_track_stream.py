@@ -21,7 +21,6 @@ import grpc
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.io.case import read_camera, read_scope
 from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting, write_optics
 from breathvl.io.tum import read_tum
@@ -29,7 +28,8 @@ from breathvl.io.video import read_frames, write_video
 from breathvl.tracking.run import TrackOptions, track_case
 from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import FrameState, FrameStatus
-from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from tests.stack.services import TOKEN, Stack, running_stack
 
 pytestmark = pytest.mark.slow
@@ -244,7 +244,7 @@ def _collect_until(seen: queue.Queue, stop: threading.Event | None = None,
 
 
 def _propose_once(stack: Stack, case_dir: Path, frame: np.ndarray) -> None:
-    from breathvl.v1 import semantic_pb2, semantic_pb2_grpc
+    from breathvl_wire.v1 import semantic_pb2, semantic_pb2_grpc
 
     k, _ = read_camera(case_dir / "camera.json")
     with grpc.insecure_channel(f"127.0.0.1:{stack.ports['vlm']}") as ch:
@@ -351,7 +351,7 @@ def test_a_real_scopes_optics_give_the_poses_of_breathvl_track(
     """The frames as recorded (PNG) and camera.json's optics in OpenSession: the
     gateway crops, the services apply the field of view and the vignetting, and the
     poses and costs are ``breathvl track``'s on the same case folder."""
-    from breathvl.v1 import semantic_pb2, semantic_pb2_grpc
+    from breathvl_wire.v1 import semantic_pb2, semantic_pb2_grpc
     from services.gateway.stages import WorkingFrames, scope_optics_fields
 
     recorded = list(read_frames(scope_case / "video.mp4"))

@@ -25,10 +25,10 @@ import grpc
 import httpx
 import numpy as np
 import pytest
-from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
 
 from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
+from breathvl_client.grpc_track import TrackConfig, TrackOutcome, TrackStream
 from tests.stack.processes import ServiceProcess, free_port
 from tests.stack.services import TOKEN, Stack, running_stack
 
@@ -165,13 +165,13 @@ def test_the_browser_follows_a_live_session_on_another_replica(
     out = result["out"]
     assert out.error is None, out.error
     _, _, recs = out.collector.records()
-    assert [r.frame for r in recs] == list(range(FRAMES))
+    assert [r["frame"] for r in recs] == list(range(FRAMES))
     assert b.find_element(By.ID, "state").text == "closed"
     # the counter grew with the stream and ended at the last frame
     assert seen == sorted(seen) and len(set(seen)) >= 5, seen
     assert b.find_element(By.ID, "frame-index").text == str(FRAMES - 1)
     assert b.find_element(By.ID, "frames-tracked").text == str(FRAMES)
-    assert b.find_element(By.ID, "branch").text == (recs[-1].branch or "\u2013")
+    assert b.find_element(By.ID, "branch").text == (recs[-1]["branch"] or "\u2013")
     assert b.find_element(By.ID, "session-id").text == out.collector.statuses[0]["session_id"]
     # the last pose's virtual view is always rendered; frames came as thumbnails
     WebDriverWait(b, 15, 0.1).until(

@@ -9,7 +9,7 @@ from typing import Any
 import grpc
 import pytest
 
-from breathvl.v1 import tracking_pb2_grpc
+from breathvl_wire.v1 import tracking_pb2_grpc
 
 
 @pytest.fixture

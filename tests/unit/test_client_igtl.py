@@ -16,11 +16,11 @@ import grpc
 import numpy as np
 import pyigtl
 import pytest
+
+from breathvl.geometry import LPS_TO_RAS, points_to_ras, to_ras
 from breathvl_client.errors import UsageError
 from breathvl_client.grpc_track import TrackConfig, TrackStream
 from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
-
-from breathvl.geometry import LPS_TO_RAS, points_to_ras, to_ras
 from tests.unit.test_client_track import TOKEN, EchoTracker, camera, echo_pose, frames
 
 

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import httpx
 import pytest
+
+from breathvl.io.recording import RecordingInfo, write_recording_info
 from breathvl_client import cli
 from breathvl_client.errors import ServerError
 from breathvl_client.rest import RestClient
-
-from breathvl.io.recording import RecordingInfo, write_recording_info
 
 REPO = Path(__file__).resolve().parents[2]
 RID = "ab" * 16

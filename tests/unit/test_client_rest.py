@@ -10,7 +10,8 @@ from typing import Any
 
 import httpx
 import pytest
-from breathvl_client import cli
+
+from breathvl_client import cli, commands
 from breathvl_client.connection import Tls, resolve_token, rest_base_url
 from breathvl_client.errors import ApiError, ServerError, UsageError
 from breathvl_client.rest import RestClient, error_message, safe_result_name
@@ -200,7 +201,7 @@ def test_wait_job_gives_up_after_its_timeout(api: FakeApi) -> None:
 # -- the commands --------------------------------------------------------------------
 @pytest.fixture
 def cli_api(api: FakeApi, monkeypatch: pytest.MonkeyPatch) -> FakeApi:
-    monkeypatch.setattr(cli, "_rest", lambda args: api.client())
+    monkeypatch.setattr(commands, "_rest", lambda args: api.client())
     return api
 
 

@@ -1,7 +1,7 @@
 """breathvl-client's Track loop against a fake in-process gRPC Tracker server.
 
 The fake (``EchoTracker``) decodes every frame with the gateway's own decoder
-(``breathvl.wire.decode_image``), answers ``ready``, then one PoseUpdate per
+(``services.common.wire.decode_image``), answers ``ready``, then one PoseUpdate per
 frame whose position is (index, 2·index, 3) mm and whose orientation is a known
 rotation, optionally a SemanticProposal before chosen frames, FrameErrors for
 chosen frames, or a gRPC error status.
@@ -21,18 +21,18 @@ import cv2
 import grpc
 import numpy as np
 import pytest
-from breathvl_client import cli
-from breathvl_client.grpc_track import TrackConfig, TrackStream
-from breathvl_client.results import TrackCollector
 from scipy.spatial.transform import Rotation
 
-from breathvl import wire
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import FrameEstimate, read_jsonl, write_camera
 from breathvl.io.tum import read_tum
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.tracking.quality import TrackingQuality, TrackingState
-from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from breathvl_client import cli
+from breathvl_client.grpc_track import TrackConfig, TrackStream
+from breathvl_client.results import TrackCollector
+from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 
 TOKEN = "test-token-0123456789"
 W, H = 32, 24
@@ -245,8 +245,8 @@ def test_proposal_is_attached_to_the_pose_that_follows_it(tracker_server: Any) -
     cfg = TrackConfig(patient_id="P", camera=camera(), fps=10.0, image_format="raw", fast=True)
     out = run_stream(tracker_server(server), cfg, frames(4))
     recs = out.collector.frames
-    assert [r.proposal is not None for r in recs] == [False, False, True, False]
-    assert recs[2].proposal == proposal_for(2).to_dict()
+    assert [r["proposal"] is not None for r in recs] == [False, False, True, False]
+    assert recs[2]["proposal"] == proposal_for(2).to_dict()
     assert out.collector.proposals == 1
 
 
@@ -406,9 +406,9 @@ def test_result_is_in_frame_order_when_a_drop_is_answered_before_earlier_poses()
     for k in (2, 3, 5):
         c.add(pose_response(k))
     ts, poses, recs = c.records()
-    assert [r.frame for r in recs] == [1, 2, 3, 4, 5]
+    assert [r["frame"] for r in recs] == [1, 2, 3, 4, 5]
     assert ts == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
-    assert recs[3].status == "held:frame-dropped"
+    assert recs[3]["status"] == "held:frame-dropped"
     np.testing.assert_allclose(poses[3].position, echo_pose(3).position)
     assert c.dropped == 2 and c.rejected == 0
 

@@ -11,14 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Pose
 from breathvl.tracking.quality import TrackingQuality, TrackingState
 from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import OK
 from breathvl.tracking.tracker import FrameUpdate, initial_pose
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.v1 import common_pb2, tracking_pb2
+from services.common import wire
 from services.gateway.session import Downstream, InvalidSession, open_session
 from services.gateway.settings import GatewaySettings
 from services.gateway.track import pose_update

@@ -6,6 +6,12 @@ inside a function nor under ``TYPE_CHECKING``. Within the library, modules form 
 import cycle (a cycle means two modules are one concept split in two, or one of
 them holds something that belongs lower down).
 
+The wire package (``breathvl_wire``, protos/python) is the bottom unit: it imports
+nothing first-party. The client (``breathvl_client``) installs alone, so it imports
+nothing first-party but the wire package. Protobuf belongs to the services and the
+client: the library imports no protobuf and no gRPC, and of the wire package only
+its modules that import neither (:data:`WIRE_WITHOUT_PROTOBUF`).
+
 The imports are read with ``ast`` from the source files, so the test needs
 nothing to be importable and sees function-level imports too.
 """
@@ -23,8 +29,8 @@ ROOT = Path(__file__).resolve().parents[2]
 # Bottom to top. A unit is a package (or module) name; a module belongs to the
 # unit that is the longest prefix of its dotted name.
 LAYERS: list[tuple[str, list[str]]] = [
-    ("base", ["breathvl", "breathvl.geometry", "breathvl.errors", "breathvl.progress",
-              "breathvl.v1"]),
+    ("wire contract", ["breathvl_wire"]),
+    ("base", ["breathvl", "breathvl.geometry", "breathvl.errors", "breathvl.progress"]),
     ("files", ["breathvl.io"]),
     ("airway map", ["breathvl.airway"]),
     ("simulator", ["breathvl.sim"]),
@@ -32,8 +38,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("perception", ["breathvl.perception"]),
     ("registration and semantic loop", ["breathvl.registration", "breathvl.semantic"]),
     ("tracking", ["breathvl.tracking"]),
-    ("harnesses and the wire", ["breathvl.evaluation", "breathvl.vqa", "breathvl.training",
-                                "breathvl.wire"]),
+    ("harnesses", ["breathvl.evaluation", "breathvl.vqa", "breathvl.training"]),
     ("command line", ["breathvl.cli"]),
     ("services' common code", ["services", "services.common"]),
     ("services", ["services.perception", "services.registration", "services.vlm",
@@ -42,12 +47,17 @@ LAYERS: list[tuple[str, list[str]]] = [
 ]
 
 SOURCES = [  # (folder, dotted prefix of the modules in it)
+    (ROOT / "protos" / "python" / "breathvl_wire", "breathvl_wire"),
     (ROOT / "breathvl", "breathvl"),
     (ROOT / "services", "services"),
     (ROOT / "clients" / "python" / "breathvl_client", "breathvl_client"),
 ]
-GENERATED = ("breathvl.v1",)
-FIRST_PARTY = ("breathvl", "services", "breathvl_client")
+GENERATED = ("breathvl_wire.v1",)
+FIRST_PARTY = ("breathvl", "services", "breathvl_client", "breathvl_wire")
+WIRE_WITHOUT_PROTOBUF = ("breathvl_wire", "breathvl_wire.records")
+"""The modules of the wire package that import neither protobuf nor numpy (the
+standard library only): the library may use them."""
+PROTOBUF = ("google.protobuf", "grpc", "grpc_tools", "grpc_health", "grpc_reflection")
 
 
 def _layer_of() -> dict[str, int]:
@@ -84,6 +94,12 @@ def imports_of(module: str, path: Path, known: set[str]) -> set[str]:
     ``from package import name`` counts as an import of ``package.name`` when that
     is a module, else of ``package``.
     """
+    return {m for m in all_imports(module, path, known) if m.split(".")[0] in FIRST_PARTY}
+
+
+def all_imports(module: str, path: Path, known: set[str]) -> set[str]:
+    """Every module ``module`` imports anywhere in its file, first-party or not (as
+    :func:`imports_of`)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found: set[str] = set()
@@ -99,7 +115,7 @@ def imports_of(module: str, path: Path, known: set[str]) -> set[str]:
             for alias in node.names:
                 sub = f"{target}.{alias.name}"
                 found.add(sub if sub in known else target)
-    return {m for m in found if m.split(".")[0] in FIRST_PARTY}
+    return found
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -117,7 +133,7 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
         assert src is not None, f"{module} is in no layer: add it to LAYERS"
         for target in sorted(targets):
             dst = unit_of(target)
-            if dst is None or target.startswith(GENERATED) and dst == "breathvl.v1":
+            if dst is None:
                 continue
             if dst == src or (layers[dst] < layers[src]):
                 continue
@@ -179,7 +195,42 @@ def test_no_import_goes_up_or_sideways() -> None:
     assert not problems, "imports against the layers:\n" + "\n".join(problems)
 
 
-@pytest.mark.parametrize("prefix", ["breathvl", "services", "breathvl_client"])
+def _is(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+def test_the_wire_package_imports_nothing_first_party() -> None:
+    bad = [f"{m} imports {t}" for m, targets in import_graph().items()
+           if m.startswith("breathvl_wire") for t in targets if not _is(t, ("breathvl_wire",))]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_client_imports_only_the_wire_package() -> None:
+    bad = [f"{m} imports {t}" for m, targets in import_graph().items()
+           if m.startswith("breathvl_client") for t in targets
+           if not _is(t, ("breathvl_wire", "breathvl_client"))]
+    assert not bad, "the client installs alone:\n" + "\n".join(bad)
+
+
+def test_the_library_imports_no_protobuf() -> None:
+    modules = dict(iter_modules())
+    known = set(modules)
+    bad = []
+    for name, path in modules.items():
+        targets = all_imports(name, path, known)
+        if name in WIRE_WITHOUT_PROTOBUF:
+            bad += [f"{name} imports {t}" for t in targets
+                    if t.split(".")[0] in ("numpy", *FIRST_PARTY, *PROTOBUF)
+                    and t not in WIRE_WITHOUT_PROTOBUF]
+        if name.startswith("breathvl.") or name == "breathvl":
+            bad += [f"{name} imports {t}" for t in targets
+                    if _is(t, PROTOBUF) or (_is(t, ("breathvl_wire",))
+                                            and t not in WIRE_WITHOUT_PROTOBUF)]
+    assert not bad, "protobuf belongs to the services and the client:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("prefix", ["breathvl", "services", "breathvl_client",
+                                    "breathvl_wire"])
 def test_no_import_cycle(prefix: str) -> None:
     cycles = import_cycles(import_graph(), prefix)
     assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)

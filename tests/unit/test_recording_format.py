@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.io.case import read_camera, write_camera
@@ -26,7 +25,6 @@ from breathvl.io.recording import (
     frame_record,
     is_recording_id,
     iter_frame_records,
-    read_frames_bin,
     read_recorded_poses,
     read_recording_info,
     write_recording_info,
@@ -34,8 +32,9 @@ from breathvl.io.recording import (
 )
 from breathvl.io.tum import TUM_HEADER
 from breathvl.io.video import read_frames
-from breathvl.v1 import tracking_pb2
-from services.gateway.recordings import Recording, RecordingQuota, effective_info
+from breathvl_wire.v1 import tracking_pb2
+from services.common import wire
+from services.gateway.recordings import Recording, RecordingQuota, effective_info, read_frames_bin
 
 K = Intrinsics(fx=40.0, fy=40.0, cx=16.0, cy=12.0, width=32, height=24)
 
@@ -187,7 +186,8 @@ def test_a_recording_whose_gateway_died_reads_as_interrupted_and_gets_its_video(
     got = effective_info(folder, stale_after_s=-1)
     assert got.state == "interrupted" and got.frames == 3
     k, _ = read_camera(folder / "camera.json")
-    n = write_recording_video(folder, lambda f, w, h: wire.decode_image(f.image, w, h))
+    n = write_recording_video(
+        folder, lambda r, w, h: wire.decode_image(tracking_pb2.Frame.FromString(r).image, w, h))
     assert n == 3 and k.width == 32
 
 

@@ -22,7 +22,7 @@ import redis
 from fastapi.testclient import TestClient
 
 from breathvl.geometry import Intrinsics
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.v1 import common_pb2, tracking_pb2
 from services.gateway.rest import create_app
 from services.gateway.settings import GatewaySettings
 from services.gateway.viewer.auth import COOKIE_NAME

@@ -1,5 +1,5 @@
-"""Library <-> wire conversions (``breathvl.wire``, shared by the services and the
-client), each tested both ways, and the checks on what comes off the wire."""
+"""Library <-> wire conversions (``services.common.wire``, the services' boundary on
+``breathvl_wire``), each tested both ways, and the checks on what comes off the wire."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
@@ -17,7 +16,8 @@ from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.tracking.quality import TrackingQuality, TrackingState
 from breathvl.tracking.start import StartHint
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.v1 import common_pb2, tracking_pb2
+from services.common import wire
 from tests.protos import camera_proto
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from breathvl import wire
 from breathvl.geometry import Pose
-from breathvl.v1 import common_pb2
+from breathvl_wire.v1 import common_pb2
+from services.common import wire
 
 
 def test_the_rotation_matrix_round_trips_bit_for_bit() -> None:

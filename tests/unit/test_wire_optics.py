@@ -1,4 +1,4 @@
-"""A real scope's optics on the wire (``ScopeOptics`` in common.proto, breathvl.wire):
+"""A real scope's optics on the wire (``ScopeOptics`` in common.proto, services.common.wire):
 each kind of field of view and the vignetting round trip, every malformed field is
 refused by name, and a recorded frame is cropped (and reduced) on decoding as the
 library crops it."""
@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.io.case import read_scope, write_scope
 from breathvl.io.optics import FieldOfView, ScopeOptics, Vignetting
 from breathvl.perception.working import reduce_frame
-from breathvl.v1 import common_pb2 as pb
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import common_pb2 as pb
+from breathvl_wire.v1 import tracking_pb2
+from services.common import wire
 from tests.protos import camera_proto
 
 W, H = 40, 30

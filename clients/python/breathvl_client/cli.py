@@ -1,4 +1,5 @@
-"""The ``breathvl-client`` command: argument parsing and output, nothing else.
+"""The ``breathvl-client`` command: argument parsing (what each command does is
+:mod:`breathvl_client.commands`).
 
 ::
 
@@ -23,16 +24,29 @@ transport failures.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
-from collections.abc import Iterator, Sequence
-from itertools import chain, islice
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from breathvl_client import __version__
-from breathvl_client.errors import ClientError, UsageError
+from breathvl_client.commands import (
+    cmd_jobs_fetch,
+    cmd_jobs_status,
+    cmd_jobs_submit,
+    cmd_jobs_wait,
+    cmd_patients_delete,
+    cmd_patients_list,
+    cmd_patients_show,
+    cmd_patients_upload,
+    cmd_recordings_delete,
+    cmd_recordings_fetch,
+    cmd_recordings_list,
+    cmd_replay,
+    cmd_track,
+)
+from breathvl_client.errors import ClientError
 
 PATIENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 METHODS = ("navigator", "breath-vl", "fam", "depth-reg", "breath-vl-depth", "semantic-only")
@@ -248,359 +262,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# -- connection --------------------------------------------------------------------
-def _tls(args: argparse.Namespace) -> Any:
-    from breathvl_client.connection import Tls
-
-    return Tls.from_options(bool(args.tls), args.tls_ca)
-
-
-def _rest(args: argparse.Namespace) -> Any:
-    from breathvl_client.connection import (
-        default_rest,
-        resolve_token,
-        rest_base_url,
-        rest_verify,
-    )
-    from breathvl_client.rest import RestClient
-
-    tls = _tls(args)
-    return RestClient(rest_base_url(args.rest or default_rest(), tls),
-                      resolve_token(args.token), verify=rest_verify(tls))
-
-
-def _print(args: argparse.Namespace, body: Any, text: str | None = None) -> None:
-    if args.json or text is None:
-        print(json.dumps(body, indent=2))
-    else:
-        print(text)
-
-
-# -- patients ----------------------------------------------------------------------
-def cmd_patients_upload(args: argparse.Namespace) -> int:
-    if args.blob is None and (args.mesh is None or args.centerline is None):
-        raise UsageError("patients upload needs --mesh and --centerline, or --blob")
-    if args.blob is not None and (args.mesh is not None or args.centerline is not None):
-        raise UsageError("patients upload takes --blob or --mesh + --centerline, not both")
-    with _rest(args) as api:
-        info = api.upload_map(args.patient, args.mesh, args.centerline, args.blob)
-    version = info.get("version") if isinstance(info, dict) else None
-    _print(args, info, f"patient {args.patient}: map version {version} stored")
-    return 0
-
-
-def _patient_rows(body: Any) -> list[Any]:
-    if isinstance(body, dict):
-        for key in ("patients", "items"):
-            if isinstance(body.get(key), list):
-                return list(body[key])
-    return list(body) if isinstance(body, list) else []
-
-
-def cmd_patients_list(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        body = api.list_patients()
-    rows = _patient_rows(body)
-    lines = []
-    for r in rows:
-        if isinstance(r, dict):
-            pid = r.get("patient_id", "?")
-            extra = {k: v for k, v in r.items() if k in ("version", "versions", "branches")}
-            lines.append(f"{pid}  " + "  ".join(f"{k} {v}" for k, v in extra.items()))
-        else:
-            lines.append(str(r))
-    _print(args, body, "\n".join(lines) if lines else "no patients")
-    return 0
-
-
-def cmd_patients_show(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        _print(args, api.get_patient(args.patient))
-    return 0
-
-
-def cmd_patients_delete(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        body = api.delete_patient(args.patient)
-    _print(args, body, f"patient {args.patient}: deleted")
-    return 0
-
-
-# -- track -------------------------------------------------------------------------
-def _frames(video: Path, width: int, height: int, limit: int | None,
-            crop: tuple[int, int, int, int] | None = None) -> Iterator[Any]:
-    """The video's frames, after checking the first against the camera's size (with
-    a real scope's ``crop``: that it contains the crop; the frames go as recorded)."""
-    from breathvl.io.video import read_frames
-
-    it = read_frames(video)
-    first = next(it, None)
-    if first is None:
-        raise UsageError(f"{video} has no frames")
-    h, w = first.shape[:2]
-    if crop is not None:
-        x, y, cw, ch = crop
-        if x + cw > w or y + ch > h:
-            raise UsageError(f"{video} has {w}x{h} frames, which do not contain the "
-                             f"camera's optics crop {list(crop)} (x, y, width, height)")
-    elif (w, h) != (width, height):
-        raise UsageError(f"{video} has {w}x{h} frames but the camera says {width}x{height}")
-    frames = chain([first], it)
-    return islice(frames, limit) if limit is not None else frames
-
-
-def cmd_track(args: argparse.Namespace) -> int:
-    from breathvl.io.case import read_scope
-    from breathvl.io.video import count_frames
-    from breathvl_client.connection import (
-        auth_metadata,
-        default_gateway,
-        grpc_channel,
-        resolve_token,
-    )
-    from breathvl_client.grpc_track import TrackConfig, TrackStream
-    from breathvl_client.progress import TrackBar
-    from breathvl_client.results import write_track_result
-
-    if args.start_depth is not None and args.start_branch is None:
-        raise UsageError("--start-depth needs --start-branch")
-    intrinsics, fps, optics = read_scope(args.camera)  # a real scope's optics are sent
-    token = resolve_token(args.token)
-    tls = _tls(args)
-    target = args.gateway or default_gateway()
-    cfg = TrackConfig(patient_id=args.patient, camera=intrinsics, fps=fps, method=args.method,
-                      map_version=args.map_version, schedule=args.schedule,
-                      image_format=args.image_format, fast=args.fast,
-                      max_pending_frames=args.max_pending, start_branch=args.start_branch,
-                      start_depth=args.start_depth or 0.0, resume=args.resume,
-                      resume_timeout_s=args.resume_timeout, record=args.record,
-                      optics=optics)
-    igtl = None
-    if args.igtl is not None:
-        from breathvl_client.igtl import IgtlPoses, IgtlSender, parse_igtl_target
-
-        host, port = parse_igtl_target(args.igtl)
-        igtl = IgtlPoses(IgtlSender(host, port, warn=lambda m: print(m, file=sys.stderr)))
-        igtl.sender.wait_connected(2.0)  # the first poses go out when it is there at once
-    frames = _frames(args.video, intrinsics.width, intrinsics.height, args.frames,
-                     optics.crop if optics is not None else None)
-    total = count_frames(args.video)
-    if args.frames is not None:
-        total = min(total, args.frames) if total > 0 else args.frames
-    bar = TrackBar(total, desc=f"track {args.method}", enabled=not args.no_progress)
-    with grpc_channel(target, tls) as channel:
-        stream = TrackStream(channel, cfg, frames, auth_metadata(token), progress=bar,
-                             target=target, listener=igtl)
-        try:
-            outcome = stream.run()
-        finally:
-            bar.close()
-            igtl_stats = igtl.sender.close() if igtl is not None else None
-    c = outcome.collector
-    error = outcome.error
-    summary = c.summary(
-        outcome.wall_s, outcome.frames_sent, patient_id=args.patient, method=args.method,
-        schedule=args.schedule, fast=bool(args.fast), format=args.image_format,
-        fps_video=fps, gateway=target,
-        stream_error=None if error is None else {"code": error.code, "message": error.details},
-        resume={"reconnects": outcome.reconnects, "frames_retracked": outcome.frames_retracked,
-                "frames_lost": outcome.frames_lost},
-        igtl=None if igtl_stats is None else {"target": args.igtl, **vars(igtl_stats)},
-        recording_id=stream.recording_id, first_pose_s=outcome.first_pose_s)
-    if c.poses or c.statuses:
-        write_track_result(args.out, c, summary)
-    if error is not None:
-        raise error
-    timing = summary["timing_ms"]
-    stages = ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in timing.items()
-                       if v["p50"] is not None)
-    fps_txt = f"{summary['fps']:.1f}" if summary["fps"] is not None else "-"
-    if summary["fps_steady"] is not None:
-        fps_txt += f" ({summary['fps_steady']:.1f} after the first)"
-    print(f"{args.method} via {target}: {summary['frames']} of {summary['frames_sent']} "
-          f"frames tracked at {fps_txt} frames/s; {summary['frames_dropped']} dropped, "
-          f"{summary['frames_rejected']} rejected; {summary['proposals']} proposals, "
-          f"semantic init on {summary['semantic_valid']}")
-    if outcome.first_pose_s is not None:
-        print(f"first pose {outcome.first_pose_s:.2f} s after the open request")
-    if outcome.reconnects:
-        print(f"session resumed after {outcome.reconnects} reconnect(s): "
-              f"{outcome.frames_retracked} frames tracked again, {outcome.frames_lost} lost")
-    if igtl_stats is not None:
-        print(f"OpenIGTLink {args.igtl}: {igtl_stats.sent} poses sent, {igtl_stats.skipped} "
-              f"skipped while no server was there, {igtl_stats.disconnects} disconnects")
-    states = summary["tracking_states"]
-    if states is not None:
-        print("frames per tracking state: " + ", ".join(f"{k} {v}" for k, v in states.items()))
-    if stages:
-        print(f"latency ms p50/p95: {stages}")
-    if stream.recording_id:
-        print(f"recorded as {stream.recording_id} (recordings fetch {stream.recording_id} "
-              "--out DIR)")
-    print(f"result -> {args.out}")
-    return 0
-
-
-# -- jobs --------------------------------------------------------------------------
-def cmd_jobs_submit(args: argparse.Namespace) -> int:
-    patient, video, camera = args.patient, args.video, args.camera
-    method, version = args.method, args.map_version
-    if args.recording is not None:
-        if patient is not None or video is not None or camera is not None:
-            raise UsageError("jobs submit takes --recording or --patient/--video/--camera, "
-                             "not both")
-        from breathvl.io.recording import CAMERA_JSON, VIDEO_MP4
-        from breathvl_client.replay import read_recording
-
-        info = read_recording(args.recording)
-        video, camera = args.recording / VIDEO_MP4, args.recording / CAMERA_JSON
-        if not video.is_file():
-            raise UsageError(f"{video}: no such file (fetch the recording again: the "
-                             "gateway builds it)")
-        patient = info.patient_id
-        method = method or info.method
-        version = info.map_version if version is None else version
-    elif patient is None or video is None or camera is None:
-        raise UsageError("jobs submit needs --patient, --video and --camera, or --recording")
-    from breathvl.io.optics import read_optics
-
-    fov = read_optics(camera).fov  # a mask field of view goes with its image
-    fov_mask = fov.mask_file if fov is not None and fov.kind == "mask" else None
-    if fov_mask is not None and not fov_mask.is_file():
-        raise UsageError(f"{camera}: optics.fov names the mask image {fov_mask}, which "
-                         "does not exist")
-    with _rest(args) as api:
-        body = api.submit_job(patient, video, camera, args.poses_gt, args.labels, method,
-                              version, fov_mask=fov_mask)
-    job_id = body.get("job_id") if isinstance(body, dict) else None
-    if not job_id:
-        from breathvl_client.errors import ServerError
-
-        raise ServerError("the REST API accepted the job but returned no job_id")
-    _print(args, body, str(job_id))
-    return 0
-
-
-def _job_line(job: dict[str, Any]) -> str:
-    progress = job.get("progress") or {}
-    done, total = progress.get("frames_done"), progress.get("frames_total")
-    line = f"job {job.get('job_id')}: {job.get('status')}"
-    if done is not None:
-        line += f", {done}/{total if total else '?'} frames"
-    if job.get("error"):
-        line += f"; error: {job['error']}"
-    if job.get("results"):
-        line += f"; results: {', '.join(str(n) for n in job['results'])}"
-    return line
-
-
-def cmd_jobs_status(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        job = api.job(args.job_id)
-    _print(args, job, _job_line(job))
-    return 0
-
-
-def cmd_jobs_wait(args: argparse.Namespace) -> int:
-    from breathvl_client.progress import JobBar
-
-    bar = JobBar(f"job {args.job_id}", enabled=not args.no_progress)
-    try:
-        with _rest(args) as api:
-            job = api.wait_job(args.job_id, interval_s=args.interval, timeout_s=args.timeout,
-                               on_update=bar.update)
-    finally:
-        bar.close()
-    _print(args, job, _job_line(job))
-    if job.get("status") == "failed":
-        print(f"breathvl-client: error: job {args.job_id} failed: {job.get('error')}",
-              file=sys.stderr)
-        return 1
-    return 0
-
-
-def cmd_jobs_fetch(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        paths = api.fetch_results(args.job_id, args.out)
-    for p in paths:
-        print(p)
-    return 0
-
-
-# -- recordings --------------------------------------------------------------------
-def cmd_recordings_list(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        print(json.dumps(api.list_recordings(), indent=2))
-    return 0
-
-
-def cmd_recordings_fetch(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        paths = api.fetch_recording(args.recording_id, args.out)
-    for p in paths:
-        print(p)
-    return 0
-
-
-def cmd_recordings_delete(args: argparse.Namespace) -> int:
-    with _rest(args) as api:
-        body = api.delete_recording(args.recording_id)
-    _print(args, body, f"recording {args.recording_id}: deleted")
-    return 0
-
-
-def cmd_replay(args: argparse.Namespace) -> int:
-    from breathvl.io.recording import FRAMES_BIN, read_frames_bin
-    from breathvl_client.connection import (
-        auth_metadata,
-        default_gateway,
-        grpc_channel,
-        resolve_token,
-    )
-    from breathvl_client.grpc_track import TrackStream
-    from breathvl_client.progress import TrackBar
-    from breathvl_client.replay import compare_poses, read_recording, replay_config
-    from breathvl_client.results import write_track_result
-
-    folder: Path = args.recording
-    info = read_recording(folder)
-    cfg = replay_config(folder, info, args.max_pending)
-    out = args.out if args.out is not None else folder / "replay"
-    token = resolve_token(args.token)
-    tls = _tls(args)
-    target = args.gateway or default_gateway()
-    bar = TrackBar(info.frames, desc=f"replay {info.method}", enabled=not args.no_progress)
-    with grpc_channel(target, tls) as channel:
-        stream = TrackStream(channel, cfg, read_frames_bin(folder / FRAMES_BIN),
-                             auth_metadata(token), progress=bar, target=target)
-        try:
-            outcome = stream.run()
-        finally:
-            bar.close()
-    c = outcome.collector
-    diff = compare_poses(folder, [f.frame for f in c.frames], c.poses)
-    error = outcome.error
-    summary = c.summary(
-        outcome.wall_s, outcome.frames_sent, patient_id=info.patient_id, method=info.method,
-        schedule=info.schedule, fast=True, gateway=target, replay_of=info.recording_id,
-        pose_difference=diff.to_dict(),
-        stream_error=None if error is None else {"code": error.code, "message": error.details})
-    if c.poses or c.statuses:
-        write_track_result(out, c, summary)
-    if error is not None:
-        raise error
-    print(f"replay of {info.recording_id} via {target}: {summary['frames']} of "
-          f"{summary['frames_sent']} frames tracked")
-    if diff.position_mm is None or diff.rotation_deg is None:
-        print("no frame to compare with the recording's poses")
-    else:
-        print(f"largest pose difference to the recording over {diff.frames} frames: "
-              f"{diff.position_mm:.3g} mm, {diff.rotation_deg:.3g} deg"
-              + (f" ({diff.missing} recorded frames without a pose)" if diff.missing else ""))
-    print(f"result -> {out}")
-    return 0
-
-
 # -- entry point -------------------------------------------------------------------
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -616,13 +277,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"breathvl-client: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except Exception as e:  # library errors with a user message (unreadable camera.json...)
-        from breathvl.errors import BreathVLError
-
-        if isinstance(e, BreathVLError):
-            print(f"breathvl-client: error: {e}", file=sys.stderr)
-            return 2
-        raise
 
 
 if __name__ == "__main__":

@@ -36,13 +36,12 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl.geometry import Intrinsics
-from breathvl.io.optics import ScopeOptics
-from breathvl.tracking.start import StartHint
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
-from breathvl.wire import encode_image, intrinsics_to_proto, optics_to_proto, start_to_proto
 from breathvl_client.errors import ClientError, TrackStreamError
 from breathvl_client.results import TrackCollector
+from breathvl_client.video import encode_image
+from breathvl_wire.camera import CameraLike, camera_to_proto
+from breathvl_wire.tracking import branch_start_to_proto
+from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
 
 SCHEDULES = ("live", "replay")
 RESUMABLE_CODES = frozenset({"UNAVAILABLE"})
@@ -56,8 +55,10 @@ class TrackConfig:
 
     Attributes:
         patient_id: whose airway map (``^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$``).
-        camera: the scope's intrinsics; width and height are the frames' size (px),
-            with ``optics.crop`` the crop's.
+        camera: the scope's intrinsics (anything with ``fx``, ``fy``, ``cx``, ``cy``,
+            ``width``, ``height``, ``distortion``: a
+            :class:`breathvl_wire.camera.Camera`); width and height are the frames'
+            size (px), with ``optics.crop`` the crop's.
         fps: the video's frame rate (frames/s, > 0); also sets the timestamps.
         method: tracking method name (``navigator``, the default; ``breath-vl``,
             ``fam``, ...).
@@ -75,16 +76,16 @@ class TrackConfig:
         resume_timeout_s: give up resuming after this long without success (s).
         resume_buffer: the last frames kept (encoded) to send again after a resume.
         record: ask the gateway to record the session (``options.record``).
-        optics: a real scope's optics (camera.json's ``optics`` block,
-            :func:`breathvl.io.case.read_scope`), sent in ``OpenSession.optics``; the
-            frames go as recorded (the gateway crops them).
+        optics: a real scope's optics as sent in ``OpenSession.optics``
+            (camera.json's ``optics`` block, :func:`breathvl_client.scope.read_scope`);
+            the frames go as recorded (the gateway crops them).
         open_session: the ``OpenSession`` to send as it is instead of one built from
             these fields (a replay sends the recorded one); the fields above still
             pace the stream.
     """
 
     patient_id: str
-    camera: Intrinsics
+    camera: CameraLike
     fps: float
     method: str = "navigator"
     map_version: int = 0
@@ -100,7 +101,7 @@ class TrackConfig:
     resume_timeout_s: float = 60.0
     resume_buffer: int = 256
     record: bool = False
-    optics: ScopeOptics | None = None
+    optics: common_pb2.ScopeOptics | None = None
     open_session: tracking_pb2.OpenSession | None = None
 
     def __post_init__(self) -> None:
@@ -158,18 +159,16 @@ def open_request(cfg: TrackConfig, resume_session_id: str | None = None
         msg.CopyFrom(cfg.open_session)
         msg.resume_session_id = resume_session_id or ""
         return tracking_pb2.TrackRequest(open=msg)
-    start = None if cfg.start_branch is None else start_to_proto(
-        StartHint(branch=cfg.start_branch, insertion_depth=cfg.start_depth))
+    start = None if cfg.start_branch is None else branch_start_to_proto(
+        cfg.start_branch, cfg.start_depth)
     return tracking_pb2.TrackRequest(open=tracking_pb2.OpenSession(
         patient_id=cfg.patient_id, map_version=cfg.map_version,
-        camera=intrinsics_to_proto(cfg.camera), fps=cfg.fps, method=cfg.method,
+        camera=camera_to_proto(cfg.camera), fps=cfg.fps, method=cfg.method,
         options=tracking_pb2.SessionOptions(semantic_schedule=cfg.schedule,
                                             max_pending_frames=cfg.max_pending_frames,
                                             backpressure="wait" if cfg.fast else "drop",
                                             record=cfg.record),
-        start=start, resume_session_id=resume_session_id or "",
-        optics=None if cfg.optics is None else optics_to_proto(cfg.optics, cfg.camera.width,
-                                                               cfg.camera.height)))
+        start=start, resume_session_id=resume_session_id or "", optics=cfg.optics))
 
 
 @dataclass

@@ -6,7 +6,7 @@ maintained Python OpenIGTLink library):
 
 - ``TRANSFORM``, device name ``Scope``: the 4×4 camera-to-patient transform, mm, in
   **RAS** (Slicer's scene frame): a pose on an LPS map is flipped
-  (:func:`breathvl.geometry.to_ras`), a RAS map's is sent as it is. The camera frame
+  (:func:`to_ras`), a RAS map's is sent as it is. The camera frame
   is OpenCV's (x right, y down, z forward along the scope's view).
 - ``STRING``, device name ``Branch``:
   ``branch=<name>;insertion_depth=<0..1>;tracking_state=<state>;frame=<index>``
@@ -28,12 +28,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import pyigtl
+from numpy.typing import NDArray
 
-from breathvl.geometry import to_ras
-from breathvl.v1 import tracking_pb2
-from breathvl.wire import pose_from_proto
 from breathvl_client.errors import UsageError
+from breathvl_wire.poses import pose_from_proto
+from breathvl_wire.v1 import tracking_pb2
 
 IGTL_PORT = 18944
 """3D Slicer's OpenIGTLinkIF listens here by default."""
@@ -41,6 +42,24 @@ TRANSFORM_DEVICE = "Scope"
 STRING_DEVICE = "Branch"
 MAX_QUEUED = 64
 """Messages waiting for the socket at most (a slow server: the oldest go first)."""
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+"""The 4×4 change of patient frame from LPS (DICOM, ITK) to RAS (3D Slicer's scene)
+and back: x and y flip."""
+
+
+def to_ras(matrix: NDArray[np.float64], orientation: str | None) -> NDArray[np.float64]:
+    """A (4, 4) transform into the patient frame ``orientation`` ("RAS" or "LPS") as a
+    transform into RAS: ``LPS_TO_RAS @ matrix`` for LPS, unchanged for RAS.
+    ValueError for another or an unknown orientation (guessing would mirror it)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"a transform is 4x4, got {m.shape}")
+    if orientation == "RAS":
+        return m.copy()
+    if orientation == "LPS":
+        return np.asarray(LPS_TO_RAS @ m, dtype=np.float64)
+    raise ValueError(f"the map's patient frame is {orientation!r}: RAS or LPS is needed to "
+                     "convert to RAS (set 'orientation' in its centerline.json)")
 
 
 def parse_igtl_target(text: str) -> tuple[str, int]:

@@ -1,4 +1,4 @@
-"""Replaying a recording (:mod:`breathvl.io.recording`) through the ``Track`` stream.
+"""Replaying a recording (:mod:`breathvl_client.recording`) through the ``Track`` stream.
 
 The recorded frames (``frames.bin``, as the client sent them) go out as they are,
 with their own indices and timestamps, as fast as the gateway answers
@@ -17,17 +17,12 @@ from typing import Any
 import numpy as np
 from google.protobuf import json_format
 
-from breathvl.geometry import Pose
-from breathvl.io.case import read_scope
-from breathvl.io.recording import (
-    CAMERA_JSON,
-    RecordingInfo,
-    read_recorded_poses,
-    read_recording_info,
-)
-from breathvl.v1 import tracking_pb2
 from breathvl_client.errors import UsageError
 from breathvl_client.grpc_track import TrackConfig
+from breathvl_client.recording import CAMERA_JSON, RecordingInfo, read_recorded_poses
+from breathvl_client.scope import read_scope
+from breathvl_wire.poses import WirePose
+from breathvl_wire.v1 import tracking_pb2
 
 
 def replay_config(folder: Path, info: RecordingInfo, max_pending_frames: int = 4
@@ -44,17 +39,11 @@ def replay_config(folder: Path, info: RecordingInfo, max_pending_frames: int = 4
     opened.options.record = False
     opened.options.backpressure = "wait"
     opened.options.max_pending_frames = max_pending_frames
-    camera, fps, _ = read_scope(folder / CAMERA_JSON)  # the optics travel in `opened`
-    return TrackConfig(patient_id=info.patient_id, camera=camera, fps=fps,
+    scope = read_scope(folder / CAMERA_JSON)  # the optics travel in `opened`
+    return TrackConfig(patient_id=info.patient_id, camera=scope.camera, fps=scope.fps,
                        method=info.method, map_version=info.map_version,
                        schedule=info.schedule, fast=True,
                        max_pending_frames=max_pending_frames, open_session=opened)
-
-
-def read_recording(folder: Path) -> RecordingInfo:
-    if not folder.is_dir():
-        raise UsageError(f"{folder}: no such recording folder")
-    return read_recording_info(folder)
 
 
 @dataclass(frozen=True)
@@ -76,14 +65,14 @@ class PoseDifference:
         return dict(self.__dict__)
 
 
-def compare_poses(folder: Path, frames: list[int], poses: list[Pose]) -> PoseDifference:
+def compare_poses(folder: Path, frames: list[int], poses: list[WirePose]) -> PoseDifference:
     recorded = read_recorded_poses(folder)
     got = dict(zip(frames, poses, strict=True))
     common = sorted(set(recorded) & set(got))
     if not common:
         return PoseDifference(0, len(recorded), None, None)
-    dp = max(float(np.linalg.norm(got[k].position - recorded[k][1].position)) for k in common)
-    cosines = [(np.trace(got[k].rotation.T @ recorded[k][1].rotation) - 1.0) / 2.0
+    dp = max(float(np.linalg.norm(got[k].position - recorded[k].position)) for k in common)
+    cosines = [(np.trace(got[k].rotation.T @ recorded[k].rotation) - 1.0) / 2.0
                for k in common]
     dr = max(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))) for c in cosines)
     return PoseDifference(len(common), len(set(recorded) - set(got)), dp, dr)

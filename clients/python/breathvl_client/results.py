@@ -4,9 +4,9 @@
 keeps what ``breathvl track`` would have written for the same frames:
 
 * ``poses.tum``: one camera-to-CT pose (mm, s) per tracked frame, in frame order;
-* ``frames.jsonl``: one :class:`~breathvl.io.case.FrameEstimate` per tracked frame
-  (``t``, ``frame``, ``branch``, ``insertion_depth``, ``landmarks``,
-  ``semantic_valid``, ``status``, ``cost``, ``timing_ms`` = the PoseUpdate's
+* ``frames.jsonl``: one record per tracked frame (:mod:`breathvl_wire.records`, as
+  ``breathvl track`` writes it: ``t``, ``frame``, ``branch``, ``insertion_depth``,
+  ``landmarks``, ``semantic_valid``, ``status``, ``cost``, ``timing_ms`` = the PoseUpdate's
   ``latency_ms`` per stage, the ``proposal`` that arrived just before the pose,
   as ``SemanticProposal.to_dict()``, and ``tracking_state``, ``confidence``,
   ``position_spread_mm``, null when the method does not estimate them);
@@ -23,30 +23,35 @@ As the navigation UI would, the result holds the previous frame's pose for it:
 its record has the status ``held:<code>`` (``held:frame-dropped``,
 ``held:bad-frame``), the previous branch and depth, no landmarks, no cost, no
 timing and no tracking state, so that ``poses.tum`` keeps one line per frame, in
-frame order (what ``breathvl eval`` expects). A frame before the first pose has nothing to hold and
-is left out. Records are written in frame order whatever order the answers came in
+frame order (what ``breathvl eval`` expects). A frame before the first pose has
+nothing to hold and is left out. Records are written in frame order whatever order the answers came in
 (a drop is answered at once, before the poses of the frames waiting before it).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from breathvl.geometry import Pose
-from breathvl.io.case import FrameEstimate, LandmarkModel, count_tracking_states, write_result
-from breathvl.metrics.summary import summarize_values
-from breathvl.tracking.status import FrameState, FrameStatus, is_held
-from breathvl.v1 import tracking_pb2
-from breathvl.wire import (
-    finite_or_none,
-    landmark_dicts,
-    pose_from_proto,
-    proposal_to_dict,
-    quality_from_proto,
+import numpy as np
+
+from breathvl_wire.poses import WirePose, pose_from_proto
+from breathvl_wire.records import (
+    TUM_HEADER,
+    count_tracking_states,
+    held_record,
+    is_held,
+    record_line,
+    tum_line,
 )
+from breathvl_wire.tracking import pose_update_record, proposal_to_dict
+from breathvl_wire.v1 import tracking_pb2
+
+Record = dict[str, Any]
+"""A ``frames.jsonl`` record (:func:`breathvl_wire.records.frame_record`)."""
 
 DROPPED = "FRAME_DROPPED"
 MAX_LISTED_ERRORS = 200
@@ -74,7 +79,7 @@ class TrackCollector:
     Attributes:
         timestamps: (N,) s, of each tracked frame, in order received.
         poses: camera-to-CT poses of the tracked frames.
-        frames: their ``frames.jsonl`` records.
+        frames: their ``frames.jsonl`` records (dicts, in the file's field order).
         errors: every FrameError, in order received.
         proposals: SemanticProposals received.
         statuses: every SessionStatus, as dicts, in order received.
@@ -84,8 +89,8 @@ class TrackCollector:
     """
 
     timestamps: list[float] = field(default_factory=list)
-    poses: list[Pose] = field(default_factory=list)
-    frames: list[FrameEstimate] = field(default_factory=list)
+    poses: list[WirePose] = field(default_factory=list)
+    frames: list[Record] = field(default_factory=list)
     errors: list[FrameErrorRecord] = field(default_factory=list)
     proposals: int = 0
     statuses: list[dict[str, Any]] = field(default_factory=list)
@@ -126,36 +131,23 @@ class TrackCollector:
         pose or its tracking quality)."""
         try:
             pose = pose_from_proto(msg.pose)
-            q = quality_from_proto(msg)
+            record = pose_update_record(msg, self.pending_proposal)
         except ValueError as e:
             self.errors.append(FrameErrorRecord(int(msg.frame), "BAD_POSE", str(e),
                                                 float(msg.timestamp)))
             return False
-        quality: dict[str, Any] = {} if q is None else q.to_dict()
-        proposal, self.pending_proposal = self.pending_proposal, None
-        if msg.status == FrameState.SEMANTIC_ONLY and proposal is not None:
-            # as breathvl track: semantic-only frames carry the proposal's landmarks
-            lms = [LandmarkModel(**d) for d in proposal["landmarks"]]
-        else:
-            lms = [LandmarkModel(**d) for d in landmark_dicts(msg.landmarks)]
-        latency = {k: float(v) for k, v in msg.latency_ms.items()}
-        for k, v in latency.items():
-            self.latency_ms.setdefault(k, []).append(v)
+        self.pending_proposal = None
+        for k, v in msg.latency_ms.items():
+            self.latency_ms.setdefault(k, []).append(float(v))
         self.timestamps.append(float(msg.timestamp))
         self.poses.append(pose)
-        self.frames.append(FrameEstimate(
-            t=float(msg.timestamp), frame=int(msg.frame), branch=msg.branch or None,
-            insertion_depth=finite_or_none(msg.insertion_depth), landmarks=lms,
-            semantic_valid=bool(msg.semantic_valid), status=msg.status or None,
-            cost=finite_or_none(msg.cost),
-            timing_ms={k: round(v, 3) for k, v in latency.items()}, proposal=proposal,
-            **quality))
+        self.frames.append(record)
         return True
 
     def forget_after(self, frame: int) -> int:
         """Forget the poses and frame errors of the frames after ``frame`` (a resumed
         session tracks them again); returns how many poses were forgotten."""
-        keep = [i for i, f in enumerate(self.frames) if f.frame <= frame]
+        keep = [i for i, f in enumerate(self.frames) if f["frame"] <= frame]
         dropped = len(self.frames) - len(keep)
         self.timestamps = [self.timestamps[i] for i in keep]
         self.poses = [self.poses[i] for i in keep]
@@ -166,26 +158,22 @@ class TrackCollector:
         return dropped
 
     # -- the result folder -----------------------------------------------------------
-    def records(self) -> tuple[list[float], list[Pose], list[FrameEstimate]]:
+    def records(self) -> tuple[list[float], list[WirePose], list[Record]]:
         """Timestamps (s), poses and ``frames.jsonl`` records in frame order, with
         the previous pose held for every frame that got a FrameError."""
-        tracked = {f.frame: (t, p, f) for t, p, f in
+        tracked = {f["frame"]: (t, p, f) for t, p, f in
                    zip(self.timestamps, self.poses, self.frames, strict=True)}
         failed = {e.frame: e for e in self.errors if e.frame not in tracked}
         ts: list[float] = []
-        poses: list[Pose] = []
-        recs: list[FrameEstimate] = []
+        poses: list[WirePose] = []
+        recs: list[Record] = []
         for k in sorted({*tracked, *failed}):
             e = failed.get(k)
             if k in tracked:
                 t, pose, rec = tracked[k]
             elif recs and e is not None and e.t is not None:
-                last = recs[-1]
                 t, pose = e.t, poses[-1]
-                rec = FrameEstimate(t=t, frame=k, branch=last.branch,
-                                    insertion_depth=last.insertion_depth, landmarks=[],
-                                    semantic_valid=False, status=held_status(e.code),
-                                    cost=None, timing_ms={}, proposal=None)
+                rec = held_record(t, k, recs[-1], e.code)
             else:
                 continue
             ts.append(t)
@@ -206,7 +194,7 @@ class TrackCollector:
     @property
     def branch(self) -> str | None:
         """The branch of the last pose."""
-        return self.frames[-1].branch if self.frames else None
+        return self.frames[-1]["branch"] if self.frames else None
 
     @property
     def session(self) -> dict[str, Any] | None:
@@ -233,11 +221,9 @@ class TrackCollector:
         codes: dict[str, int] = {}
         for e in self.errors:
             codes[e.code] = codes.get(e.code, 0) + 1
-        timing = {k: summarize_values(v, LATENCY_STATS, finite_only=True)
-                  for k, v in self.latency_ms.items()}
+        timing = {k: summarize_values(v, LATENCY_STATS) for k, v in self.latency_ms.items()}
         if self.roundtrip_ms:
-            timing["roundtrip"] = summarize_values(self.roundtrip_ms, LATENCY_STATS,
-                                                 finite_only=True)
+            timing["roundtrip"] = summarize_values(self.roundtrip_ms, LATENCY_STATS)
         return {
             **extra,
             "frames": len(self.frames),
@@ -247,8 +233,8 @@ class TrackCollector:
             "errors": codes,
             "frame_errors": [e.__dict__ for e in self.errors[:MAX_LISTED_ERRORS]],
             "proposals": self.proposals,
-            "semantic_valid": sum(bool(f.semantic_valid) for f in self.frames),
-            "held": sum(is_held(f.status) for f in self.frames),
+            "semantic_valid": sum(bool(f["semantic_valid"]) for f in self.frames),
+            "held": sum(is_held(f["status"]) for f in self.frames),
             "held_by_client": len(self.records()[2]) - len(self.frames),
             "tracking_states": count_tracking_states(self.frames),
             "fps": len(self.frames) / wall_s if wall_s > 0 else None,
@@ -259,11 +245,6 @@ class TrackCollector:
         }
 
 
-def held_status(code: str) -> str:
-    """``FRAME_DROPPED`` -> ``held:frame-dropped``."""
-    return str(FrameStatus.frame_error(code))
-
-
 def status_to_dict(s: tracking_pb2.SessionStatus) -> dict[str, Any]:
     return {"session_id": s.session_id, "state": s.state,
             "semantic_available": bool(s.semantic_available), "message": s.message,
@@ -272,6 +253,36 @@ def status_to_dict(s: tracking_pb2.SessionStatus) -> dict[str, Any]:
             "map_version": int(s.map_version), "method": s.method,
             "last_frame": int(s.last_frame) if s.HasField("last_frame") else None,
             "map_orientation": s.map_orientation or None}
+
+
+def summarize_values(values: Sequence[float], stats: Sequence[str]) -> dict[str, float | None]:
+    """The statistics ``stats`` (``pNN``: numpy's linear percentile, ``mean``,
+    ``max``) of the finite ``values``, None each when none is left (as
+    ``breathvl.metrics.summary.summarize_values`` with ``finite_only``)."""
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {key: None for key in stats}
+    out: dict[str, float | None] = {}
+    for key in stats:
+        if key == "mean":
+            out[key] = float(a.mean())
+        elif key == "max":
+            out[key] = float(a.max())
+        else:
+            out[key] = float(np.percentile(a, int(key[1:])))
+    return out
+
+
+def write_result(folder: Path, timestamps: Sequence[float], poses: Sequence[WirePose],
+                 records: Sequence[Record]) -> None:
+    """``poses.tum`` and ``frames.jsonl`` as ``breathvl track`` writes them."""
+    lines = [TUM_HEADER] + [tum_line(t, p.position, p.canonical_quaternion)
+                            for t, p in zip(timestamps, poses, strict=True)]
+    (folder / "poses.tum").write_text("\n".join(lines) + "\n")
+    with open(folder / "frames.jsonl", "w", encoding="utf-8") as f:
+        for r in records:
+            f.write(record_line(r) + "\n")
 
 
 def write_track_result(out: str | Path, collector: TrackCollector,

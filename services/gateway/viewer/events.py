@@ -33,7 +33,7 @@ from typing import Any
 
 import redis
 
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import tracking_pb2
 
 PREFIX = "breathvl:viewer"
 REGISTRY_KEY = f"{PREFIX}:sessions"

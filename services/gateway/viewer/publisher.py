@@ -27,7 +27,7 @@ import numpy as np
 import redis
 from numpy.typing import NDArray
 
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import tracking_pb2
 from services.common.metrics import VIEWER_EVENTS
 from services.common.patients import patient_tag
 from services.gateway.session import Session
