@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 # module fixtures, a stack or a redis-server, are started once); 0 = in this process
 TEST_WORKERS ?= 2
 
-.PHONY: setup demo up down status protos test lint unit bench models clean help
+.PHONY: setup demo up down status protos dist test lint unit bench models clean help
 
 help:
 	@echo "make setup   - Debian packages + .venv with pinned Python packages (idempotent)"
@@ -19,6 +19,9 @@ help:
 	@echo "make down    - stop exactly what make up started; make status - what runs"
 	@echo "make protos  - regenerate protos/python/breathvl_wire/v1 (the gRPC stubs) from"
 	@echo "               protos/ (grpcio-tools; the stubs' imports made relative)"
+	@echo "make dist    - the wheels of breathvl-wire, breathvl-client and breathvl -> dist/"
+	@echo "               (a UI's machine: pip install dist/breathvl_wire-*.whl"
+	@echo "               dist/breathvl_client-*.whl)"
 	@echo "make test    - lint (ruff, mypy) and the whole test suite"
 	@echo "make models  - retrain the shipped perception models from scratch (cases, torch"
 	@echo "               training, ONNX export + cards, held-out evaluation) -> $(OUT)/models,"
@@ -53,9 +56,19 @@ status:
 protos: setup
 	$(BIN)/python protos/python/generate.py
 
+# The wheels of the three distributions. The client's depends on breathvl-wire by
+# name (BREATHVL_WIRE_REQUIREMENT, clients/python/setup.py), not on this folder.
+dist: setup
+	rm -rf dist
+	$(BIN)/python -m pip wheel -q --no-deps --wheel-dir dist ./protos/python .
+	BREATHVL_WIRE_REQUIREMENT=breathvl-wire==0.1.0 \
+	  $(BIN)/python -m pip wheel -q --no-deps --wheel-dir dist ./clients/python
+	@ls dist
+
 lint: setup
-	$(BIN)/ruff check breathvl services clients/python scripts tests bench
-	$(BIN)/mypy breathvl services clients/python/breathvl_client scripts/stack.py
+	$(BIN)/ruff check breathvl services clients/python protos/python scripts tests bench
+	$(BIN)/mypy breathvl services clients/python/breathvl_client protos/python/breathvl_wire \
+	  scripts/stack.py
 
 test: lint
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
@@ -73,4 +86,4 @@ models: setup
 	$(BIN)/breathvl models train --out $(OUT)/models --ship breathvl/perception/models
 
 clean:
-	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(OUT) dist .pytest_cache .mypy_cache .ruff_cache

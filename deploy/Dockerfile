@@ -6,9 +6,10 @@
 # and probes it with `python -m services.common.healthcheck PORT` (or --rq-worker).
 #
 # Stages:
-#   builder  wheels of the library (breathvl + services + the generated breathvl.v1
-#            gRPC code, which is committed) with its `services` extra (what services/
-#            needs beyond the library), the client and every pinned dependency;
+#   builder  wheels of the wire package (protos/python: breathvl-wire, the committed
+#            gRPC stubs and their conversions), the library (breathvl + services) with
+#            its `services` extra (what services/ needs beyond the library), the client
+#            (depending on breathvl-wire by name) and every pinned dependency;
 #   runtime  python:3.11-slim-bookworm + Mesa's offscreen OpenGL (EGL, OSMesa), the
 #            wheels installed offline, no compiler, a non-root user (uid 10001).
 #
@@ -23,12 +24,16 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY breathvl ./breathvl
 COPY services ./services
+COPY protos/python ./protos/python
 COPY clients/python ./clients/python
-# the library with its pinned dependencies and the services extra; the client and
-# pyrender without theirs (pyrender pins a PyOpenGL that breaks OSMesa; its other
-# dependencies are pinned in pyproject.toml, as `make setup` does)
-RUN pip wheel --wheel-dir /wheels ".[services]" \
- && pip wheel --wheel-dir /wheels --no-deps ./clients/python "pyrender==0.1.45"
+# the wire package and the library with their pinned dependencies and the services
+# extra (breathvl-wire, on no index, from its folder); the client and pyrender
+# without theirs (pyrender pins a PyOpenGL that breaks OSMesa; its other
+# dependencies are pinned in pyproject.toml, as `make setup` does). The client's
+# wheel names breathvl-wire==0.1.0, not this image's folder (clients/python/setup.py).
+RUN pip wheel --wheel-dir /wheels ./protos/python ".[services]" \
+ && BREATHVL_WIRE_REQUIREMENT=breathvl-wire==0.1.0 \
+    pip wheel --wheel-dir /wheels --no-deps ./clients/python "pyrender==0.1.45"
 
 
 FROM ${PYTHON_IMAGE} AS runtime

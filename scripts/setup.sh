@@ -70,12 +70,16 @@ debian_packages() {
 
 python_packages() {
   .venv/bin/python -m pip install -q --upgrade pip
+  # the wire package (protos/python: the gRPC stubs and their conversions), which the
+  # library, the services and the client depend on; it is on no index, so first
+  .venv/bin/python -m pip install -q -e protos/python
   # the train extra (torch, CPU) too: the tests train and export a tiny model
   .venv/bin/python -m pip install -q -e ".[dev,train,services]"
   # pyrender pins PyOpenGL 3.1.0, which breaks OSMesa; its other dependencies are in
   # pyproject.toml, so install it alone.
   .venv/bin/python -m pip install -q --no-deps "pyrender==0.1.45"
-  # the Python client (breathvl-client), which uses the library's wire contract
+  # the Python client (breathvl-client), without its dependencies: they are pinned in
+  # pyproject.toml's lists (clients/python/setup.py names them for a machine of its own)
   .venv/bin/python -m pip install -q --no-deps -e clients/python
 }
 
@@ -94,7 +98,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 
 stamp=.venv/.breathvl-setup
-want=$(cat pyproject.toml clients/python/pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml protos/python/pyproject.toml clients/python/pyproject.toml \
+  clients/python/setup.py scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   step "Python packages into .venv" python_packages
   echo "$want" > "$stamp"
