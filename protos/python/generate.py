@@ -7,8 +7,10 @@ protoc names the stubs after the protos' package, ``breathvl.v1``, and has them
 import each other as ``from breathvl.v1 import common_pb2``. Here they live in
 ``breathvl_wire.v1``, so after protoc those imports are rewritten to relative ones
 (``from . import common_pb2``), in the ``.py`` and the ``.pyi`` files, as the
-``protoletariat`` tool does (it requires protobuf < 6; this project pins 7). The
-.proto files, their package and the gRPC method names on the wire do not change.
+``protoletariat`` tool does (it requires protobuf < 6; this project pins 7), and
+the module name protoc gives the message classes (``__module__``, which pickle
+follows) is made ``breathvl_wire.v1.*``. The .proto files, their package and the
+gRPC method names on the wire do not change.
 
     python protos/python/generate.py [--out FOLDER]   (default: breathvl_wire/v1 here)
 """
@@ -29,11 +31,13 @@ PACKAGE = "breathvl/v1"
 STUBS = HERE / "breathvl_wire" / "v1"
 GENERATED = ("*_pb2.py", "*_pb2.pyi", "*_pb2_grpc.py")
 _ABSOLUTE = re.compile(r"^from breathvl\.v1 import ", re.MULTILINE)
+_MODULE = re.compile(r"(BuildTopDescriptorsAndMessages\(DESCRIPTOR, )'breathvl\.v1\.")
 
 
 def relative_imports(text: str) -> str:
-    """``from breathvl.v1 import x_pb2 as y`` -> ``from . import x_pb2 as y``."""
-    return _ABSOLUTE.sub("from . import ", text)
+    """``from breathvl.v1 import x_pb2 as y`` -> ``from . import x_pb2 as y``, and
+    the messages' module ``breathvl.v1.x_pb2`` -> ``breathvl_wire.v1.x_pb2``."""
+    return _MODULE.sub(r"\1'breathvl_wire.v1.", _ABSOLUTE.sub("from . import ", text))
 
 
 def generate(out: Path) -> list[Path]:

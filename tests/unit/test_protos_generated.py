@@ -35,6 +35,19 @@ def test_the_stubs_import_each_other_relatively() -> None:
     assert "from . import common_pb2 as" in (STUBS / "tracking_pb2.py").read_text()
 
 
+def test_the_messages_belong_to_the_stub_modules_and_pickle() -> None:
+    """protoc names the messages' module after the protos' package; generate.py
+    makes it the module they live in, which pickle imports."""
+    import pickle
+
+    from breathvl_wire.v1 import common_pb2, tracking_pb2
+
+    assert tracking_pb2.Frame.__module__ == "breathvl_wire.v1.tracking_pb2"
+    assert common_pb2.Pose.__module__ == "breathvl_wire.v1.common_pb2"
+    frame = tracking_pb2.Frame(index=3, timestamp=0.2)
+    assert pickle.loads(pickle.dumps(frame)) == frame
+
+
 def test_every_service_has_documented_units() -> None:
     text = (REPO / "protos" / "breathvl" / "v1" / "common.proto").read_text()
     for words in ("millimetres", "camera-to-CT", "(w, x, y, z)", "top-left pixel's corner"):

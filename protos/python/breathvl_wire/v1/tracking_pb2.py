@@ -29,7 +29,7 @@ DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x62reathvl/v1
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
-_builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'breathvl.v1.tracking_pb2', _globals)
+_builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'breathvl_wire.v1.tracking_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_POSEUPDATE_LATENCYMSENTRY']._loaded_options = None
