@@ -8,7 +8,14 @@
 * :mod:`breathvl_client.rest` talks to the REST API (patients' airway maps, QA jobs);
 * :mod:`breathvl_client.connection` resolves the gateway addresses, the API token
   and TLS;
-* :mod:`breathvl_client.cli` parses the command line, nothing else.
+* :mod:`breathvl_client.scope`, :mod:`~breathvl_client.video` and
+  :mod:`~breathvl_client.recording` read a case's camera.json, its video and a
+  fetched recording;
+* :mod:`breathvl_client.commands` does what each command says;
+  :mod:`breathvl_client.cli` parses the command line, nothing else.
+
+The client installs alone: of this repository it imports only the wire package
+(``breathvl_wire``, protos/python), never the ``breathvl`` library.
 
 Units and frames are the wire contract's (``protos/breathvl/v1/common.proto``):
 millimetres, seconds, camera-to-CT poses as position + unit quaternion (w, x, y, z).
