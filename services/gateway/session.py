@@ -15,9 +15,10 @@ import math
 import re
 import time
 import uuid
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
+import grpc
 from google.protobuf.message import DecodeError
 
 from breathvl.airway.map import AirwayMap
@@ -25,13 +26,12 @@ from breathvl.errors import BreathVLError, InvalidCheckpoint, UnknownBranch
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
 from breathvl.registration.options import (
-    DEFAULT_REGISTRATION,
     OPTIMIZER_NAMES,
-    RegistrationOptions,
 )
 from breathvl.tracking.methods import DEFAULT_METHOD, Method, get_method
 from breathvl.tracking.run import semantic_schedule
-from breathvl.tracking.tracker import Tracker, TrackerSettings, registration_for
+from breathvl.tracking.strategy import UnsupportedOption
+from breathvl.tracking.tracker import Tracker, TrackerSettings
 from breathvl_wire.v1 import (
     common_pb2,
     registration_pb2_grpc,
@@ -44,6 +44,7 @@ from services.common.grpc_server import channel
 from services.common.lru import BuildCache
 from services.common.maps import MapStore
 from services.common.patients import UnknownPatient, check_patient_id
+from services.gateway.camera import SessionCamera
 from services.gateway.checkpoints import CheckpointStore
 from services.gateway.recordings import Recording
 from services.gateway.settings import GatewaySettings
@@ -52,8 +53,6 @@ from services.gateway.stages import (
     RemotePerception,
     RemoteRegistrar,
     RemoteSemanticBackend,
-    WorkingFrames,
-    scope_optics_fields,
 )
 
 SCHEDULES = ("live", "replay")
@@ -61,6 +60,9 @@ BACKPRESSURE = ("drop", "wait")
 OPTIMIZERS = OPTIMIZER_NAMES
 MAX_FPS = 240.0
 CHECKPOINT_FORMAT = 1
+PREPARE_TIMEOUT_S = 120.0
+"""How long the vlm service may take to build a session's semantic backend (the
+atlas of a map it has no cache of: seconds to tens of seconds)."""
 _SESSION_ID = re.compile(r"[0-9a-f]{32}")
 
 class InvalidSession(BreathVLError, ValueError):
@@ -92,21 +94,25 @@ class Downstream:
     def map(self, patient_id: str, version: int) -> AirwayMap:
         return self.maps.get((patient_id, version), lambda: self.store.get(patient_id, version)[0])
 
-    def prepare(self, map_ref: common_pb2.MapRef, camera: common_pb2.CameraIntrinsics,
-                registers: bool, semantic: bool, self_context: bool,
-                optics: common_pb2.ScopeOptics | None = None) -> None:
+    def prepare(self, map_ref: common_pb2.MapRef, camera: SessionCamera, registers: bool,
+                semantic: bool, self_context: bool) -> grpc.Future | None:
         """Ask the services to load the map and build the backend now, without
-        waiting: the first frames then need not wait for it. A failure here shows
-        on the first frame's own call."""
+        waiting: the first frames then need not wait for it. Returns the vlm
+        service's Prepare call (None without a semantic loop): done when the
+        session's semantic backend is built (:class:`RemoteSemanticBackend` holds
+        its proposals until then). A failure here shows on the first frame's own
+        call."""
         if registers:
             registration_pb2_grpc.RegistrationStub(self.registration).Prepare.future(
                 map_ref, timeout=120)
-        if semantic:  # the camera (and optics) the session's semantic calls send
-            semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
-                semantic_pb2.PrepareRequest(map=map_ref, camera=WorkingFrames(camera).camera,
-                                            self_context=self_context,
-                                            **scope_optics_fields(camera, optics)),
-                timeout=120)
+        if not semantic:
+            return None
+        # the camera (and optics) the session's semantic calls send
+        future: grpc.Future = semantic_pb2_grpc.SemanticStub(self.vlm).Prepare.future(
+            semantic_pb2.PrepareRequest(map=map_ref, camera=camera.working_message,
+                                        self_context=self_context, **camera.optics_fields),
+            timeout=PREPARE_TIMEOUT_S)
+        return future
 
     def close(self) -> None:
         for ch in (self.perception, self.registration, self.vlm):
@@ -121,7 +127,7 @@ class Session:
     patient_id: str
     version: int
     method: Method
-    intrinsics: Intrinsics
+    camera: SessionCamera
     fps: float
     schedule: str
     max_pending: int
@@ -129,7 +135,6 @@ class Session:
     tracker: Tracker
     perception: PerceptionAhead
     semantic: RemoteSemanticBackend | None
-    optics: ScopeOptics | None = None  # a real scope's: frames are cropped to optics.crop
     frames_tracked: int = 0
     frames_dropped: int = 0
     frames_rejected: int = 0
@@ -144,6 +149,16 @@ class Session:
     checkpointed_at: int = 0  # frames_tracked at the last checkpoint
     recording: Recording | None = None  # options.record: the session's recording
     recording_state: dict[str, Any] | None = None  # a resumed session's, from its checkpoint
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera of the frames as sent (after a real scope's crop)."""
+        return self.camera.intrinsics
+
+    @property
+    def optics(self) -> ScopeOptics | None:
+        """A real scope's optics: frames are cropped to ``optics.crop``."""
+        return self.camera.optics
 
     def status(self, state: str, message: str = "") -> tracking_pb2.SessionStatus:
         return tracking_pb2.SessionStatus(
@@ -200,8 +215,10 @@ class SessionOptions:
         return self.schedule == "live"
 
 
-def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) -> SessionOptions:
-    """The options of ``msg``. Raises InvalidSession naming the bad field."""
+def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings,
+                    method: Method) -> SessionOptions:
+    """The options of ``msg`` for ``method``. Raises InvalidSession naming the bad
+    field (an option the method does not take among them)."""
     o = msg.options
     backpressure = o.backpressure or "drop"
     if backpressure not in BACKPRESSURE:
@@ -211,23 +228,23 @@ def session_options(msg: tracking_pb2.OpenSession, settings: GatewaySettings) ->
     if schedule not in SCHEDULES:
         raise InvalidSession(f"options.semantic_schedule must be one of {', '.join(SCHEDULES)}, "
                              f"got {schedule!r}")
-    optimizer = o.optimizer or DEFAULT_REGISTRATION.optimizer
-    if optimizer not in OPTIMIZERS:
+    if o.optimizer and o.optimizer not in OPTIMIZERS:
         raise InvalidSession(f"options.optimizer must be one of {', '.join(OPTIMIZERS)}, "
-                             f"got {optimizer!r}")
+                             f"got {o.optimizer!r}")
     if o.max_evaluations > 1000:
         raise InvalidSession("options.max_evaluations must be at most 1000")
     pending = o.max_pending_frames or settings.max_pending_frames
     if pending > 256:
         raise InvalidSession("options.max_pending_frames must be at most 256")
-    registration = RegistrationOptions(
-        optimizer=optimizer,
-        max_evaluations=o.max_evaluations or DEFAULT_REGISTRATION.max_evaluations)
+    try:
+        tracker = method.with_options(TrackerSettings(use_motion_context=not o.no_motion_context),
+                                      optimizer=o.optimizer or None,
+                                      max_evaluations=o.max_evaluations or None)
+    except UnsupportedOption as e:
+        raise InvalidSession(f"options.{e}") from None
     return SessionOptions(
         schedule=schedule, every=o.semantic_every or None, delay=o.semantic_delay or None,
-        max_pending=pending, backpressure=backpressure,
-        tracker=TrackerSettings(use_motion_context=not o.no_motion_context,
-                                registration=registration))
+        max_pending=pending, backpressure=backpressure, tracker=tracker)
 
 
 def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
@@ -251,21 +268,13 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
         raise InvalidSession(f"camera: {e}") from None
     if not (math.isfinite(msg.fps) and 0.0 < msg.fps <= MAX_FPS):
         raise InvalidSession(f"fps must be in (0, {MAX_FPS:g}], got {msg.fps}")
-    options = session_options(msg, settings)
-    if method.navigates and msg.options.optimizer:
-        raise InvalidSession(f"options.optimizer is an option of the paper's methods; "
-                             f"{method.name} refines its hypotheses with its own search")
-    if method.navigates and msg.options.max_evaluations:
-        options = replace(options, tracker=replace(options.tracker, navigator=replace(
-            options.tracker.navigator, max_evaluations=msg.options.max_evaluations)))
+    options = session_options(msg, settings, method)
     optics = None
-    inside = None  # the field of view at the camera's size
     if msg.HasField("optics"):
         try:
             optics = wire.optics_from_proto(msg.optics, k.width, k.height)
         except ValueError as e:
             raise InvalidSession(str(e)) from None
-        inside = optics.fov_mask(k.width, k.height)
         if method.semantic and optics.fov_radius(k.width, k.height, (k.cx, k.cy)) <= 0:
             # the atlas samples the field of view about the principal point
             # (breathvl.tracking.methods.scope_backend_options refuses the same)
@@ -288,41 +297,41 @@ def open_session(msg: tracking_pb2.OpenSession, downstream: Downstream,
             raise InvalidSession(f"start.branch: {e} (version {version})") from None
 
     map_ref = common_pb2.MapRef(patient_id=patient_id, version=version)
-    camera = wire.intrinsics_to_proto(k)
-    optics_msg = None if optics is None else wire.optics_to_proto(optics, k.width, k.height)
+    camera = SessionCamera.of(k, optics)
     registrar = None
     if method.registers:
-        weights, registration = registration_for(method, options.tracker)
+        weights, registration = method.registration(options.tracker)
         try:
             registrar = RemoteRegistrar(downstream.registration, map_ref, camera, weights,
-                                        settings.stage_timeout_s, registration, fov=inside)
+                                        settings.stage_timeout_s, registration)
         except ValueError as e:  # a field of view that leaves too few grid cells
             raise InvalidSession(f"optics.fov: {e}") from None
+    ready = downstream.prepare(map_ref, camera, registers=method.registers,
+                               semantic=method.semantic, self_context=method.self_context)
     semantic = None
     loop = None
     if method.semantic:
+        # live: no proposal (a status says why) until the vlm service has built the
+        # backend; replay: its proposals wait for it (the poses are breathvl track's)
         semantic = RemoteSemanticBackend(downstream.vlm, map_ref, camera,
                                          settings.semantic_timeout_s,
-                                         self_context=method.self_context, optics=optics_msg)
+                                         self_context=method.self_context, ready=ready,
+                                         wait_ready=not options.live)
         # replay: the vlm service answers while the next frames are tracked
         loop = semantic_schedule(semantic, method, msg.fps, live=options.live,
                                  every=options.every, delay=options.delay, overlap=True)
-    downstream.prepare(map_ref, camera, registers=method.registers,
-                       semantic=method.semantic, self_context=method.self_context,
-                       optics=optics_msg)
     # a real scope's optics (as build_tracker applies them): the perception and vlm
     # services build the stages for them; the registrar sends the depth grid with the
     # cells outside the field of view as NaN
     perception = PerceptionAhead(
-        RemotePerception(downstream.perception, camera, settings.stage_timeout_s,
-                         optics=optics_msg),
+        RemotePerception(downstream.perception, camera, settings.stage_timeout_s),
         limit=options.max_pending)
     tracker = Tracker(amap, k, method, perception, registrar=registrar, schedule=loop,
                       settings=options.tracker, start=start)
     return Session(id=session_id or uuid.uuid4().hex, patient_id=patient_id, version=version,
-                   method=method, intrinsics=k, fps=float(msg.fps), schedule=options.schedule,
+                   method=method, camera=camera, fps=float(msg.fps), schedule=options.schedule,
                    max_pending=options.max_pending, backpressure=options.backpressure,
-                   tracker=tracker, perception=perception, semantic=semantic, optics=optics,
+                   tracker=tracker, perception=perception, semantic=semantic,
                    opened_with=msg.SerializeToString(), lease=CheckpointStore.new_lease())
 
 

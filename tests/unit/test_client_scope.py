@@ -68,6 +68,19 @@ def test_the_client_sends_what_the_library_reads(tmp_path: Path,
     assert got.crop == lib_optics.crop
 
 
+def test_an_optics_only_camera_json_is_refused_as_the_library_refuses_it(tmp_path: Path
+                                                                        ) -> None:
+    from breathvl.errors import InvalidCase
+
+    cam = tmp_path / "camera.json"
+    write_optics(cam, ScopeOptics(fov=FieldOfView("full")))
+    with pytest.raises(InvalidCase) as want:
+        library_read_scope(cam)
+    with pytest.raises(UsageError) as got:
+        read_scope(cam)
+    assert str(got.value) == str(want.value)
+
+
 def test_the_mask_file_of_an_optics_only_camera_json_is_found(tmp_path: Path) -> None:
     cam = tmp_path / "camera.json"
     write_optics(cam, ScopeOptics(fov=FieldOfView("mask", mask_file=Path("fov.png"))))
@@ -79,7 +92,7 @@ def test_the_mask_file_of_an_optics_only_camera_json_is_found(tmp_path: Path) ->
 
 
 @pytest.mark.parametrize("change,message", [
-    (lambda d: d.pop("K"), "has no K (a camera.json with only optics"),
+    (lambda d: d.pop("K"), "invalid camera description: missing K"),
     (lambda d: d.update(fps=0), "fps must be positive"),
     (lambda d: d.update(width=12.5), "width must be a whole number"),
     (lambda d: d.update(distortion=[0.1]), "distortion needs 5 coefficients"),

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Iterator
 from itertools import chain, islice
 from pathlib import Path
@@ -52,8 +53,18 @@ def cmd_patients_upload(args: argparse.Namespace) -> int:
         raise UsageError("patients upload takes --blob or --mesh + --centerline, not both")
     with _rest(args) as api:
         info = api.upload_map(args.patient, args.mesh, args.centerline, args.blob)
-    version = info.get("version") if isinstance(info, dict) else None
-    _print(args, info, f"patient {args.patient}: map version {version} stored")
+        version = info.get("version") if isinstance(info, dict) else None
+        text = f"patient {args.patient}: map version {version} stored"
+        if not args.no_wait and isinstance(version, int):
+            t0 = time.monotonic()
+            state = api.wait_map_caches(args.patient, version, args.wait_timeout)
+            info = {**info, "caches": state}
+            text += {"done": f"; its caches built ({time.monotonic() - t0:.1f} s)",
+                     "pending": f"; its caches still building after {args.wait_timeout:g} s "
+                                "(a session opened now waits for its semantic atlas)",
+                     "none": "; no cache job ran (the vlm service renders its semantic "
+                             "atlas when the first session opens)"}[state]
+    _print(args, info, text)
     return 0
 
 
@@ -325,7 +336,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from breathvl_client.grpc_track import TrackStream
     from breathvl_client.progress import TrackBar
     from breathvl_client.recording import FRAMES_BIN, read_frames_bin, read_recording
-    from breathvl_client.replay import compare_poses, replay_config
+    from breathvl_client.replay import (
+        LIVE_SCHEDULE_NOTE,
+        compare_poses,
+        poses_expected_to_match,
+        replay_config,
+    )
     from breathvl_client.results import write_track_result
 
     folder: Path = args.recording
@@ -345,11 +361,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             bar.close()
     c = outcome.collector
     diff = compare_poses(folder, [f["frame"] for f in c.frames], c.poses)
+    expected = poses_expected_to_match(folder, info.schedule, c.proposals)
     error = outcome.error
     summary = c.summary(
         outcome.wall_s, outcome.frames_sent, patient_id=info.patient_id, method=info.method,
         schedule=info.schedule, fast=True, gateway=target, replay_of=info.recording_id,
-        pose_difference=diff.to_dict(),
+        pose_difference={**diff.to_dict(), "expected_to_match": expected},
         stream_error=None if error is None else {"code": error.code, "message": error.details})
     if c.poses or c.statuses:
         write_track_result(out, c, summary)
@@ -363,5 +380,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"largest pose difference to the recording over {diff.frames} frames: "
               f"{diff.position_mm:.3g} mm, {diff.rotation_deg:.3g} deg"
               + (f" ({diff.missing} recorded frames without a pose)" if diff.missing else ""))
+    if not expected:
+        print(f"note: {LIVE_SCHEDULE_NOTE}")
     print(f"result -> {out}")
     return 0

@@ -25,6 +25,7 @@ FRAMES_BIN = "frames.bin"
 RECORDING_JSON = "recording.json"
 POSES_TUM = "poses.tum"
 FRAMES_JSONL = "frames.jsonl"
+PROPOSALS_JSONL = "proposals.jsonl"
 CAMERA_JSON = "camera.json"
 VIDEO_MP4 = "video.mp4"
 RECORD_HEADER = struct.Struct("<I")

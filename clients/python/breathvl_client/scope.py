@@ -25,6 +25,12 @@ from breathvl_wire.camera import Camera
 from breathvl_wire.v1 import common_pb2 as pb
 
 OPTICS_FIELDS = ("crop", "fov", "vignetting", "not_estimated")
+CAMERA_FIELDS = ("K", "width", "height", "fps")
+"""What a camera.json needs for tracking (``distortion`` defaults to none)."""
+HOW_TO_GET_K = ("measure K with `breathvl camera calibrate --checkerboard IMAGES_OR_VIDEO "
+                "--out camera.json`, or merge the optics into the case's camera.json with "
+                "`breathvl camera calibrate --video V --into camera.json` (docs/real-scopes.md)")
+"""The fix for a camera.json without K (as the library says it)."""
 
 
 @dataclass(frozen=True)
@@ -75,12 +81,13 @@ def _whole(path: Path, name: str, v: Any) -> int:
 
 
 def _camera(path: Path, d: dict[str, Any]) -> tuple[Camera, float]:
-    missing = [k for k in ("K", "width", "height", "fps") if k not in d]
+    if not any(k in d for k in CAMERA_FIELDS):
+        what = "only a scope's optics block" if "optics" in d else "no camera"
+        raise UsageError(f"{path} holds {what} (no K, width, height, fps), and tracking "
+                         f"needs the camera matrix: {HOW_TO_GET_K}")
+    missing = [k for k in CAMERA_FIELDS if k not in d]
     if missing:
-        what = " and ".join(missing)
-        hint = (" (a camera.json with only optics, from `breathvl camera calibrate`, "
-                "needs the camera matrix too: docs/real-scopes.md)" if "K" in missing else "")
-        raise UsageError(f"{path}: the camera description has no {what}{hint}")
+        raise UsageError(f"{path}: invalid camera description: missing {', '.join(missing)}")
     k = d["K"]
     if not (isinstance(k, list) and len(k) == 3
             and all(isinstance(row, list) and len(row) == 3 for row in k)):
