@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl import wire
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
 from breathvl.perception.working import WorkingCamera
-from breathvl.v1 import common_pb2
+from breathvl_wire.v1 import common_pb2
+from services.common import wire
 
 
 def scope_optics_fields(camera: common_pb2.CameraIntrinsics,

@@ -22,7 +22,7 @@ import redis
 from numpy.typing import NDArray
 
 from breathvl.tracking.tracker import FrameUpdate
-from breathvl.v1 import common_pb2, tracking_pb2
+from breathvl_wire.v1 import common_pb2, tracking_pb2
 from services.common.metrics import CHECKPOINTS, ERRORS, FRAMES, PROPOSALS, STAGE_LATENCY
 from services.gateway.checkpoints import CheckpointStore
 from services.gateway.session import Session

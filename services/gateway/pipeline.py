@@ -19,10 +19,10 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from breathvl import wire
 from breathvl.errors import BadFrame
 from breathvl.tracking.tracker import FrameUpdate
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import tracking_pb2
+from services.common import wire
 from services.common.metrics import ERRORS, FRAMES
 from services.gateway.frame_sinks import (
     SERVICE,
@@ -70,13 +70,13 @@ def pose_update(u: FrameUpdate, gateway_ms: float) -> tracking_pb2.PoseUpdate:
 def decode_ahead(session: Session, msg: tracking_pb2.Frame) -> Decoded:
     """Decode a frame as it is received (the stream's reader thread, while earlier
     frames are tracked), at the camera's working resolution
-    (:func:`~breathvl.wire.decode_image_reduced`: a large JPEG decodes at a fraction
+    (:func:`~services.common.wire.decode_image_reduced`: a large JPEG decodes at a fraction
     of the cost), and, for a method that registers, start its perception
     (:class:`~services.gateway.stages.PerceptionAhead`); the frame's BadFrame when it
     cannot be decoded. A frame whose index does not follow the last tracked one is
     not perceived ahead (it is refused when its turn comes). With a real scope's
     optics the frame is cropped to ``optics.crop`` (in the pixels of the frame as
-    sent) on the way (:func:`~breathvl.wire.decode_image_cropped`)."""
+    sent) on the way (:func:`~services.common.wire.decode_image_cropped`)."""
     c = session.camera
     k = c.intrinsics
     try:

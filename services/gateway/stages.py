@@ -31,7 +31,6 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from breathvl import wire
 from breathvl.errors import BadFrame, StageUnavailable
 from breathvl.geometry import Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
@@ -54,7 +53,7 @@ from breathvl.registration.stage import (
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.semantic.working import proposal_to_frame
-from breathvl.v1 import (
+from breathvl_wire.v1 import (
     common_pb2,
     perception_pb2,
     perception_pb2_grpc,
@@ -63,6 +62,7 @@ from breathvl.v1 import (
     semantic_pb2,
     semantic_pb2_grpc,
 )
+from services.common import wire
 from services.gateway.camera import SessionCamera
 
 REASON_SEMANTIC_UNAVAILABLE = "semantic service unavailable"

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.errors import BadFrame
-from breathvl.v1 import tracking_pb2
+from breathvl_wire.v1 import tracking_pb2
 
 Decoded = tuple[NDArray[np.uint8], int, float] | BadFrame
 """A received frame decoded (image, index, timestamp), or why it cannot be."""

@@ -20,7 +20,7 @@ import grpc
 import redis
 from google.protobuf.message import DecodeError
 
-from breathvl.v1 import tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
 from services.common.metrics import ERRORS, SESSIONS
 from services.common.patients import InvalidPatientId, UnknownPatient, patient_tag
 from services.gateway.checkpoints import CheckpointStore

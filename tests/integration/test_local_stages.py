@@ -18,12 +18,12 @@ import httpx
 import numpy as np
 import pytest
 
-from breathvl import wire
 from breathvl.io.case import read_camera
 from breathvl.io.tum import read_tum
 from breathvl.io.video import read_frames
 from breathvl.tracking.run import TrackOptions, track_case
-from breathvl.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
+from services.common import wire
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow

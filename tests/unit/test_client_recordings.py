@@ -16,18 +16,18 @@ from typing import Any
 
 import httpx
 import pytest
-from breathvl_client import cli
-from breathvl_client.errors import ServerError
-from breathvl_client.replay import LIVE_SCHEDULE_NOTE
-from breathvl_client.rest import RestClient
 from google.protobuf import json_format
 
-from breathvl import wire
 from breathvl.geometry import Pose
 from breathvl.io.case import write_camera
 from breathvl.io.recording import RecordingInfo, frame_record, write_recording_info
 from breathvl.io.tum import write_tum
-from breathvl.v1 import tracking_pb2
+from breathvl_client import cli
+from breathvl_client.errors import ServerError
+from breathvl_client.replay import LIVE_SCHEDULE_NOTE
+from breathvl_client.rest import RestClient
+from breathvl_wire.v1 import tracking_pb2
+from services.common import wire
 from tests.unit.test_client_track import TOKEN as ECHO_TOKEN
 from tests.unit.test_client_track import EchoTracker, echo_pose
 from tests.unit.test_client_track import camera as echo_camera

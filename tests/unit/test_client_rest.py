@@ -12,7 +12,8 @@ from typing import Any
 
 import httpx
 import pytest
-from breathvl_client import cli
+
+from breathvl_client import cli, commands
 from breathvl_client.connection import (
     Tls,
     default_gateway,
@@ -209,7 +210,7 @@ def test_wait_job_gives_up_after_its_timeout(api: FakeApi) -> None:
 # -- the commands --------------------------------------------------------------------
 @pytest.fixture
 def cli_api(api: FakeApi, monkeypatch: pytest.MonkeyPatch) -> FakeApi:
-    monkeypatch.setattr(cli, "_rest", lambda args: api.client())
+    monkeypatch.setattr(commands, "_rest", lambda args: api.client())
     return api
 
 

@@ -11,7 +11,7 @@ from concurrent.futures import Future
 import numpy as np
 
 from breathvl.geometry import Intrinsics
-from breathvl.v1 import common_pb2
+from breathvl_wire.v1 import common_pb2
 from services.common.grpc_server import channel
 from services.gateway.camera import SessionCamera
 from services.gateway.stages import (
