@@ -285,34 +285,6 @@ def test_an_unknown_patient_is_404_naming_the_problem(client: TestClient, pid: s
         assert pid not in r.json()["detail"]
 
 
-def test_a_maps_caches_are_queued_or_building_until_the_worker_has_built_them(
-        client: TestClient, pid: str, y_files: tuple[Path, Path],
-        worker: ServiceProcess) -> None:
-    """GET .../map/caches: what ``breathvl-client patients upload`` waits for, so that
-    a session opened after it gets proposals from its first frames."""
-    conn = redis.Redis.from_url(worker.env["BREATHVL_REDIS_URL"])
-    deadline = time.monotonic() + 60.0
-    while not check_job_workers(conn, CACHE_QUEUE)[0]:  # the worker has registered
-        assert time.monotonic() < deadline, "the worker never registered"
-        time.sleep(0.2)
-    version = upload(client, pid, *y_files).json()["version"]
-    states = []
-    deadline = time.monotonic() + 120.0
-    while time.monotonic() < deadline:
-        r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH)
-        assert r.status_code == 200, r.text
-        states.append(r.json())
-        if states[-1]["state"] not in ("queued", "building"):
-            break
-        time.sleep(0.2)
-    assert states[-1] == {"patient_id": pid, "version": version, "state": "done"}, states
-    assert {s["state"] for s in states} <= {"queued", "building", "done"}
-    r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH, params={"version": 99})
-    assert r.status_code == 404
-    r = client.get("/v1/patients/nobody-here/map/caches", headers=AUTH)
-    assert r.status_code == 404
-
-
 def test_delete_removes_every_version_and_versions_keep_growing(
         client: TestClient, pid: str, y_files: tuple[Path, Path]) -> None:
     upload(client, pid, *y_files)
@@ -376,6 +348,36 @@ def test_readyz_names_each_dependency_and_turns_ready_when_all_answer(
             assert r.status_code == 503 and r.json()["checks"]["vlm"] == "not serving (NOT_SERVING)"
     finally:
         server.stop(0)
+
+
+def test_a_maps_caches_are_queued_or_building_until_the_worker_has_built_them(
+        client: TestClient, pid: str, y_files: tuple[Path, Path],
+        worker: ServiceProcess) -> None:
+    """GET .../map/caches: what ``breathvl-client patients upload`` waits for, so that
+    a session opened after it gets proposals from its first frames. (After the
+    readiness test, which checks the message of a stack with no worker: the module's
+    worker runs from the first test that asks for it on.)"""
+    conn = redis.Redis.from_url(worker.env["BREATHVL_REDIS_URL"])
+    deadline = time.monotonic() + 60.0
+    while not check_job_workers(conn, CACHE_QUEUE)[0]:  # the worker has registered
+        assert time.monotonic() < deadline, "the worker never registered"
+        time.sleep(0.2)
+    version = upload(client, pid, *y_files).json()["version"]
+    states = []
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH)
+        assert r.status_code == 200, r.text
+        states.append(r.json())
+        if states[-1]["state"] not in ("queued", "building"):
+            break
+        time.sleep(0.2)
+    assert states[-1] == {"patient_id": pid, "version": version, "state": "done"}, states
+    assert {s["state"] for s in states} <= {"queued", "building", "done"}
+    r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH, params={"version": 99})
+    assert r.status_code == 404
+    r = client.get("/v1/patients/nobody-here/map/caches", headers=AUTH)
+    assert r.status_code == 404
 
 
 def test_metrics_count_requests_by_route_template_never_by_patient(
