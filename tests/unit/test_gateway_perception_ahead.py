@@ -4,7 +4,6 @@ frame is received gives the same result as perceiving it when its turn comes."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -66,9 +65,8 @@ def test_the_call_runs_while_the_caller_does_other_work() -> None:
     remote = FakeRemote(gate=gate)
     ahead = PerceptionAhead(remote, limit=2)  # type: ignore[arg-type]
     f = frame(5)
-    t0 = time.perf_counter()
     ahead.ahead(f)
-    assert time.perf_counter() - t0 < 0.5  # ahead() does not wait for the call
+    assert remote.calls == []  # ahead() does not wait for the call (it waits for the gate)
     gate.set()
     assert float(ahead.perceive(f).depth[0, 0]) == 5.0
     ahead.close()

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking import schedule
 from breathvl.tracking.schedule import LiveSchedule, ReplaySchedule, paper_frames
 
 FRAME = np.zeros((4, 4, 3), dtype=np.uint8)
@@ -80,11 +82,11 @@ def test_replay_with_overlap_hands_out_the_same_proposals_on_the_same_frames(
 
 def test_replay_with_overlap_tracks_on_while_the_backend_answers() -> None:
     release = threading.Event()
-    sched = ReplaySchedule(FakeBackend(wait=release), every=4, delay=2, overlap=True)
-    t0 = time.perf_counter()
+    backend = FakeBackend(wait=release)
+    sched = ReplaySchedule(backend, every=4, delay=2, overlap=True)
     assert sched.submit(FRAME, 0, None)
     assert sched.poll(1) is None  # not due yet: nothing waits for the backend
-    assert time.perf_counter() - t0 < 1.0
+    assert backend.calls == []  # which has not answered (it waits for release)
     # checkpointing waits for the answer, then holds it
     threading.Timer(0.1, release.set).start()
     pending = sched.pending()
@@ -129,16 +131,19 @@ def test_live_keeps_one_frame_in_flight_and_drops_the_rest() -> None:
     assert [c[0] for c in backend.calls] == [0, 9]
 
 
-def test_live_starts_at_most_one_request_per_interval() -> None:
+def test_live_starts_at_most_one_request_per_interval(monkeypatch: pytest.MonkeyPatch) -> None:
+    now = [100.0]  # the schedule's clock, moved by the test (not by a loaded machine)
+    monkeypatch.setattr(schedule, "time", SimpleNamespace(monotonic=lambda: now[0]))
     backend = FakeBackend()
     sched = LiveSchedule(backend, min_interval_s=0.2)
     assert sched.submit(FRAME, 0, None)
     deadline = time.monotonic() + 5.0
     while sched.poll(1) is None and time.monotonic() < deadline:
         time.sleep(0.005)
+    now[0] += 0.15
     assert not sched.submit(FRAME, 2, None)   # idle, but within 0.2 s of the last start
     assert sched.throttled == 1 and sched.skipped == 0
-    time.sleep(0.25)
+    now[0] += 0.1
     assert sched.submit(FRAME, 3, None)
     sched.close()
     assert [c[0] for c in backend.calls] == [0, 3]

@@ -35,17 +35,23 @@ SID = "ab" * 16
 
 
 class MemoryRedis:
-    """The Redis commands of the viewer's registry, in memory (TTLs ignored)."""
+    """The Redis commands of the viewer's registry, in memory (TTLs ignored). With
+    ``stall`` a command hangs until it is set (``stalled_out`` if 60 s pass first)."""
 
-    def __init__(self, subscribers: int = 1, fail: bool = False) -> None:
+    def __init__(self, subscribers: int = 1, fail: bool = False,
+                 stall: threading.Event | None = None) -> None:
         self.kv: dict[str, bytes] = {}
         self.zsets: dict[str, dict[str, float]] = {}
         self.published: list[tuple[str, str]] = []
         self.subscribers = subscribers
         self.fail = fail
+        self.stall = stall
+        self.stalled_out = False
         self.lock = threading.Lock()
 
     def _check(self) -> None:
+        if self.stall is not None and not self.stall.wait(60):
+            self.stalled_out = True
         if self.fail:
             raise redis.ConnectionError("Redis is down (test)")
 
@@ -259,14 +265,15 @@ def test_nobody_watching_publishes_no_pose_events_but_keeps_the_registry() -> No
 
 
 def test_a_failing_redis_or_a_full_queue_never_reaches_the_caller() -> None:
-    memory = MemoryRedis(fail=True)
+    stall = threading.Event()  # Redis hangs until the calls are done, then fails
+    memory = MemoryRedis(fail=True, stall=stall)
     pub = ViewerPublisher(memory, frame_fps=5.0, queue_size=2)  # type: ignore[arg-type]
     s = fake_session()
     pub.opened(s)  # type: ignore[arg-type]
-    t0 = time.perf_counter()
-    for i in range(500):
+    for i in range(500):  # the publisher's thread hangs on the first event: the queue fills
         pub.tracked(s, np.zeros((120, 160, 3), np.uint8), pose(i))  # type: ignore[arg-type]
     pub.closed(s)  # type: ignore[arg-type]
-    assert time.perf_counter() - t0 < 1.0  # nothing waited for Redis
+    stall.set()
+    assert not memory.stalled_out  # nothing waited for Redis
     pub.close()
     assert memory.kv == {} and memory.published == []
