@@ -11,6 +11,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import grpc
@@ -28,7 +29,8 @@ from tests.unit.test_client_track import TOKEN, EchoTracker, camera, echo_pose, 
 class IgtlReceiver:
     """An OpenIGTLink server on 127.0.0.1 that keeps every message it receives, in
     order; with ``close_after`` it closes its first connection after that many
-    messages (and accepts the next)."""
+    messages (and accepts the next). ``ended`` counts the connections it is done
+    with (closed by it, or read to their end)."""
 
     def __init__(self, close_after: int | None = None) -> None:
         self.sock = socket.create_server(("127.0.0.1", 0))
@@ -36,6 +38,7 @@ class IgtlReceiver:
         self.close_after = close_after
         self.messages: list[Any] = []
         self.connections = 0
+        self.ended = 0
         self._stop = False
         threading.Thread(target=self._serve, daemon=True).start()
 
@@ -70,6 +73,7 @@ class IgtlReceiver:
                         self.messages.append(msg)
                 except (ConnectionError, OSError):
                     pass
+            self.ended += 1
 
     def of(self, device: str) -> list[Any]:
         return [m for m in self.messages if m.device_name == device]
@@ -110,10 +114,12 @@ def viewpoint_camera(tool_camera_to_ras: np.ndarray) -> tuple[np.ndarray, np.nda
     return position, direction / np.linalg.norm(direction), up
 
 
-def _track(target: str, n: int, sender: IgtlSender) -> Any:
+def _track(target: str, n: int, sender: IgtlSender,
+           video: Iterator[np.ndarray] | None = None) -> Any:
     cfg = TrackConfig(patient_id="P", camera=camera(), fps=10.0, image_format="raw", fast=True)
     with grpc.insecure_channel(target) as ch:
-        out = TrackStream(ch, cfg, frames(n), [("authorization", f"Bearer {TOKEN}")],
+        out = TrackStream(ch, cfg, frames(n) if video is None else video,
+                          [("authorization", f"Bearer {TOKEN}")],
                           listener=IgtlPoses(sender)).run()
     sender.close()
     return out
@@ -205,16 +211,25 @@ def test_a_server_that_closes_mid_stream_does_not_stop_tracking(tracker_server: 
     try:
         sender = IgtlSender("127.0.0.1", receiver.port, warn=warnings.append)
         assert sender.wait_connected(5.0)
-        out = _track(tracker_server(EchoTracker(delay_s=0.02)), n, sender)
 
-        def last_frame() -> int:
-            seen = receiver.of("Branch")
-            return int(dict(kv.split("=", 1) for kv in seen[-1].string.split(";"))["frame"]
-                       ) if seen else -1
+        def reconnected_before(at: int) -> Iterator[np.ndarray]:
+            """The frames; frame ``at`` once the sender has connected again (on a
+            loaded machine its backoff may outlast the stream's first frames)."""
+            for i, f in enumerate(frames(n)):
+                deadline = time.monotonic() + 60.0
+                while i == at and sender.stats.connects < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                yield f
 
-        deadline = time.monotonic() + 3.0  # the receiver reads the last messages late
-        while last_frame() < n - 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        out = _track(tracker_server(EchoTracker(delay_s=0.02)), n, sender,
+                     reconnected_before(n - 10))
+
+        # the sender has closed: the receiver has read all once it is done with every
+        # connection the sender made
+        deadline = time.monotonic() + 60.0
+        while receiver.ended < sender.stats.connects and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert receiver.ended == sender.stats.connects, (receiver.ended, sender.stats)
     finally:
         receiver.close()
     assert out.error is None and len(out.collector.poses) == n  # every frame tracked

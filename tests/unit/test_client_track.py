@@ -210,23 +210,24 @@ def test_jpeg_frames_decode_to_nearly_the_same_pixels(tracker_server: Any) -> No
 def test_paced_stream_sends_no_faster_than_the_video_frame_rate(tracker_server: Any) -> None:
     server = EchoTracker()
     cfg = TrackConfig(patient_id="P", camera=camera(), fps=20.0, image_format="raw")
-    run_stream(tracker_server(server), cfg, frames(9))
+    with grpc.insecure_channel(tracker_server(server)) as ch:
+        stream = TrackStream(ch, cfg, frames(9), [("authorization", f"Bearer {TOKEN}")])
+        stream.run()
     assert server.open is not None and server.open.options.backpressure == "drop"
-    times = [f[3] for f in server.frames]
-    # frame k leaves at t0 + k / 20 s: the 8 intervals take at least 0.4 s
-    assert times[-1] - times[0] >= 0.4 - 0.02
-    # and no frame leaves before its time relative to the first
-    for k, t in enumerate(times):
-        assert t - times[0] >= k / 20.0 - 0.02
+    assert stream.t_start is not None and len(server.frames) == 9
+    # frame k leaves at t0 + k / 20 s (t0: the session ready), so it is received no
+    # earlier (the server's clock is this process's; a late frame is no fault)
+    for k, (_, _, _, received) in enumerate(server.frames):
+        assert received - stream.t_start >= k / 20.0 - 0.002, k
 
 
 def test_fast_stream_ignores_the_frame_rate(tracker_server: Any) -> None:
     server = EchoTracker()
-    cfg = TrackConfig(patient_id="P", camera=camera(), fps=2.0, image_format="raw", fast=True)
+    cfg = TrackConfig(patient_id="P", camera=camera(), fps=0.1, image_format="raw", fast=True)
     t0 = time.monotonic()
     out = run_stream(tracker_server(server), cfg, frames(6))
-    # paced at 2 frames/s the 6 frames would take 2.5 s
-    assert time.monotonic() - t0 < 2.0
+    # paced at 0.1 frames/s the 6 frames would take 50 s
+    assert time.monotonic() - t0 < 25.0
     assert len(out.collector.poses) == 6
 
 

@@ -49,9 +49,9 @@ def test_a_live_session_gets_no_proposal_while_its_backend_is_built_and_says_why
 
 def test_a_replay_sessions_proposal_waits_for_its_backend() -> None:
     ready: Future[None] = Future()
-    threading.Timer(0.4, ready.set_result, (None,)).start()
     semantic = _backend(ready, wait_ready=True)
-    t0 = time.monotonic()
+    t0 = time.monotonic()  # before the timer starts: a late t0 would shorten the wait seen
+    threading.Timer(0.4, ready.set_result, (None,)).start()
     p = semantic.propose(FRAME, 0, None)
     assert time.monotonic() - t0 >= 0.4
     assert p.rejected is not None and p.rejected != REASON_WARMING_UP  # it called the service
