@@ -4,7 +4,11 @@ slot comes back when a session ends, normally or by the client going away.
 
 One stack for the module (redis-server, perception, registration and the gateway
 with ``BREATHVL_MAX_SESSIONS=2``; no vlm: the sessions use ``fam``, no semantic loop)
-and the shared phantom case (seed 11, 45 frames). Runs in about a minute on 2 cores.
+and the shared phantom case (seed 11, 45 frames). Its gateway waits
+``OPEN_TIMEOUT_S`` (longer than any test here) for a stream's OpenSession, so that a
+silent stream holds its slot until its client goes, however loaded the machine is;
+the gateway's own cancelling of idle streams is tested on a second gateway with
+``IDLE_OPEN_TIMEOUT_S``. Runs in about a minute on 2 cores.
 """
 
 from __future__ import annotations
@@ -23,13 +27,15 @@ from breathvl.io.case import read_camera
 from breathvl.io.video import read_frames
 from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc
 from services.common import wire
+from tests.stack.processes import ServiceProcess, free_port
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow
 PATIENT = "phantom-11"
 AUTH = (("authorization", f"Bearer {TOKEN}"),)
 LIMIT = 2
-OPEN_TIMEOUT_S = 3.0
+OPEN_TIMEOUT_S = 600.0
+IDLE_OPEN_TIMEOUT_S = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +50,23 @@ def stack(tracking_case: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         yield s
     finally:
         s.stop()
+
+
+@pytest.fixture
+def idle_gateway(stack: Stack, tmp_path: Path) -> Iterator[str]:
+    """A second gateway on the stack (its Redis, perception and registration), with
+    the same limit and ``BREATHVL_OPEN_TIMEOUT_S=IDLE_OPEN_TIMEOUT_S``: its target."""
+    ports = {"grpc": free_port(), "rest": free_port()}
+    env = dict(stack.env(), BREATHVL_GRPC_PORT=str(ports["grpc"]),
+               BREATHVL_REST_PORT=str(ports["rest"]), BREATHVL_DATA_DIR=str(tmp_path / "data"),
+               BREATHVL_MAX_SESSIONS=str(LIMIT), BREATHVL_OPEN_TIMEOUT_S=str(IDLE_OPEN_TIMEOUT_S))
+    gw = ServiceProcess("gateway", env, tmp_path / "logs",
+                        grpc_target=f"127.0.0.1:{ports['grpc']}",
+                        http_url=f"http://127.0.0.1:{ports['rest']}/healthz").start()
+    try:
+        yield f"127.0.0.1:{ports['grpc']}"
+    finally:
+        gw.kill()  # nothing to drain: saves its shutdown's 2 s of grace
 
 
 @pytest.fixture(scope="module")
@@ -70,11 +93,12 @@ def gated(reqs: list[tracking_pb2.TrackRequest], gates: dict[int, threading.Even
 
 
 class Stream:
-    """One ``Track`` call in a thread: its responses go to ``seen``; ``opened`` is set
-    on the ``ready`` status; ``error`` holds the RpcError that ended it, if any."""
+    """One ``Track`` call to the gateway at ``target`` in a thread: its responses go to
+    ``responses``; ``opened`` is set on the ``ready`` status (or when the call ended);
+    ``error`` holds the RpcError that ended it, if any."""
 
-    def __init__(self, stack: Stack, reqs: Iterator[tracking_pb2.TrackRequest]) -> None:
-        self.channel = grpc.insecure_channel(stack.gateway)
+    def __init__(self, target: str, reqs: Iterator[tracking_pb2.TrackRequest]) -> None:
+        self.channel = grpc.insecure_channel(target)
         self.call = tracking_pb2_grpc.TrackerStub(self.channel).Track(
             reqs, metadata=AUTH, timeout=300)
         self.responses: list[tracking_pb2.TrackResponse] = []
@@ -110,22 +134,22 @@ class Stream:
         return [getattr(r, kind) for r in self.responses if r.WhichOneof("response") == kind]
 
 
-def refused(stack: Stack, reqs: list[tracking_pb2.TrackRequest]) -> grpc.RpcError:
-    with grpc.insecure_channel(stack.gateway) as ch:
+def refused(target: str, reqs: list[tracking_pb2.TrackRequest]) -> grpc.RpcError:
+    with grpc.insecure_channel(target) as ch:
         with pytest.raises(grpc.RpcError) as err:
             list(tracking_pb2_grpc.TrackerStub(ch).Track(iter(reqs[:3]), metadata=AUTH,
                                                          timeout=60))
     return err.value
 
 
-def held(stack: Stack, reqs: list[tracking_pb2.TrackRequest], gate: threading.Event,
+def held(target: str, reqs: list[tracking_pb2.TrackRequest], gate: threading.Event,
          deadline_s: float = 60.0) -> Stream:
     """A session that is open (its ``ready`` status came) and sends its frames from 0
     once ``gate`` is set; retried while it is refused, up to ``deadline_s``: the
     server gives a slot back after the client's side of a cancelled call has ended."""
     end = time.monotonic() + deadline_s
     while True:
-        s = Stream(stack, gated(reqs, {0: gate}))
+        s = Stream(target, gated(reqs, {0: gate}))
         assert s.opened.wait(120)
         if s.error is None:
             return s
@@ -135,12 +159,12 @@ def held(stack: Stack, reqs: list[tracking_pb2.TrackRequest], gate: threading.Ev
         time.sleep(0.2)
 
 
-def assert_every_slot_comes_back(stack: Stack, requests: list[tracking_pb2.TrackRequest],
+def assert_every_slot_comes_back(target: str, requests: list[tracking_pb2.TrackRequest],
                                  deadline_s: float = 60.0) -> None:
     """LIMIT sessions at once are accepted (each retried while refused, up to
     ``deadline_s``) and each gets its poses: every slot is free again."""
     go = threading.Event()
-    again = [held(stack, requests[:4], go, deadline_s) for _ in range(LIMIT)]
+    again = [held(target, requests[:4], go, deadline_s) for _ in range(LIMIT)]
     go.set()
     for s in again:
         s.join()
@@ -161,20 +185,20 @@ def test_a_session_beyond_the_limit_is_refused_and_the_running_ones_lose_nothing
         stack: Stack, requests: list[tracking_pb2.TrackRequest]) -> None:
     n = len(requests) - 1
     refusals_done, b_may_end = threading.Event(), threading.Event()
-    a = Stream(stack, gated(requests, {30: refusals_done}))
-    b = Stream(stack, gated(requests, {30: refusals_done, n - 5: b_may_end}))
+    a = Stream(stack.gateway, gated(requests, {30: refusals_done}))
+    b = Stream(stack.gateway, gated(requests, {30: refusals_done, n - 5: b_may_end}))
     try:
         assert a.opened.wait(120) and b.opened.wait(120)
         assert a.error is None and b.error is None
         a.wait_pose(5)
         b.wait_pose(5)
         # the third session, then rapid further tries, one after another and at once
-        first = refused(stack, requests)
+        first = refused(stack.gateway, requests)
         assert first.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         assert "BREATHVL_MAX_SESSIONS=2" in (first.details() or ""), first.details()
-        codes = [refused(stack, requests).code() for _ in range(6)]
+        codes = [refused(stack.gateway, requests).code() for _ in range(6)]
         burst: list[grpc.StatusCode] = []
-        threads = [threading.Thread(target=lambda: burst.append(refused(stack, requests).code()))
+        threads = [threading.Thread(target=lambda: burst.append(refused(stack.gateway, requests).code()))
                    for _ in range(6)]
         for t in threads:
             t.start()
@@ -200,38 +224,47 @@ def test_a_session_beyond_the_limit_is_refused_and_the_running_ones_lose_nothing
 def test_a_client_that_goes_away_gives_its_slot_back(
         stack: Stack, requests: list[tracking_pb2.TrackRequest]) -> None:
     never = threading.Event()
-    streams = [Stream(stack, gated(requests, {10: never})) for _ in range(LIMIT)]
+    streams = [Stream(stack.gateway, gated(requests, {10: never})) for _ in range(LIMIT)]
     try:
         for s in streams:
             assert s.opened.wait(120) and s.error is None
             s.wait_pose(9)  # mid-stream, the next frame never comes
-        assert refused(stack, requests).code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert refused(stack.gateway, requests).code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         for s in streams:
             s.call.cancel()  # the client disconnects abruptly
             s.join()
             assert s.error is not None and s.error.code() == grpc.StatusCode.CANCELLED
-        assert_every_slot_comes_back(stack, requests)
+        assert_every_slot_comes_back(stack.gateway, requests)
     finally:
         never.set()
         for s in streams:
             s.join()
 
 
+def silent(never: threading.Event) -> Iterator[tracking_pb2.TrackRequest]:
+    """A stream's requests that never come (until ``never`` is set, 120 s at most)."""
+    never.wait(120)
+    yield from ()
+
+
 def test_a_client_that_goes_away_before_opening_gives_its_slot_back(
         stack: Stack, requests: list[tracking_pb2.TrackRequest]) -> None:
     """A slot is taken when the stream starts, before OpenSession is read; a client
-    that connects and vanishes without a word gives it back."""
+    that connects and vanishes without a word gives it back. (The module's gateway
+    would cancel a silent stream only after OPEN_TIMEOUT_S: here its client goes.)"""
     never = threading.Event()
-
-    def silent() -> Iterator[tracking_pb2.TrackRequest]:
-        never.wait(120)
-        yield from ()
-
-    streams = [Stream(stack, silent()) for _ in range(LIMIT)]
+    streams = [Stream(stack.gateway, silent(never)) for _ in range(LIMIT)]
     try:
-        # the silent streams hold both slots once the server has started them
-        end = time.monotonic() + 60
+        # the silent streams hold both slots once the server has started them; a probe
+        # holds a slot while it runs, and a silent stream that came then was refused:
+        # it is started again
+        end = time.monotonic() + 120
         while True:
+            for i, s in enumerate(streams):
+                if not s.thread.is_alive():
+                    assert s.error is not None, "a silent stream ended without an error"
+                    assert s.error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, s.error
+                    streams[i] = Stream(stack.gateway, silent(never))
             with grpc.insecure_channel(stack.gateway) as ch:
                 try:
                     list(tracking_pb2_grpc.TrackerStub(ch).Track(
@@ -241,10 +274,12 @@ def test_a_client_that_goes_away_before_opening_gives_its_slot_back(
                     break
             assert time.monotonic() < end, "the silent streams never took the slots"
             time.sleep(0.1)
+        assert all(s.thread.is_alive() for s in streams), "the silent streams hold the slots"
         for s in streams:
             s.call.cancel()
             s.join()
-        assert_every_slot_comes_back(stack, requests)
+            assert s.error is not None and s.error.code() == grpc.StatusCode.CANCELLED, s.error
+        assert_every_slot_comes_back(stack.gateway, requests)
     finally:
         never.set()
         for s in streams:
@@ -252,22 +287,17 @@ def test_a_client_that_goes_away_before_opening_gives_its_slot_back(
 
 
 def test_streams_that_never_open_are_cancelled_and_free_their_slots(
-        stack: Stack, requests: list[tracking_pb2.TrackRequest]) -> None:
+        idle_gateway: str, requests: list[tracking_pb2.TrackRequest]) -> None:
     """Idle connections cannot hold the slots: a stream whose OpenSession has not come
     within BREATHVL_OPEN_TIMEOUT_S is cancelled by the gateway, with no client action."""
     never = threading.Event()
-
-    def silent() -> Iterator[tracking_pb2.TrackRequest]:
-        never.wait(120)
-        yield from ()
-
-    streams = [Stream(stack, silent()) for _ in range(LIMIT)]
+    streams = [Stream(idle_gateway, silent(never)) for _ in range(LIMIT)]
     try:
         for s in streams:  # the gateway ends them by itself, well before the 120 s
-            s.thread.join(OPEN_TIMEOUT_S + 30)
+            s.thread.join(IDLE_OPEN_TIMEOUT_S + 60)
             assert not s.thread.is_alive(), "an idle stream was not cancelled"
             assert s.error is not None and s.error.code() == grpc.StatusCode.CANCELLED, s.error
-        assert_every_slot_comes_back(stack, requests, deadline_s=10)
+        assert_every_slot_comes_back(idle_gateway, requests)
     finally:
         never.set()
         for s in streams:
