@@ -57,20 +57,24 @@ def stand_ins() -> Iterator[list[subprocess.Popen[bytes]]]:
         if p.poll() is None:
             p.kill()
         p.wait()
+        if p.stdout is not None:
+            p.stdout.close()
 
 
 def stand_in(procs: list[subprocess.Popen[bytes]], marker: str,
              ignore_term: bool = False) -> subprocess.Popen[bytes]:
     """A sleeping python whose command line carries ``marker`` (e.g.
-    ``services.gateway``), in its own session as ``up`` starts them."""
+    ``services.gateway``), in its own session as ``up`` starts them; returned once it
+    says it is ready (with ``ignore_term``, once SIGTERM is ignored: on a loaded
+    machine a signal may otherwise come first)."""
     code = ("import signal, time\n"
             + ("signal.signal(signal.SIGTERM, signal.SIG_IGN)\n" if ignore_term else "")
-            + "time.sleep(120)\n")
-    p = subprocess.Popen([sys.executable, "-c", code, marker], start_new_session=True)
+            + "print('ready', flush=True)\n"
+            + "time.sleep(600)\n")  # killed at the end of the test
+    p = subprocess.Popen([sys.executable, "-c", code, marker], start_new_session=True,
+                         stdout=subprocess.PIPE)
     procs.append(p)
-    deadline = time.monotonic() + 5
-    while stack.proc_start_time(p.pid) is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    assert p.stdout is not None and p.stdout.readline() == b"ready\n"
     return p
 
 
