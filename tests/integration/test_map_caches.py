@@ -97,8 +97,8 @@ def test_a_vlm_waits_for_the_atlas_its_cache_job_is_rendering(client: redis.Redi
         caches.mark_done("P4", version, atlases=1)
 
     writer = threading.Thread(target=job)
+    t0 = time.monotonic()  # before the writer starts: a late t0 would shorten the wait seen
     writer.start()
-    t0 = time.monotonic()
     backend, cached = SemanticServicer(VlmSettings(), store)._atlas("P4", version, small_map,
                                                                    K, {})
     writer.join()
@@ -118,7 +118,7 @@ def test_a_vlm_renders_itself_when_no_worker_runs_the_cache_job(
         Queue(CACHE_QUEUE, connection=client).empty()
         client.delete(f"rq:job:{cache_job_id('P5', version)}")
     assert caches.state("P5", version) == "none"
-    settings = VlmSettings(atlas_wait_s=30.0)
+    settings = VlmSettings(atlas_wait_s=120.0)
     t0 = time.monotonic()
     _, cached = SemanticServicer(settings, store)._atlas("P5", version, small_map, K, {})
-    assert not cached and time.monotonic() - t0 < 20.0  # rendered, not waited for
+    assert not cached and time.monotonic() - t0 < 60.0  # rendered, not waited for

@@ -291,32 +291,44 @@ def test_503_is_retried_a_bounded_number_of_times(fake: FakeOpenAI,
 
 def test_a_slow_server_is_cut_at_the_deadline_and_not_retried(fake: FakeOpenAI,
                                                                small_map: AirwayMap) -> None:
-    fake.delay_s = 3.0
+    fake.delay_s = 10.0
     b = _backend(small_map, fake.base_url, timeout_s=0.5)
     t0 = time.perf_counter()
     p = b.propose(FRAME, 0, None)
     elapsed = time.perf_counter() - t0
-    assert p.rejected == "timeout" and 0.4 < elapsed < 1.5
+    # cut at its 0.5 s, long before the answer (a bound that a loaded machine keeps)
+    assert p.rejected == "timeout" and 0.4 < elapsed < 5.0
     assert len(fake.requests) == 1
 
 
 def test_a_dead_server_costs_nothing_once_the_breaker_opens_and_is_used_again_after(
-        small_map: AirwayMap) -> None:
+        small_map: AirwayMap, monkeypatch: pytest.MonkeyPatch) -> None:
+    from breathvl.semantic.openai import backend as openai_backend
+
     sock = _bound_socket()  # bound, not listening: every connection is refused
     fake = FakeOpenAI(sock)
     b = _backend(small_map, fake.base_url, max_retries=1, backoff_s=0.01,
                  breaker_failures=3, breaker_cooldown_s=0.5)
+    now = [100.0]  # the breaker's clock, moved by the test (not by a loaded machine)
+    b.client.breaker.clock = lambda: now[0]
+    encoded: list[int] = []
+    encode = openai_backend.encode_frame
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        encoded.append(1)
+        return encode(*args, **kwargs)
+
+    monkeypatch.setattr(openai_backend, "encode_frame", counted)
     try:
         for _ in range(3):
             assert b.propose(FRAME, 0, None).rejected == "connect_error"
-        requests = b.stats.requests
-        t0 = time.perf_counter()
+        requests, encodes = b.stats.requests, len(encoded)
         for i in range(50):
             assert b.propose(FRAME, i, None).rejected == "circuit_open"
-        per_frame = (time.perf_counter() - t0) / 50
-        assert per_frame < 0.002 and b.stats.requests == requests  # no request at all
+        # no request at all, and not even the image is encoded
+        assert b.stats.requests == requests and len(encoded) == encodes
         fake.start()  # the server comes back; the breaker lets one probe through
-        time.sleep(0.6)
+        now[0] += 0.6  # past the cool-down
         p = b.propose(FRAME, 99, None)
         assert p.rejected is None and p.branch == "Trachea"
         assert not b.stats.circuit_open and fake.problems == []
