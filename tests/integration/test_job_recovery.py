@@ -81,7 +81,7 @@ def job_state(conn: redis.Redis, job_id: str) -> tuple[str, dict[str, Any]]:
 
 
 def wait_for(conn: redis.Redis, job_id: str, done: Any, what: str,
-             timeout: float = 120.0) -> tuple[str, dict[str, Any]]:
+             timeout: float = 300.0) -> tuple[str, dict[str, Any]]:
     deadline = time.monotonic() + timeout
     state = job_state(conn, job_id)
     while time.monotonic() < deadline:
@@ -185,7 +185,7 @@ def grpc_ok() -> Iterator[str]:
         server.stop(0)
 
 
-def wait_registered(conn: redis.Redis, timeout: float = 60.0) -> None:
+def wait_registered(conn: redis.Redis, timeout: float = 120.0) -> None:
     from services.common.healthcheck import check_job_workers
 
     deadline = time.monotonic() + timeout

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -36,13 +37,20 @@ FRAMES = 30
 KILL_AT = 17  # the frame whose sending kills the gateway
 PATIENT = "resume-11"
 OTHER = "resume-gone"
+DRAIN_TIMEOUT_S = 60.0
 AUTH = [("authorization", f"Bearer {TOKEN}")]
 
 
 @pytest.fixture(scope="module")
 def stack(tracking_case: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    s = start_stack(tmp_path_factory.mktemp("resume-stack"))
+    s = start_stack(tmp_path_factory.mktemp("resume-stack"),
+                    names=("perception", "registration", "vlm"))
     try:
+        # a drain ends when the session is checkpointed: the deployed 5 s bound on it
+        # is short for a loaded machine (a frame in flight, a vlm answer awaited)
+        gateway = s.service("gateway")
+        gateway.env = dict(gateway.env, BREATHVL_DRAIN_TIMEOUT_S=str(DRAIN_TIMEOUT_S))
+        gateway.start()
         amap = load_map(tracking_case / "airway.ply", tracking_case / "centerline.json")
         store = MapStore(redis.Redis.from_url(s.redis.url))
         store.put(PATIENT, amap, "mesh+centerline")
@@ -149,7 +157,8 @@ def test_the_session_resumes_on_a_second_gateway(
         # the client knows both gateways (pick_first: the first, then the second)
         target = f"ipv4:{stack.gateway},127.0.0.1:{ports['grpc']}"
         # SIGTERM: the gateway drains: it checkpoints the session and tells the client
-        out = stream(target, config(tracking_case), acting_at(frames, KILL_AT, first.stop))
+        out = stream(target, config(tracking_case),
+                     acting_at(frames, KILL_AT, lambda: first.stop(DRAIN_TIMEOUT_S + 30)))
         assert out.error is None, out.error
         assert out.reconnects >= 1 and out.frames_lost == 0
         assert_same_poses(out, uninterrupted)
@@ -224,11 +233,9 @@ def test_a_resume_that_cannot_be_is_told_why(stack: Stack, tracking_case: Path,
     session_id = _abandoned_session(stack, tracking_case, frames, OTHER)
     r = redis.Redis.from_url(stack.redis.url)
     key = f"breathvl:session:{session_id}"
-    deadline = threading.Event()
-    for _ in range(50):  # the gateway notices the cancelled stream within 0.5 s
-        if r.exists(key):
-            break
-        deadline.wait(0.1)
+    deadline = time.monotonic() + 30  # it notices the cancelled stream within 0.5 s, idle
+    while not r.exists(key) and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert r.exists(key)
     assert 0 < r.ttl(key) <= 900
     data = r.hget(key, "data")

@@ -260,6 +260,9 @@ def test_vlm_down_tracking_goes_on_and_proposals_resume(stack: Stack, case_dir: 
     reqs += [frame_request(f, i) for i, f in enumerate(frames)]
     go_down, back_up = threading.Event(), threading.Event()
     seen: queue.Queue = queue.Queue()
+    # the patient's atlas is built before the stream (by an earlier test, or here), so
+    # that the first 15 frames see proposals however long building it takes
+    _propose_once(stack, case_dir, frames[0])
     thread = _stream_with_events(stack, reqs, 0.12, {15: go_down, 30: back_up}, seen)
     before = _collect_until(seen, frame=14)
     assert kinds(before, "proposal"), "proposals arrive while the vlm service runs"

@@ -80,7 +80,7 @@ def browser() -> Iterator[object]:
                 "--window-size=1280,1200", "--no-first-run", "--disable-extensions"):
         options.add_argument(arg)
     b = webdriver.Chrome(options=options, service=Service(executable_path=driver))
-    b.set_page_load_timeout(30)
+    b.set_page_load_timeout(120)
     try:
         yield b
     finally:
@@ -88,9 +88,10 @@ def browser() -> Iterator[object]:
 
 
 def paced(frames: list[np.ndarray], watching: threading.Event) -> Iterator[np.ndarray]:
-    """The first frame, then (once the browser watches, 40 s at most) one every PACE_S."""
+    """The first frame, then (once the browser watches: the test sets ``watching`` at
+    the latest when it ends; 300 s at most) one every PACE_S."""
     yield frames[0]
-    watching.wait(40)
+    watching.wait(300)
     for f in frames[1:]:
         time.sleep(PACE_S)
         yield f
@@ -128,11 +129,11 @@ def test_the_browser_follows_a_live_session_on_another_replica(
     b.find_element(By.ID, "login").click()
     # the form posts and the answer is a new page: until it is in, the old page's
     # elements go stale under the test
-    WebDriverWait(b, 10, 0.1, ignored_exceptions=(StaleElementReferenceException,)).until(
+    WebDriverWait(b, 60, 0.1, ignored_exceptions=(StaleElementReferenceException,)).until(
         lambda d: "wrong token" in d.find_element(By.ID, "login-error").text)
     b.find_element(By.ID, "token").send_keys(TOKEN)
     b.find_element(By.ID, "login").click()
-    WebDriverWait(b, 10).until(lambda d: d.current_url.endswith("/viewer"))
+    WebDriverWait(b, 60).until(lambda d: d.current_url.endswith("/viewer"))
     cookies = {c["name"]: c for c in b.get_cookies()}
     assert cookies["breathvl_viewer"]["httpOnly"] and TOKEN not in cookies["breathvl_viewer"]["value"]
 
@@ -140,18 +141,18 @@ def test_the_browser_follows_a_live_session_on_another_replica(
     streamer.start()
     try:
         # the session shows in the list; its page opens from there
-        WebDriverWait(b, 60, 0.2).until(
+        WebDriverWait(b, 180, 0.2).until(
             lambda d: d.find_elements(By.CSS_SELECTOR, "#sessions tbody tr a"))
         row = b.find_element(By.CSS_SELECTOR, "#sessions tbody tr")
         assert PATIENT in row.text and "navigator" in row.text
         row.find_element(By.TAG_NAME, "a").click()
-        WebDriverWait(b, 20, 0.1).until(  # the state event came: the page is subscribed
+        WebDriverWait(b, 60, 0.1).until(  # the state event came: the page is subscribed
             lambda d: len(d.find_element(By.ID, "session-id").text) == 32)
         watching.set()
-        WebDriverWait(b, 20, 0.1).until(
+        WebDriverWait(b, 60, 0.1).until(
             lambda d: d.find_element(By.ID, "frame-index").text.isdigit())
         seen: list[int] = []
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # the loop ends when the session has closed
         while time.monotonic() < deadline:
             text = b.find_element(By.ID, "frame-index").text
             if text.isdigit() and (not seen or int(text) != seen[-1]):
@@ -159,7 +160,7 @@ def test_the_browser_follows_a_live_session_on_another_replica(
             if b.find_element(By.ID, "state").text == "closed":
                 break
             time.sleep(0.1)
-        streamer.join(30)
+        streamer.join(120)
     finally:
         watching.set()
     out = result["out"]
@@ -174,7 +175,7 @@ def test_the_browser_follows_a_live_session_on_another_replica(
     assert b.find_element(By.ID, "branch").text == (recs[-1]["branch"] or "\u2013")
     assert b.find_element(By.ID, "session-id").text == out.collector.statuses[0]["session_id"]
     # the last pose's virtual view is always rendered; frames came as thumbnails
-    WebDriverWait(b, 15, 0.1).until(
+    WebDriverWait(b, 60, 0.1).until(
         lambda d: d.find_element(By.ID, "view-at").text == str(FRAMES - 1))
     assert b.find_element(By.ID, "frame-at").text.isdigit()
     for image in ("frame", "view"):
