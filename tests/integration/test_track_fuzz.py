@@ -167,14 +167,15 @@ def raw_channel(stack: Stack) -> grpc.Channel:
 
 
 def track(stack: Stack, requests: Iterator[Request] | list[Request],
-          on_response: Callable[[tracking_pb2.TrackResponse], None] | None = None) -> Result:
+          on_response: Callable[[tracking_pb2.TrackResponse], None] | None = None,
+          timeout_s: float = 120.0) -> Result:
     """The stream's responses and how it ended; requests go as bytes."""
     out = Result()
     with raw_channel(stack) as ch:
         call = ch.stream_stream(METHOD, request_serializer=serialize,
                                 response_deserializer=tracking_pb2.TrackResponse.FromString)
         try:
-            for r in call(iter(requests), metadata=AUTH, timeout=120):
+            for r in call(iter(requests), metadata=AUTH, timeout=timeout_s):
                 out.responses.append(r)
                 if on_response is not None:
                     on_response(r)
@@ -221,8 +222,8 @@ def bystander(stack: Stack) -> Iterator[Bystander]:
             yield frame_request(i, wire.encode_image(frame, "jpeg"))
             time.sleep(0.1)
 
-    def run() -> None:
-        b.result = track(stack, requests())
+    def run() -> None:  # the call lasts as long as the module (on a loaded machine too)
+        b.result = track(stack, requests(), timeout_s=3600.0)
 
     b.thread = threading.Thread(target=run, name="bystander", daemon=True)
     b.thread.start()
@@ -534,7 +535,7 @@ def random_open(rng: random.Random) -> tracking_pb2.TrackRequest:
 def test_random_requests_each_get_a_pose_or_a_frame_error_and_the_stream_goes_on(
         stack: Stack, record_property: Callable[[str, object], None]) -> None:
     """One session, lock-step: a random request, its answer, a good frame, its pose.
-    At most 120 random requests or 30 s."""
+    At most 120 random requests, and no more after 30 s once 40 have been sent."""
     rng = random.Random(18)
     answered: queue.Queue[tracking_pb2.TrackResponse] = queue.Queue()
     log: list[tuple[str, str, str]] = []  # (what was sent, the answer, its text)
@@ -552,7 +553,7 @@ def test_random_requests_each_get_a_pose_or_a_frame_error_and_the_stream_goes_on
         yield frame_request(last)
         assert next_answer().WhichOneof("response") == "pose"
         for _ in range(120):
-            if time.monotonic() > deadline:
+            if len(log) >= 40 and time.monotonic() > deadline:
                 return
             bad = random_frame(rng, last)
             yield bad
