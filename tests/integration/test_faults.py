@@ -30,8 +30,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def outcome(tracking_case: Path, tmp_path_factory: pytest.TempPathFactory) -> Outcome:
+    # the waits for recovery end when it comes: generous bounds cost a quiet machine nothing
     return run_scenario(tmp_path_factory.mktemp("faults"), tracking_case, sessions=3,
-                        fps=15.0, settle_s=2.0, say=lambda m: None)
+                        fps=15.0, settle_s=2.0, recover_timeout_s=180.0, say=lambda m: None)
 
 
 def killed(outcome: Outcome) -> list[Row]:

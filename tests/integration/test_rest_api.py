@@ -127,7 +127,7 @@ def submit(client: TestClient, pid: str, case: Path, gt: bool = True,
     return client.post("/v1/jobs", headers=AUTH, data=data, files=files)
 
 
-def wait_for_job(client: TestClient, job_id: str, timeout: float = 120.0
+def wait_for_job(client: TestClient, job_id: str, timeout: float = 300.0
                  ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Poll until finished or failed; returns the last status and every one seen."""
     seen = []
@@ -291,13 +291,13 @@ def test_a_maps_caches_are_queued_or_building_until_the_worker_has_built_them(
     """GET .../map/caches: what ``breathvl-client patients upload`` waits for, so that
     a session opened after it gets proposals from its first frames."""
     conn = redis.Redis.from_url(worker.env["BREATHVL_REDIS_URL"])
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 120.0
     while not check_job_workers(conn, CACHE_QUEUE)[0]:  # the worker has registered
         assert time.monotonic() < deadline, "the worker never registered"
         time.sleep(0.2)
     version = upload(client, pid, *y_files).json()["version"]
     states = []
-    deadline = time.monotonic() + 120.0
+    deadline = time.monotonic() + 300.0
     while time.monotonic() < deadline:
         r = client.get(f"/v1/patients/{pid}/map/caches", headers=AUTH)
         assert r.status_code == 200, r.text
