@@ -1,6 +1,9 @@
-"""Perception and registration inside the gateway (``BREATHVL_STAGES=local``): for a
-stack on one machine, where sending every frame to the perception service and every
-depth map to the registration service costs more CPU than the stages themselves.
+"""Perception and registration inside the gateway (``BREATHVL_STAGES=local``): a
+stack without perception and registration services, where no frame or depth map
+crosses a process. Measured on 2 cores it is a little faster for one live session
+and slower for two or three than the remote services (one process's interpreter
+lock serializes every session's stages; docs/configuration.md), so ``remote`` stays
+the default.
 The stages are the library's (:func:`breathvl.tracking.tracker.local_stages`, what
 ``breathvl track`` runs), built with the perception and registration services' own
 settings (``BREATHVL_DEPTH_BACKEND``, ``BREATHVL_DEPTH_MODEL``,

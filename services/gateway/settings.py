@@ -22,8 +22,8 @@ class GatewaySettings(JobSettings):
             internal services.
         stages: where a session's perception and registration run: ``remote``
             (the default: the perception and registration services, the path that
-            scales out) or ``local`` (inside the gateway, for a stack on one
-            machine: the same poses for less CPU, :mod:`services.gateway.local_stages`).
+            scales out) or ``local`` (inside the gateway, no such services needed:
+            the same poses, :mod:`services.gateway.local_stages`).
         depth_backend, depth_model, landmark_model, onnx_providers: with ``stages``
             ``local``, the perception service's settings of the same names.
         render_threads: with ``stages`` ``local``, the registration service's
