@@ -9,7 +9,6 @@ stages; the shared phantom case (seed 11, 45 frames).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,11 +18,10 @@ import numpy as np
 import pytest
 
 from breathvl.io.case import read_camera
-from breathvl.io.tum import read_tum
 from breathvl.io.video import read_frames
-from breathvl.tracking.run import TrackOptions, track_case
 from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
 from services.common import wire
+from tests.stack.compare import assert_poses_are_breathvl_tracks
 from tests.stack.services import TOKEN, Stack, start_stack
 
 pytestmark = pytest.mark.slow
@@ -70,15 +68,7 @@ def test_local_stages_give_the_poses_of_breathvl_track(stack: Stack, tracking_ca
     poses = [r.pose for r in responses if r.WhichOneof("response") == "pose"]
     errors = [r.error for r in responses if r.WhichOneof("response") == "error"]
     assert len(poses) == len(list(read_frames(tracking_case / "video.mp4"))), errors
-    track_case(tracking_case, tmp_path / "lib", TrackOptions(method=method))
-    _, expected = read_tum(tmp_path / "lib" / "poses.tum")
-    records = [json.loads(line) for line in
-               (tmp_path / "lib" / "frames.jsonl").read_text().splitlines()]
-    for got, want, rec in zip(poses, expected, records, strict=True):
-        np.testing.assert_allclose(wire.pose_from_proto(got.pose).matrix, want.matrix,
-                                   atol=1e-6)
-        assert got.status == rec["status"] and got.branch == rec["branch"]
-        assert wire.finite_or_none(got.cost) == pytest.approx(rec["cost"], rel=1e-12)
+    records = assert_poses_are_breathvl_tracks(poses, tracking_case, tmp_path / "lib", method)
     assert sum(p.semantic_valid for p in poses) == sum(r["semantic_valid"] for r in records)
 
 

@@ -8,7 +8,6 @@ circular field of view: camera.json's optics) and track it with the optics.
 
 from __future__ import annotations
 
-import json
 import queue
 import shutil
 import threading
@@ -30,6 +29,7 @@ from breathvl.tracking.start import StartHint
 from breathvl.tracking.status import FrameState, FrameStatus
 from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
 from services.common import wire
+from tests.stack.compare import assert_poses_are_breathvl_tracks
 from tests.stack.services import TOKEN, Stack, running_stack
 
 pytestmark = pytest.mark.slow
@@ -371,15 +371,8 @@ def test_a_real_scopes_optics_give_the_poses_of_breathvl_track(
     responses = track(stack, requests)
     poses = kinds(responses, "pose")
     assert [p.frame for p in poses] == list(range(SCOPE_FRAMES)), kinds(responses, "error")
-    track_case(scope_case, tmp_path / "lib", TrackOptions(method="navigator"))
-    _, expected = read_tum(tmp_path / "lib" / "poses.tum")
-    records = [json.loads(line) for line in
-               (tmp_path / "lib" / "frames.jsonl").read_text().splitlines()]
-    for got, want, rec in zip(poses, expected, records, strict=True):
-        np.testing.assert_allclose(wire.pose_from_proto(got.pose).matrix, want.matrix,
-                                   atol=1e-6)
-        assert got.status == rec["status"]
-        assert wire.finite_or_none(got.cost) == pytest.approx(rec["cost"], rel=1e-12)
+    records = assert_poses_are_breathvl_tracks(poses, scope_case, tmp_path / "lib",
+                                               "navigator")
     # the proposals too: the atlas samples the field of view only, in both
     proposals, pending = {}, None
     for r in responses:
