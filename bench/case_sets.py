@@ -90,15 +90,20 @@ def _real_map(root: Path, source: str) -> Path:
     return out
 
 
+def _matches(out: Path, settings: CaseSettings) -> bool:
+    info = out / "case.json"
+    if not (info.is_file() and (out / "video.mp4").is_file()):
+        return False
+    got = json.loads(info.read_text()).get("settings", {})
+    return all(got.get(k) == getattr(settings, k) for k in ("seed", "frames", "degradations"))
+
+
 def cached_case(root: Path, case: BenchCase) -> Path:
     """The folder of ``case`` under ROOT/cases/, generated unless a matching one is there."""
     out = root / "cases" / case.name
     settings = CaseSettings(seed=case.seed, frames=case.frames, degradations=case.degradations)
-    info = out / "case.json"
-    if info.is_file() and (out / "video.mp4").is_file():
-        got = json.loads(info.read_text()).get("settings", {})
-        if all(got.get(k) == getattr(settings, k) for k in ("seed", "frames", "degradations")):
-            return out
+    if _matches(out, settings):
+        return out
     mesh = centerline = None
     if case.source is not None:
         m = _real_map(root, case.source)
@@ -106,6 +111,20 @@ def cached_case(root: Path, case: BenchCase) -> Path:
     t0 = time.perf_counter()
     print(generate_case(out, settings, mesh=mesh, centerline=centerline, progress=False),
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    return out
+
+
+def cached_phantom(cases_root: Path, seed: int, frames: int, degradations: str = "default"
+                   ) -> Path:
+    """The phantom case CASES_ROOT/seed-<seed> of the other benches (perception,
+    stack throughput, model tracking), generated unless a matching one is there."""
+    out = cases_root / f"seed-{seed}"
+    settings = CaseSettings(seed=seed, frames=frames, degradations=degradations)
+    if _matches(out, settings):
+        return out
+    t0 = time.perf_counter()
+    print(generate_case(out, settings, progress=False), f"({time.perf_counter() - t0:.0f} s)",
+          flush=True)
     return out
 
 

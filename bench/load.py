@@ -9,7 +9,7 @@ Starts the stack on free loopback ports (redis-server, perception, registration,
 vlm and the gateway as local processes, tests/stack/services.py, with
 ``BREATHVL_MAX_SESSIONS`` = ``--max-n``; files in OUT/load/stack), uploads a phantom
 case's map through the REST API (case seed ``--seed``, ``--frames`` frames at
-200x200, cached in OUT/cases), runs one unmeasured warm-up session (the services
+200x200, cached in OUT/phantoms), runs one unmeasured warm-up session (the services
 build the patient's map on their first call; the vlm service's atlas is built before
 it, by a ``Prepare`` call), then for N = 1, 2, ...:
 N sessions at once, each on its own channel, the defaults of a live client
@@ -55,7 +55,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
-from tracking import cached_case  # noqa: E402
+from case_sets import cached_phantom  # noqa: E402
 
 from breathvl.io.case import read_camera  # noqa: E402
 from breathvl.io.video import read_frames  # noqa: E402
@@ -264,7 +264,7 @@ def main() -> None:
     t_begin = time.perf_counter()
     out = args.out / "load"
     out.mkdir(parents=True, exist_ok=True)
-    case = cached_case(args.out / "cases", args.seed, args.frames)
+    case = cached_phantom(args.out / "phantoms", args.seed, args.frames)
     k, _ = read_camera(case / "camera.json")
     images = [wire.encode_image(np.asarray(f), args.format) for f in read_frames(case / "video.mp4")]
     open_req = tracking_pb2.TrackRequest(open=tracking_pb2.OpenSession(

@@ -6,7 +6,7 @@
 
 Each DIR holds depth.onnx and landmarks.onnx with their cards (the shipped
 breathvl/perception/models, or `breathvl models train --out W`'s W/onnx). The cases
-are bench/tracking.py's (cached in OUT/cases); `fam`, `breath-vl` and `navigator` run
+are bench/case_sets.py's phantoms (cached in OUT/phantoms); `fam`, `breath-vl` and `navigator` run
 with the learned depth (``learned-depth``) and with the learned depth and landmarks
 (``learned-all``), everything else the default. Writes
 OUT/<models dir name>/<config>/bench.json + bench.md and prints each table.
@@ -23,7 +23,7 @@ from breathvl.evaluation.bench import run_bench
 from breathvl.tracking.run import TrackOptions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tracking import cached_case  # noqa: E402
+from case_sets import cached_phantom  # noqa: E402
 
 METHODS = ("fam", "breath-vl", "navigator")
 CONFIGS = ("learned-depth", "learned-all")
@@ -42,7 +42,7 @@ def main() -> int:
     configs = [c for c in args.configs.split(",") if c]
     if not configs or any(c not in CONFIGS for c in configs):
         raise SystemExit(f"--configs: choose from {', '.join(CONFIGS)}, got {args.configs!r}")
-    cases = [cached_case(args.out / "cases", int(s), args.frames)
+    cases = [cached_phantom(args.out / "phantoms", int(s), args.frames)
              for s in args.seeds.split(",")]
     for models in args.models:
         depth, landmarks = str(models / "depth.onnx"), str(models / "landmarks.onnx")

@@ -8,7 +8,7 @@
    ../shared/data/real is there, two real maps), generated into OUT/perception-cases
    once: depth AbsRel / δ<1.25, landmark F1 and latency of every backend ->
    OUT/perception-eval/perception.json.
-2. Tracking of the five bench cases (bench/tracking.py's, cached) with each
+2. Tracking of the five bench cases (bench/case_sets.py's phantoms, cached) with each
    perception configuration, everything else the default:
    ``shading`` (no learned model: shading depth, lumens; the default configuration,
    ``depth_backend`` ``auto``), ``learned-depth`` (the shipped depth model, lumens),
@@ -32,7 +32,7 @@ from breathvl.tracking.run import TrackOptions
 from breathvl.training.cases import default_plan, generate_all
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tracking import cached_case  # noqa: E402
+from case_sets import cached_phantom  # noqa: E402
 
 CONFIGS: dict[str, TrackOptions] = {
     "shading": TrackOptions(depth_backend="shading"),
@@ -73,7 +73,7 @@ def main() -> int:
                               str(args.out / "perception-eval")], text=True)
         if res.returncode != 0:
             return res.returncode
-    cases = [cached_case(args.out / "cases", int(s), args.frames) for s in args.seeds.split(",")]
+    cases = [cached_phantom(args.out / "phantoms", int(s), args.frames) for s in args.seeds.split(",")]
     methods = [m for m in args.methods.split(",") if m]
     lines = ["| perception | method | ATE trans mm | ATE rot deg | SR-5 % | SR-10 % | branch acc "
              "| perception p50 ms | frame p50 ms | fps |", "|---|---|---|---|---|---|---|---|---|---|"]

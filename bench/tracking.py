@@ -1,78 +1,73 @@
-"""The tracking benchmark of the engine issue: five phantom cases (seeds 101-105,
-900 frames, default degradations), generated once and cached, then every method.
+"""The tracking benchmark (issue 26): every method on the tuning and the held-out
+case sets of bench/case_sets.py, generated once and cached.
 
-    python bench/tracking.py --out out/bench [--seeds 101,102] [--frames 900]
+    python bench/tracking.py --out out/bench [--set all|held-out|tuning]
+        [--methods navigator,breath-vl,...] [--no-ablations] [--no-semantic-rates]
 
-Writes OUT/cases/seed-<S>/ (reused when its case.json matches),
-OUT/tracking/bench.json + bench.md (see breathvl.evaluation.bench) with the Powell
-optimizer of the paper, and OUT/tracking-batched/ with the batched optimizer for
-the methods of --batched-methods (the comparison of the two optimizers).
+Writes OUT/cases/<case>/ (reused when its case.json matches), OUT/tracking/<set>/
+bench.json + bench.md (see breathvl.evaluation.bench) with the Powell optimizer of the
+paper, and OUT/tracking/summary.md: the held-out set as the headline, the tuning set
+beside it, the semantic-rate rows and the tracking-state calibration
+(breathvl.evaluation.bench_summary). Settings are chosen on the tuning set only.
+With --batched-methods, OUT/tracking-batched/<set>/ compares the batched optimizer.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
 from breathvl.evaluation.bench import run_bench
+from breathvl.evaluation.bench_summary import format_summary
 from breathvl.registration.options import RegistrationOptions
-from breathvl.sim.case import CaseSettings, generate_case
 from breathvl.tracking.methods import METHODS
 from breathvl.tracking.run import TrackOptions
 from breathvl.tracking.tracker import TrackerSettings
 
-
-def cached_case(root: Path, seed: int, frames: int, degradations: str = "default") -> Path:
-    """The case folder of ``seed``, generated unless a matching one is there."""
-    out = root / f"seed-{seed}"
-    settings = CaseSettings(seed=seed, frames=frames, degradations=degradations)
-    info = out / "case.json"
-    if info.is_file():
-        got = json.loads(info.read_text()).get("settings", {})
-        if got.get("seed") == seed and got.get("frames") == frames and \
-                got.get("degradations") == degradations and (out / "video.mp4").is_file():
-            return out
-    t0 = time.perf_counter()
-    print(generate_case(out, settings, progress=False), f"({time.perf_counter() - t0:.0f} s)",
-          flush=True)
-    return out
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from case_sets import cached_case, set_cases  # noqa: E402  (a sibling script)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
-    ap.add_argument("--seeds", default="101,102,103,104,105")
-    ap.add_argument("--frames", type=int, default=900)
+    ap.add_argument("--set", default="all", help="tuning, held-out or all (both)")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--batched-methods", default="fam,breath-vl",
-                    help="methods also run with the batched optimizer ('' = none)")
-    ap.add_argument("--degradations", default="default",
-                    help="the cases' degradations (default, heavy, none); cases other than "
-                         "default are cached in OUT/cases-<degradations>/")
+    ap.add_argument("--batched-methods", default="",
+                    help="methods also run with the batched optimizer (e.g. fam,breath-vl)")
     ap.add_argument("--no-ablations", action="store_true",
                     help="no semantic-only/no-context and navigator/<part> rows")
+    ap.add_argument("--no-semantic-rates", action="store_true",
+                    help="no navigator/semantic-<rate> rows")
+    ap.add_argument("--only", default="",
+                    help="track only these cases of the sets (comma-separated names)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="rows tracked in parallel processes (timings then share the cores)")
     args = ap.parse_args()
-    seeds = [int(s) for s in args.seeds.split(",")]
-    root = args.out / ("cases" if args.degradations == "default"
-                       else f"cases-{args.degradations}")
-    cases = [cached_case(root, s, args.frames, args.degradations) for s in seeds]
+    sets = ["tuning", "held-out"] if args.set == "all" else [args.set]
+    only = {c for c in args.only.split(",") if c}
     methods = [m for m in args.methods.split(",") if m]
-    powell = RegistrationOptions(optimizer="powell")
-    run_bench(cases, methods, args.out / "tracking",
-              TrackOptions(settings=TrackerSettings(registration=powell)), progress=False,
-              jobs=args.jobs, ablate_context=not args.no_ablations)
-    print((args.out / "tracking" / "bench.md").read_text())
-    batched = [m for m in args.batched_methods.split(",") if m]
-    if batched:
-        run_bench(cases, batched, args.out / "tracking-batched",
-                  TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
-                      optimizer="batched", max_evaluations=90))), progress=False)
-        print((args.out / "tracking-batched" / "bench.md").read_text())
+    powell = TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
+        optimizer="powell")))
+    reports: dict[str, dict] = {}
+    kinds: dict[str, str] = {}
+    for name in sets:
+        chosen = [c for c in set_cases(name) if not only or c.name in only]
+        kinds.update({c.name: c.kind for c in chosen})
+        dirs = [cached_case(args.out, c) for c in chosen]
+        reports[name] = run_bench(dirs, methods, args.out / "tracking" / name, powell,
+                                  progress=False, jobs=args.jobs,
+                                  ablate_context=not args.no_ablations,
+                                  semantic_rates=not args.no_semantic_rates)
+        batched = [m for m in args.batched_methods.split(",") if m]
+        if batched:
+            run_bench(dirs, batched, args.out / "tracking-batched" / name,
+                      TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
+                          optimizer="batched", max_evaluations=90))), progress=False)
+    summary = format_summary(reports, kinds)
+    (args.out / "tracking" / "summary.md").write_text(summary)
+    print(summary)
     return 0
 
 

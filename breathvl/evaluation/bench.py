@@ -25,6 +25,7 @@ kept in ``OUT/results/<method>/<case>/``.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 from collections.abc import Callable, Sequence
@@ -32,11 +33,21 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from breathvl.io.case import TRACKING_STATES
-from breathvl.metrics.evaluate import METRIC_KEYS, aggregate_metrics
+import numpy as np
+
+from breathvl.io.case import TRACKING_STATES, read_camera, read_case, read_result
+from breathvl.metrics.evaluate import (
+    METRIC_KEYS,
+    FrameQuality,
+    aggregate_metrics,
+    errors_by_tracking_state,
+    frame_quality,
+    spread_calibration,
+)
 from breathvl.metrics.summary import summarize_values
 from breathvl.registration.cost import CostWeights
 from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.schedule import frames_spanned
 
 NO_CONTEXT = "/no-context"
 STAGES = ("perception", "registration", "semantic", "frame")
@@ -66,6 +77,29 @@ NAVIGATOR_ABLATIONS = ("no-belief", "several-hypotheses", "lumen-roll", "paper-c
                        "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 
+SEMANTIC_RATES: dict[str, tuple[float, float]] = {
+    "semantic-240ms": (0.24, 0.24),
+    "semantic-1s": (1.0, 1.0),
+    "semantic-first-only": (math.inf, 0.24),
+}
+"""``variant -> (interval_s, latency_s)`` of the semantic loop in replay, for any
+method (``breath-vl/semantic-1s``): the paper's VLM (a proposal every 240 ms, 240 ms
+late), a slow one (every second, a second late), and none after the first (which
+arrives 240 ms late). Without a variant a method runs at its own rate
+(``Method.semantic_interval_s``)."""
+
+SEMANTIC_RATE_ROWS = tuple(SEMANTIC_RATES)
+"""The rows ``run_bench`` adds after ``navigator`` with ``semantic_rates``."""
+
+
+def semantic_rate_options(opts: TrackOptions, variant: str, fps: float) -> TrackOptions:
+    """``opts`` with the replay schedule of :data:`SEMANTIC_RATES` ``[variant]`` at
+    ``fps`` (in frames: every ``ceil(interval · fps)``, ``ceil(latency · fps)`` late;
+    an infinite interval asks on the first frame only)."""
+    interval_s, latency_s = SEMANTIC_RATES[variant]
+    every = 2**31 - 1 if math.isinf(interval_s) else frames_spanned(interval_s, fps)
+    return replace(opts, every=every, delay=frames_spanned(latency_s, fps))
+
 def _machine() -> dict[str, Any]:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "python": platform.python_version()}
@@ -88,19 +122,27 @@ def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str
     out = Path(out_dir)
     method, _, variant = run.partition("/")
     opts = replace(base, method=method)
-    if variant:
+    if variant in ABLATIONS:
         opts = ABLATIONS[variant](opts)
     per_case: dict[str, Any] = {}
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
+    pooled: list[FrameQuality] = []
     frames, wall = 0, 0.0
     for case in case_dirs:
         name = Path(case).name
         res_dir = out / "results" / run.replace("/", "_") / name
-        summary = track_case(case, res_dir, opts, progress=progress)
+        case_opts = opts
+        if variant in SEMANTIC_RATES:
+            _, fps = read_camera(Path(case) / "camera.json")
+            case_opts = semantic_rate_options(opts, variant, fps)
+        summary = track_case(case, res_dir, case_opts, progress=progress)
         m = summary.metrics or {}
         per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
-        if m.get("by_tracking_state") is not None:
-            per_case[name]["by_tracking_state"] = m["by_tracking_state"]
+        for extra in ("by_tracking_state", "calibration"):
+            if m.get(extra) is not None:
+                per_case[name][extra] = m[extra]
+        if m:
+            pooled.append(frame_quality(read_case(case), read_result(res_dir)))
         for k, v in _stage_values(res_dir).items():
             stages[k].extend(v)
         frames += summary.frames
@@ -116,12 +158,24 @@ def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str
     by_state = tracking_state_summary(list(per_case.values()))
     if by_state is not None:
         row["by_tracking_state"] = by_state
+    if pooled:
+        states = [s for q in pooled for s in q.states]
+        trans = np.concatenate([q.trans_errors_mm for q in pooled])
+        rot = np.concatenate([q.rot_errors_deg for q in pooled])
+        pooled_states = errors_by_tracking_state(states, trans, rot)
+        if pooled_states is not None:
+            row["pooled_by_tracking_state"] = pooled_states
+        calibration = spread_calibration([v for q in pooled for v in q.spreads_mm],
+                                         [v for q in pooled for v in q.confidences], trans, rot)
+        if calibration is not None:
+            row["calibration"] = calibration
     return row
 
 
 def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: str | Path,
               options: TrackOptions | None = None, ablate_context: bool = True,
-              progress: bool = False, jobs: int = 1) -> dict[str, Any]:
+              progress: bool = False, jobs: int = 1,
+              semantic_rates: bool = False) -> dict[str, Any]:
     """Track every case with every method, evaluate, write bench.json and bench.md.
 
     Args:
@@ -131,6 +185,8 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             ``semantic-only`` and the :data:`NAVIGATOR_ABLATIONS` follow
             ``navigator``.
         options: common tracking options (the method is replaced per run).
+        semantic_rates: add the :data:`SEMANTIC_RATE_ROWS` after ``navigator``
+            (``method/semantic-1s`` in ``methods`` runs any method at that rate).
         jobs: rows tracked in parallel processes (the timings and ``fps`` of rows
             that ran side by side share the machine's cores: measure speed with 1).
     """
@@ -143,11 +199,15 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
         at = runs.index("navigator") + 1
         runs[at:at] = [f"navigator/{a}" for a in NAVIGATOR_ABLATIONS
                        if f"navigator/{a}" not in runs]
+    if semantic_rates and "navigator" in runs:
+        at = runs.index("navigator") + 1
+        runs[at:at] = [f"navigator/{a}" for a in SEMANTIC_RATE_ROWS
+                       if f"navigator/{a}" not in runs]
     for run in runs:
         _, _, variant = run.partition("/")
-        if variant and variant not in ABLATIONS:
+        if variant and variant not in ABLATIONS and variant not in SEMANTIC_RATES:
             raise ValueError(f"unknown variant {variant!r} in {run!r}; known: "
-                             f"{', '.join(ABLATIONS)}")
+                             f"{', '.join([*ABLATIONS, *SEMANTIC_RATES])}")
     report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
                               "methods": {}}
     work = [(run, [str(c) for c in case_dirs], str(out), base, progress) for run in runs]

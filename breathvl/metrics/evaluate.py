@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -114,21 +115,53 @@ def trajectory_errors(case: Case, result: Result) -> tuple[list[int], Trajectory
     return idx, trajectory_metrics([case.poses_gt[i] for i in idx], [poses[i] for i in idx])
 
 
+@dataclass(frozen=True)
+class FrameQuality:
+    """Per evaluated frame (those with ground truth, in order): what the tracker said
+    of itself and how far off it was. Lists hold None and arrays NaN where a frame
+    has no record, no value or no pose."""
+
+    states: list[str | None]
+    confidences: list[float | None]
+    spreads_mm: list[float | None]
+    trans_errors_mm: NDArray[np.float64]
+    rot_errors_deg: NDArray[np.float64]
+
+
+def frame_quality(case: Case, result: Result) -> FrameQuality:
+    """The :class:`FrameQuality` of ``result`` on ``case`` (the bench pools it over
+    cases for :func:`errors_by_tracking_state` and :func:`spread_calibration`)."""
+    _, records = match_frames(case, result)
+    idx = evaluated_frames(case)
+    _, traj = trajectory_errors(case, result)
+    recs = [records[i] for i in idx]
+    return FrameQuality([r.tracking_state if r is not None else None for r in recs],
+                        [r.confidence if r is not None else None for r in recs],
+                        [r.position_spread_mm if r is not None else None for r in recs],
+                        traj.trans_errors_mm, traj.rot_errors_deg)
+
+
 def errors_by_tracking_state(states: Sequence[str | None],
-                             trans_errors_mm: NDArray[np.float64]) -> dict[str, Any] | None:
-    """The translation error per tracking state.
+                             trans_errors_mm: NDArray[np.float64],
+                             rot_errors_deg: NDArray[np.float64] | None = None,
+                             ) -> dict[str, Any] | None:
+    """The translation (and rotation) error per tracking state.
 
     Args:
         states: per evaluated frame, the tracker's ``tracking_state`` (None where
             the frame has no record or the record none).
         trans_errors_mm: (N,) float64, mm, the same frames' errors (NaN where the
             frame has no pose).
+        rot_errors_deg: (N,) float64, degrees, the same frames' rotation errors, or
+            None (then the rotation keys are left out).
     Returns:
         None when no frame has a state; else, for every state of
         :data:`TRACKING_STATES` (in that order), ``{"frames", "fraction",
-        "trans_mean_mm", "trans_median_mm"}``: the frames in that state, their
-        fraction of the frames that have a state, the mean and median translation
-        error over those of them with a pose (None when there is none).
+        "trans_mean_mm", "trans_median_mm"}`` (and ``"rot_median_deg"``,
+        ``"rot_over_90_fraction"`` with rotation errors): the frames in that state,
+        their fraction of the frames that have a state, the mean and median
+        translation error over those of them with a pose, the median rotation error
+        and the fraction more than 90° off (None when there is none).
     """
     if len(states) != len(trans_errors_mm):
         raise ValueError(f"{len(states)} tracking states for {len(trans_errors_mm)} errors")
@@ -136,15 +169,66 @@ def errors_by_tracking_state(states: Sequence[str | None],
     if with_state == 0:
         return None
     errors = np.asarray(trans_errors_mm, dtype=np.float64)
+    rot = None if rot_errors_deg is None else np.asarray(rot_errors_deg, dtype=np.float64)
     out: dict[str, Any] = {}
     for state in TRACKING_STATES:
         mask = np.array([s == state for s in states], dtype=bool)
         e = errors[mask]
         e = e[np.isfinite(e)]
-        out[state] = {"frames": int(mask.sum()), "fraction": float(mask.sum() / with_state),
-                      "trans_mean_mm": float(np.mean(e)) if len(e) else None,
-                      "trans_median_mm": float(np.median(e)) if len(e) else None}
+        row: dict[str, Any] = {
+            "frames": int(mask.sum()), "fraction": float(mask.sum() / with_state),
+            "trans_mean_mm": float(np.mean(e)) if len(e) else None,
+            "trans_median_mm": float(np.median(e)) if len(e) else None}
+        if rot is not None:
+            r = rot[mask]
+            r = r[np.isfinite(r)]
+            row["rot_median_deg"] = float(np.median(r)) if len(r) else None
+            row["rot_over_90_fraction"] = float(np.mean(r > 90.0)) if len(r) else None
+        out[state] = row
     return out
+
+
+CONFIDENCE_BINS = 10
+"""The calibration table's confidence bins: deciles of [0, 1]."""
+
+
+def spread_calibration(spreads_mm: Sequence[float | None], confidences: Sequence[float | None],
+                       trans_errors_mm: NDArray[np.float64],
+                       rot_errors_deg: NDArray[np.float64]) -> dict[str, Any] | None:
+    """How well ``position_spread_mm`` and ``confidence`` describe the true error.
+
+    Args:
+        spreads_mm, confidences: per evaluated frame, the record's values (None where
+            the frame has no record or the record none).
+        trans_errors_mm, rot_errors_deg: (N,) the same frames' errors (NaN where the
+            frame has no pose).
+    Returns:
+        None when no frame has a spread; else ``{"frames", "spread_coverage",
+        "spread_median_mm", "by_confidence": [...]}``: the frames with a pose and a
+        spread, the fraction of them whose translation error is within the spread
+        (a calibrated 90 % radius covers about 0.9), the median spread, and per
+        confidence decile ``[k/10, (k+1)/10)`` (the last one closed) ``{"low",
+        "high", "frames", "trans_median_mm", "rot_median_deg"}``.
+    """
+    err = np.asarray(trans_errors_mm, dtype=np.float64)
+    rot = np.asarray(rot_errors_deg, dtype=np.float64)
+    if not (len(spreads_mm) == len(confidences) == len(err) == len(rot)):
+        raise ValueError("spreads, confidences and errors must have one value per frame")
+    spread = np.array([np.nan if s is None else float(s) for s in spreads_mm])
+    conf = np.array([np.nan if c is None else float(c) for c in confidences])
+    ok = np.isfinite(spread) & np.isfinite(err)
+    if not ok.any():
+        return None
+    bins = []
+    for k in range(CONFIDENCE_BINS):
+        lo, hi = k / CONFIDENCE_BINS, (k + 1) / CONFIDENCE_BINS
+        m = np.isfinite(conf) & np.isfinite(err) & (conf >= lo) & (
+            (conf <= hi) if k == CONFIDENCE_BINS - 1 else (conf < hi))
+        bins.append({"low": lo, "high": hi, "frames": int(m.sum()),
+                     "trans_median_mm": float(np.median(err[m])) if m.any() else None,
+                     "rot_median_deg": float(np.median(rot[m])) if m.any() else None})
+    return {"frames": int(ok.sum()), "spread_coverage": float(np.mean(err[ok] <= spread[ok])),
+            "spread_median_mm": float(np.median(spread[ok])), "by_confidence": bins}
 
 
 def evaluate(case: Case, result: Result) -> dict[str, Any]:
@@ -161,7 +245,8 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
         ``lmk_counts_1`` ({tp, fp, fn}), ``branch_per_class`` ({name: {tp, fp, fn,
         support, precision, recall, f1}}); and ``by_tracking_state`` (the
         translation error per tracking state, :func:`errors_by_tracking_state`) when
-        the result's ``frames.jsonl`` has a ``tracking_state``.
+        the result's ``frames.jsonl`` has a ``tracking_state``; and ``calibration``
+        (:func:`spread_calibration`) when it has a ``position_spread_mm``.
     """
     poses, records = match_frames(case, result)
     idx = evaluated_frames(case)
@@ -186,7 +271,12 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
     f1_1, c1 = landmark_f1(pairs, landmark_threshold_px(1.0, w, h))
 
     by_state = errors_by_tracking_state(
-        [r.tracking_state if r is not None else None for r in recs], traj.trans_errors_mm)
+        [r.tracking_state if r is not None else None for r in recs], traj.trans_errors_mm,
+        traj.rot_errors_deg)
+    calibration = spread_calibration(
+        [r.position_spread_mm if r is not None else None for r in recs],
+        [r.confidence if r is not None else None for r in recs],
+        traj.trans_errors_mm, traj.rot_errors_deg)
 
     return {
         "ate_trans_mm": _clean(traj.ate_trans_mm),
@@ -214,6 +304,7 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
                    "precision": c.precision, "recall": c.recall, "f1": c.f1}
             for name, c in br.per_class.items()},
         **({} if by_state is None else {"by_tracking_state": by_state}),
+        **({} if calibration is None else {"calibration": calibration}),
     }
 
 

@@ -36,6 +36,12 @@ from breathvl.semantic.proposal import SemanticProposal
 
 FloatArray = NDArray[np.float64]
 
+SHIFT_REACH_MM = 16.0
+"""How far along the tree :meth:`PlaceBelief.predict_advance` can move a place in one
+frame, mm (the scope's fastest moves are about 6 mm per frame at 15 fps)."""
+
+_OFFSET = 1000.0
+
 
 @dataclass(frozen=True)
 class BeliefSettings:
@@ -95,6 +101,7 @@ class PlaceBelief:
             np.atleast_2d(tree.point_at_depth(name, self.depth[self.branch_index == bi]))
             for bi, name in enumerate(tree.names)])
         self._transition = self._build_transition()
+        self._signed = self._build_signed_distances()
         self.probability: FloatArray = np.zeros(len(self.branch_index))
         self.reset()
 
@@ -130,6 +137,34 @@ class PlaceBelief:
         norm = np.asarray(m.sum(axis=1)).ravel()
         return sparse.diags(1.0 / np.maximum(norm, 1e-12)) @ m
 
+    def _build_signed_distances(self) -> sparse.csr_matrix:
+        """(P, P) signed distance along the tree (mm, + distal) from place i to place
+        j of the same branch, a child or the parent within ``SHIFT_REACH_MM``; the
+        pattern of :meth:`predict_advance`'s kernel. Stored as d + offset so that a
+        distance of 0 survives the sparse format."""
+        tree = self.tree
+        rows, cols, vals = [], [], []
+        for bi, name in enumerate(tree.names):
+            mine = np.flatnonzero(self.branch_index == bi)
+            s_i = self.arclength[mine]
+            # d = s_j - s_i + shift: the child starts where this branch ends, this
+            # branch starts where the parent ends
+            groups = [(bi, 0.0)] + [(tree.index(c), tree[name].length)
+                                    for c in tree.children(name)]
+            parent = tree.parent(name)
+            if parent is not None:
+                groups.append((tree.index(parent), -tree[parent].length))
+            for bj, shift in groups:
+                other = np.flatnonzero(self.branch_index == bj)
+                d = self.arclength[other][None, :] - s_i[:, None] + shift
+                r, c = np.nonzero(np.abs(d) <= SHIFT_REACH_MM)
+                rows.append(mine[r])
+                cols.append(other[c])
+                vals.append(d[r, c] + _OFFSET)
+        return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                          np.concatenate(cols))),
+                                 shape=(self.size, self.size))
+
     # -- state ---------------------------------------------------------------------
     def reset(self, branch: str | None = None, insertion_depth: float | None = None) -> None:
         """Spread the belief over ``branch`` (default the root), or concentrate it at
@@ -154,6 +189,22 @@ class PlaceBelief:
         floor = self.settings.relocalize
         for _ in range(max(0, frames)):
             p = (1.0 - floor) * (self._transition.T @ p) + floor / self.size
+        self.probability = p / p.sum()
+
+    def predict_advance(self, advance_mm: float, sigma_mm: float) -> None:
+        """Advance the belief by one frame whose motion along the tree was measured:
+        every place moves ``advance_mm`` (mm, + distal, into every child alike, -
+        toward the root) with a Gaussian error of ``sigma_mm``, plus the uniform
+        floor. The advance is clipped to ``±(SHIFT_REACH_MM - 2 sigma)``."""
+        s = self.settings
+        sigma = max(float(sigma_mm), 0.5 * s.spacing)
+        a = float(np.clip(advance_mm, -(SHIFT_REACH_MM - 2 * sigma), SHIFT_REACH_MM - 2 * sigma))
+        m = self._signed.copy()
+        m.data = np.exp(-0.5 * ((m.data - _OFFSET - a) / sigma) ** 2)
+        norm = np.asarray(m.sum(axis=1)).ravel()
+        m = sparse.diags(1.0 / np.maximum(norm, 1e-300)) @ m
+        floor = s.relocalize
+        p = (1.0 - floor) * (m.T @ self.probability) + floor / self.size
         self.probability = p / p.sum()
 
     def flatten(self, fraction: float) -> None:

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import base64
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,8 +45,34 @@ from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.belief import BeliefSettings, PlaceBelief
 from breathvl.tracking.lumen_roll import fit_roll
 from breathvl.tracking.quality import TrackingQuality, TrackingState
+from breathvl.tracking.roll_belief import RollBelief, RollSettings
 
 FloatArray = NDArray[np.float64]
+
+
+class MotionEstimate(Protocol):
+    """The camera's motion between two consecutive frames, read from the images
+    (:class:`breathvl.perception.frame_motion.FrameMotion`)."""
+
+    @property
+    def rotation(self) -> FloatArray:
+        """(3, 3) rotation of the camera at this frame relative to the previous one,
+        in the previous camera's axes (``R_prev^T R_now``)."""
+        ...
+
+    @property
+    def advance_mm(self) -> float | None:
+        """Translation along the previous camera's optical axis, mm (None: unknown)."""
+        ...
+
+    @property
+    def quality(self) -> float:
+        """How far to trust it, in [0, 1]."""
+        ...
+
+    def translation_mm(self) -> FloatArray:
+        """(3,) translation in the previous camera's axes, mm."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -105,6 +131,27 @@ class NavigatorSettings:
             pose on a 4:3 camera; the paper's methods use 24). On bench cases 101
             and 102 it tracked as well as 24 (3.1 and 8.9 mm against 3.8 and
             6.8 mm) at 25 frames/s against 14.
+        frame_motion: part 6: the motion read from the frames
+            (:class:`MotionEstimate`) predicts each hypothesis
+            (its rotation, roll included, and its advance along the view), the
+            rotation prior is measured from that prediction, and the belief moves by
+            the advance instead of diffusing (off: the velocity and the last pose
+            predict, the belief diffuses by ``belief.motion_mm`` per frame).
+        motion_rotation_weight: with a frame motion of quality q, the extra cost is
+            ``q · motion_rotation_weight`` per rad² of rotation from the predicted
+            rotation (on top of ``rotation_weight`` from the last one).
+        motion_position_weight, motion_position_cap_mm: with a frame motion of
+            quality q and a track that is not lost, the extra cost is
+            ``q · motion_position_weight · min(d, cap)²`` for a candidate ``d`` mm
+            from the predicted position (a found track does not jump).
+        motion_sigma_mm: with a frame motion, the belief's per-frame motion error.
+        motion_min_quality: a frame motion below this quality is not used.
+        roll_belief: part 7: the roll is kept as a distribution
+            (:mod:`breathvl.tracking.roll_belief`) fed by the cost of the
+            predicted pose at every roll; a frame whose roll is unresolved is not
+            ``tracking``, and the pose turns to another roll only when the
+            distribution has settled there (off: the cheapest candidate's roll).
+        roll: the roll belief's settings.
         belief: the place belief's settings.
     """
 
@@ -136,6 +183,14 @@ class NavigatorSettings:
     lumen_roll_min: float = 0.17
     weights: CostWeights | None = None
     render_width: int = 16
+    frame_motion: bool = True
+    motion_rotation_weight: float = 0.05
+    motion_position_weight: float = 0.001
+    motion_position_cap_mm: float = 10.0
+    motion_sigma_mm: float = 1.0
+    motion_min_quality: float = 0.3
+    roll_belief: bool = True
+    roll: RollSettings = field(default_factory=RollSettings)
     belief: BeliefSettings = field(default_factory=BeliefSettings)
 
 
@@ -185,6 +240,7 @@ class Navigator:
         self.lost = not known_start
         self.frames = 0
         self._rolled: Pose | None = None
+        self.roll = RollBelief(s.roll)
 
     # -- candidates ----------------------------------------------------------------
     def _injected(self, places: Sequence[int], up: FloatArray, rolls: int) -> list[Pose]:
@@ -241,16 +297,42 @@ class Navigator:
         return free[: s.inject_modes]
 
     # -- the step ------------------------------------------------------------------
+    def usable_motion(self, motion: MotionEstimate | None) -> MotionEstimate | None:
+        """``motion`` when part 6 is on and its quality is high enough, else None."""
+        s = self.settings
+        if not s.frame_motion or motion is None or motion.quality < s.motion_min_quality:
+            return None
+        return motion
+
+    def predict_belief(self, motion: MotionEstimate | None) -> None:
+        """One frame of motion for the belief: moved by the frame motion's advance
+        when there is one, else diffused."""
+        if motion is not None and motion.advance_mm is not None:
+            self.belief.predict_advance(motion.advance_mm, self.settings.motion_sigma_mm)
+        else:
+            self.belief.predict(1)
+
+    @staticmethod
+    def predicted(pose: Pose, velocity: FloatArray, motion: MotionEstimate) -> Pose:
+        """``pose`` moved by one frame's ``motion`` (camera frame of ``pose``): its
+        rotation, and its advance along the view (the velocity without one)."""
+        rotation = pose.rotation @ motion.rotation
+        if motion.advance_mm is None:
+            return Pose(rotation, pose.position + velocity)
+        return Pose(rotation, pose.position + pose.rotation @ motion.translation_mm())
+
     def step(self, registrar: Registrar, depth: NDArray[np.floating], response: DepthResponse,
              landmarks: Sequence[LandmarkDetection], proposal: SemanticProposal | None,
-             lumens: Sequence[Lumen] = ()) -> NavigatorStep:
+             lumens: Sequence[Lumen] = (), motion: MotionEstimate | None = None) -> NavigatorStep:
         """Track one frame whose depth estimate has structure; ``lumens``: the
-        frame's tracked lumens, for the roll from the lumens (part 3)."""
+        frame's tracked lumens, for the roll from the lumens (part 3); ``motion``:
+        the camera's motion since the previous frame read from the images (part 6)."""
         s = self.settings
         b = self.belief
         self.frames += 1
+        motion = self.usable_motion(motion)
         if s.use_belief:
-            b.predict(1)
+            self.predict_belief(motion)
             if self.lost:
                 b.flatten(s.relocalize_spread)
             if proposal is not None:
@@ -260,13 +342,25 @@ class Navigator:
         for k, h in enumerate(self.hypotheses):
             cands.append(h.pose)
             owner.append(k)
-            if np.any(h.velocity):
+            if motion is not None:
+                cands.append(self.predicted(h.pose, h.velocity, motion))
+                owner.append(k)
+            elif np.any(h.velocity):
                 cands.append(Pose(h.pose.rotation, h.pose.position + h.velocity))
                 owner.append(k)
         if self._rolled is not None:
             cands.append(self._rolled)
             owner.append(0)
             self._rolled = None
+        # the roll evidence: the predicted pose at every roll of the roll belief
+        # (never chosen as such: the pose turns only when the belief has settled)
+        rolls_at = len(cands)
+        base_index = 1 if motion is not None else 0
+        roll_base = cands[base_index]
+        if s.roll_belief:
+            extra = self.roll.rolled(roll_base)
+            cands.extend(extra)
+            owner.extend([-2] * len(extra))
         if s.use_belief and s.belief_places > 0:
             # the belief's strongest places, at the reported pose's roll: their cost is
             # the registration's evidence about the places, and they re-inject
@@ -289,6 +383,16 @@ class Navigator:
             last = self.hypotheses[0].pose.rotation
             angles = np.array([rotation_angle(last, c.rotation) for c in cands])
             prior = prior + s.rotation_weight * angles ** 2
+        if motion is not None and s.motion_rotation_weight > 0:
+            ahead = self.hypotheses[0].pose.rotation @ motion.rotation
+            angles = np.array([rotation_angle(ahead, c.rotation) for c in cands])
+            prior = prior + motion.quality * s.motion_rotation_weight * angles ** 2
+        if motion is not None and not self.lost and s.motion_position_weight > 0:
+            d = np.linalg.norm(positions - roll_base.position[None, :], axis=1)
+            prior = prior + motion.quality * s.motion_position_weight * np.minimum(
+                d, s.motion_position_cap_mm) ** 2
+        selectable = np.array([o != -2 for o in owner])
+        prior = np.where(selectable, prior, np.inf)
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
                                                refine=min(s.refine, len(cands)),
                                                max_evaluations=s.max_evaluations)
@@ -322,6 +426,9 @@ class Navigator:
                     pose.position - old.pose.position)
             new.append(Hypothesis(pose, velocity, float(w), cost))
         new.insert(0, new.pop(best))
+        if s.roll_belief:
+            new = self._settle_roll(new, roll_base, scored.costs[base_index],
+                                    scored.costs[rolls_at: rolls_at + s.roll.bins - 1])
         self.hypotheses = new
         reported = new[0]
         pts = np.stack([h.pose.position for h in new])
@@ -330,10 +437,28 @@ class Navigator:
         if s.lumen_roll and lumens:
             self._rolled = self._roll_from_lumens(reported.pose, lumens)
         if s.use_belief and s.belief_from_registration:
-            costed = [c.position for c in cands] + [r.pose.position for r in scored.refined]
-            costs = np.concatenate([scored.costs, [r.cost for r in scored.refined]])
+            costed = [c.position for c, ok in zip(cands, selectable, strict=True) if ok] + \
+                [r.pose.position for r in scored.refined]
+            costs = np.concatenate([scored.costs[selectable], [r.cost for r in scored.refined]])
             b.observe_costs(np.stack(costed), costs)
         return NavigatorStep(reported.pose, reported.cost, quality, evaluations)
+
+    def _settle_roll(self, new: list[Hypothesis], base: Pose, base_cost: float,
+                     rolled_costs: FloatArray) -> list[Hypothesis]:
+        """Feed the roll belief with the cost of ``base`` and of ``base`` at the
+        belief's other rolls; a reported pose that jumped away from ``base`` starts
+        the roll over; when the belief has settled on another roll, every
+        hypothesis turns by it."""
+        if np.linalg.norm(new[0].pose.position - base.position) > \
+                self.settings.inject_separation_mm:
+            self.roll.forget_all()
+            return new
+        self.roll.observe(np.concatenate([[base_cost], rolled_costs]))
+        angle = self.roll.switch()
+        if angle is None:
+            return new
+        turn = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+        return [replace(h, pose=Pose(h.pose.rotation @ turn, h.pose.position)) for h in new]
 
     def _roll_from_lumens(self, pose: Pose, lumens: Sequence[Lumen]) -> Pose | None:
         """The pose rolled as the lumens say (:func:`fit_roll` against the visible
@@ -352,11 +477,12 @@ class Navigator:
             return None
         return fit.apply(pose)
 
-    def hold(self) -> TrackingQuality:
+    def hold(self, motion: MotionEstimate | None = None) -> TrackingQuality:
         """A frame that is not registered (no structure, a stage unavailable): the
-        belief diffuses, the pose is held; returns the quality of the held pose."""
+        belief diffuses (or moves by the frame motion's advance), the pose is held;
+        returns the quality of the held pose."""
         if self.settings.use_belief:
-            self.belief.predict(1)
+            self.predict_belief(self.usable_motion(motion))
         pts = np.stack([h.pose.position for h in self.hypotheses])
         wts = np.array([h.weight for h in self.hypotheses])
         return self._quality(self.hypotheses[0].pose, pts, wts, self.hypotheses[0].cost)
@@ -388,9 +514,11 @@ class Navigator:
         else:
             self.lost = support < s.lost_below
         confidence = support * self.fit(cost)
+        roll_unresolved = s.roll_belief and not self.roll.resolved
         if self.lost:
             state = TrackingState.LOST
-        elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm:
+        elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm or \
+                roll_unresolved:
             state = TrackingState.UNCERTAIN
         else:
             state = TrackingState.TRACKING
@@ -409,7 +537,8 @@ class Navigator:
             "hypotheses": [{"pose": h.pose.matrix.tolist(), "velocity": h.velocity.tolist(),
                             "weight": h.weight, "cost": h.cost} for h in self.hypotheses],
             "lost": self.lost, "frames": self.frames,
-            "rolled": None if self._rolled is None else self._rolled.matrix.tolist()}
+            "rolled": None if self._rolled is None else self._rolled.matrix.tolist(),
+            "roll": self.roll.state()}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Take back what :meth:`state` returned. Raises InvalidCheckpoint when it does
@@ -433,6 +562,10 @@ class Navigator:
             rolled = state["rolled"]
             self._rolled = None if rolled is None else Pose.from_matrix(
                 np.asarray(rolled, dtype=np.float64))
+            roll = RollBelief(self.settings.roll)
+            if state.get("roll") is not None:  # absent: a checkpoint from before it
+                roll.restore(state["roll"])
+            self.roll = roll
             self.belief.probability = p
             self.hypotheses = hyps
             self.lost = bool(state["lost"])

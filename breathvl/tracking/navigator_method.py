@@ -15,6 +15,7 @@ evaluation budget and grid width per refined hypothesis.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, ClassVar
 
@@ -23,7 +24,7 @@ from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import RegistrationOptions
 from breathvl.semantic.proposal import SemanticProposal
-from breathvl.tracking.navigator import Navigator
+from breathvl.tracking.navigator import MotionEstimate, Navigator
 from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.status import NO_STRUCTURE, OK, FrameStatus
 from breathvl.tracking.strategy import (
@@ -50,6 +51,7 @@ class NavigatorStrategy:
         self.navigator = Navigator(context.amap, context.intrinsics, context.state.pose,
                                    context.settings.navigator,
                                    known_start=context.start is not None)
+        self.motion_source: Callable[[FrameInput], MotionEstimate | None] | None = None
 
     @staticmethod
     def registration(method: Method, settings: TrackerSettings
@@ -107,6 +109,7 @@ class NavigatorStrategy:
         if percept is not None:
             k = ctx.intrinsics  # lumens are in the camera's pixels
             lumens = ctx.lumens.track(percept.lumens, (k.height, k.width))
+        motion = self.motion_source(frame) if self.motion_source is not None else None
         timing["perception"] = (time.perf_counter() - t0) * 1000.0
         t1 = time.perf_counter()
         cost: float | None = None
@@ -117,14 +120,14 @@ class NavigatorStrategy:
             assert percept is not None
             try:
                 step = nav.step(ctx.registrar, percept.depth, percept.response, (), used,
-                                lumens)
+                                lumens, motion)
                 pose, cost, quality = step.pose, step.cost, step.quality
             except StageUnavailable as e:
                 status = FrameStatus.stage_unavailable(e.stage)
         if status != OK:
             if used is not None and nav.settings.use_belief:
                 nav.belief.observe_proposal(used)
-            quality = nav.hold()
+            quality = nav.hold(motion)
             pose = state.pose
         timing["registration"] = (time.perf_counter() - t1) * 1000.0
         state.pose = pose

@@ -34,6 +34,7 @@ from breathvl.metrics.evaluate import (
     evaluate,
     evaluate_folders,
     format_metrics_table,
+    spread_calibration,
 )
 
 FPS = 10.0
@@ -177,13 +178,20 @@ def test_error_per_tracking_state_hand_worked(tmp_path):
     # errors 3, 4, (no GT), 12 mm; frame 2 is lost but has no ground truth: left out
     frames = _with_states(frames, ["tracking", "uncertain", "lost", "tracking"])
     m = evaluate(_case(tmp_path), Result(tmp_path, np.arange(4) / FPS, poses, frames))
+    # rotation errors 0, 90 (the uncertain frame: not more than 90), 0 degrees
     assert m["by_tracking_state"] == {
         "tracking": {"frames": 2, "fraction": pytest.approx(2 / 3),
-                     "trans_mean_mm": pytest.approx(7.5), "trans_median_mm": pytest.approx(7.5)},
+                     "trans_mean_mm": pytest.approx(7.5), "trans_median_mm": pytest.approx(7.5),
+                     "rot_median_deg": pytest.approx(0.0, abs=1e-6),
+                     "rot_over_90_fraction": 0.0},
         "uncertain": {"frames": 1, "fraction": pytest.approx(1 / 3),
-                      "trans_mean_mm": pytest.approx(4.0), "trans_median_mm": pytest.approx(4.0)},
-        "lost": {"frames": 0, "fraction": 0.0, "trans_mean_mm": None, "trans_median_mm": None},
+                      "trans_mean_mm": pytest.approx(4.0), "trans_median_mm": pytest.approx(4.0),
+                      "rot_median_deg": pytest.approx(90.0), "rot_over_90_fraction": 0.0},
+        "lost": {"frames": 0, "fraction": 0.0, "trans_mean_mm": None, "trans_median_mm": None,
+                 "rot_median_deg": None, "rot_over_90_fraction": None},
     }
+    # every spread is 1 mm and every error is 3 mm or more: covered on no frame
+    assert m["calibration"]["frames"] == 3 and m["calibration"]["spread_coverage"] == 0.0
     rows = {ln.split("  ")[0]: ln.split("  ")[-1].strip()
             for ln in format_metrics_table(m).splitlines()}
     assert rows["state tracking"] == "66.7 % of frames, error mean 7.500 mm, median 7.500 mm"
@@ -205,7 +213,32 @@ def test_error_per_state_leaves_out_frames_without_a_pose_or_a_state():
 
 
 def test_results_without_tracking_states_have_no_section(tmp_path):
-    assert "by_tracking_state" not in evaluate(_case(tmp_path), _result(tmp_path))
+    m = evaluate(_case(tmp_path), _result(tmp_path))
+    assert "by_tracking_state" not in m and "calibration" not in m
+
+
+def test_spread_calibration_hand_worked():
+    errors = np.array([1.0, 2.0, 6.0, np.nan, 3.0, 20.0])
+    rot = np.array([1.0, 5.0, 30.0, np.nan, 2.0, 170.0])
+    spreads = [2.0, 2.0, 4.0, 1.0, None, 10.0]
+    conf = [0.95, 1.0, 0.55, 0.9, 0.05, 0.0]
+    cal = spread_calibration(spreads, conf, errors, rot)
+    assert cal is not None
+    # frames with a pose and a spread: 0, 1, 2, 5; within the spread: 0 and 1
+    assert cal["frames"] == 4 and cal["spread_coverage"] == 0.5
+    assert cal["spread_median_mm"] == 3.0
+    bins = cal["by_confidence"]
+    assert len(bins) == 10 and bins[0]["low"] == 0.0 and bins[9]["high"] == 1.0
+    # 0.0 and 0.05 in the first decile; 0.95 and 1.0 (closed at the top) in the last
+    assert bins[0] == {"low": 0.0, "high": 0.1, "frames": 2, "trans_median_mm": 11.5,
+                       "rot_median_deg": 86.0}
+    assert bins[9]["frames"] == 2 and bins[9]["trans_median_mm"] == 1.5
+    assert bins[5]["frames"] == 1 and bins[5]["rot_median_deg"] == 30.0
+    assert bins[3] == {"low": 0.3, "high": 0.4, "frames": 0, "trans_median_mm": None,
+                       "rot_median_deg": None}
+    assert spread_calibration([None, None], [None, None], errors[:2], rot[:2]) is None
+    with pytest.raises(ValueError, match="one value per frame"):
+        spread_calibration([1.0], [0.5, 0.5], errors[:2], rot[:2])
 
 
 # ---- folders and the CLI (no mesh, no video needed) ------------------------------
@@ -247,7 +280,8 @@ def test_metrics_json_has_the_error_per_state_of_frames_jsonl(tmp_path):
     assert doc["lost"]["frames"] == 2 and doc["lost"]["trans_mean_mm"] == pytest.approx(3.5)
     assert doc["tracking"]["trans_median_mm"] == pytest.approx(12.0, abs=1e-6)
     assert doc["uncertain"] == {"frames": 0, "fraction": 0.0, "trans_mean_mm": None,
-                                "trans_median_mm": None}
+                                "trans_median_mm": None, "rot_median_deg": None,
+                                "rot_over_90_fraction": None}
 
 
 def test_cli_eval_prints_the_table_and_writes_metrics(tmp_path, capsys):

@@ -1,0 +1,152 @@
+"""The bench's headline: the held-out set first, the tuning set beside it.
+
+:func:`format_summary` reads the reports that :func:`~breathvl.evaluation.bench.run_bench`
+wrote for each case set (``{set name: bench.json}``) and the kind of every case
+(``default``, ``heavy`` or ``real``: the row groups of issue 26's targets) and writes
+one Markdown page: accuracy per method and set, each case kind on its own, the
+semantic-rate rows against the method's own rate, and how well the tracker's
+``tracking_state``, ``confidence`` and ``position_spread_mm`` describe its error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from breathvl.evaluation.bench import SEMANTIC_RATES
+
+KINDS = ("default", "heavy", "real")
+
+
+def _f(v: Any, scale: float = 1.0, digits: int = 2) -> str:
+    return "–" if v is None else f"{v * scale:.{digits}f}"
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def kind_means(row: Mapping[str, Any], kinds: Mapping[str, str], key: str = "ate_trans_mm"
+               ) -> dict[str, float | None]:
+    """``kind -> mean of key`` over the row's cases of that kind (None without any)."""
+    out: dict[str, float | None] = {}
+    for kind in KINDS:
+        vals = [m[key] for case, m in row["per_case"].items()
+                if kinds.get(case) == kind and m.get(key) is not None]
+        out[kind] = _mean(vals)
+    return out
+
+
+def worst_case(row: Mapping[str, Any], kinds: Mapping[str, str], kind: str = "default"
+               ) -> tuple[str, float] | None:
+    """The case of ``kind`` with the largest ATE, and that ATE (mm)."""
+    vals = [(case, m["ate_trans_mm"]) for case, m in row["per_case"].items()
+            if kinds.get(case) == kind and m.get("ate_trans_mm") is not None]
+    return max(vals, key=lambda cv: cv[1]) if vals else None
+
+
+def _accuracy_table(report: Mapping[str, Any], kinds: Mapping[str, str]) -> list[str]:
+    lines = ["| method | ATE (mm) | worst default case (mm) | rot (°) | SR-5 | SR-10 | "
+             "branch acc | default ATE | heavy ATE | real-map ATE | fps |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for run, r in report["methods"].items():
+        m, sd = r["mean"], r["std"]
+        by_kind = kind_means(r, kinds)
+        worst = worst_case(r, kinds)
+        lines.append(
+            f"| {run} | {_f(m.get('ate_trans_mm'))} ± {_f(sd.get('ate_trans_mm'))} | "
+            + (f"{worst[1]:.2f} ({worst[0]})" if worst else "–")
+            + f" | {_f(m.get('ate_rot_deg'), digits=1)} | {_f(m.get('sr5'), 100, 1)} % | "
+            f"{_f(m.get('sr10'), 100, 1)} % | {_f(m.get('branch_acc'), digits=3)} | "
+            + " | ".join(_f(by_kind[k]) for k in KINDS) + f" | {_f(r.get('fps'), digits=1)} |")
+    return lines
+
+
+def _rate_table(reports: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    names = list(reports)
+    rows: list[str] = []
+    base_runs = {run for rep in reports.values() for run in rep["methods"]
+                 if "/" not in run}
+    for base in sorted(base_runs):
+        for variant in SEMANTIC_RATES:
+            run = f"{base}/{variant}"
+            if not any(run in rep["methods"] for rep in reports.values()):
+                continue
+            cells = []
+            for name in names:
+                methods = reports[name]["methods"]
+                ate = methods.get(run, {}).get("mean", {}).get("ate_trans_mm")
+                ref = methods.get(base, {}).get("mean", {}).get("ate_trans_mm")
+                ratio = ate / ref if ate is not None and ref else None
+                cells += [_f(ate), _f(ratio)]
+            rows.append(f"| {run} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    head = "| row | " + " | ".join(f"{n}: ATE (mm) | {n}: × own rate" for n in names) + " |"
+    return [head, "|---|" + "---|" * (2 * len(names)), *rows]
+
+
+def _calibration_table(report: Mapping[str, Any]) -> list[str]:
+    lines = ["| method | `tracking` frames | `tracking` median (mm) | `tracking` median (°) | "
+             "`tracking` > 90° off | `uncertain` median (mm) | `lost` median (mm) | "
+             "spread covers error | spread median (mm) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    any_row = False
+    for run, r in report["methods"].items():
+        st = r.get("pooled_by_tracking_state")
+        cal = r.get("calibration")
+        if st is None:
+            continue
+        any_row = True
+        tr = st["tracking"]
+        lines.append(
+            f"| {run} | {_f(tr['fraction'], 100, 1)} % | {_f(tr['trans_median_mm'])} | "
+            f"{_f(tr.get('rot_median_deg'), digits=1)} | "
+            f"{_f(tr.get('rot_over_90_fraction'), 100, 1)} % | "
+            f"{_f(st['uncertain']['trans_median_mm'])} | {_f(st['lost']['trans_median_mm'])} | "
+            + (f"{_f(cal['spread_coverage'], 100, 1)} % | {_f(cal['spread_median_mm'])} |"
+               if cal else "– | – |"))
+    return lines if any_row else []
+
+
+def _decile_table(report: Mapping[str, Any], run: str) -> list[str]:
+    cal = report["methods"].get(run, {}).get("calibration")
+    if not cal:
+        return []
+    lines = [f"Error per confidence decile, `{run}` (frames pooled over the set's cases):", "",
+             "| confidence | frames | median error (mm) | median rotation error (°) |",
+             "|---|---|---|---|"]
+    for b in cal["by_confidence"]:
+        lines.append(f"| {b['low']:.1f}–{b['high']:.1f} | {b['frames']} | "
+                     f"{_f(b['trans_median_mm'])} | {_f(b['rot_median_deg'], digits=1)} |")
+    return lines
+
+
+def format_summary(reports: Mapping[str, Mapping[str, Any]], kinds: Mapping[str, str],
+                   headline: str = "held-out") -> str:
+    """The bench's summary page (Markdown) from ``{set: bench.json}`` and
+    ``{case name: kind}``; the ``headline`` set comes first."""
+    order = sorted(reports, key=lambda n: n != headline)
+    lines = ["# Tracking bench: held-out and tuning sets", "",
+             "Settings are chosen on the tuning set only; the held-out set is the headline.",
+             ""]
+    for name in order:
+        rep = reports[name]
+        cases = list(next(iter(rep["methods"].values()))["per_case"]) if rep["methods"] else []
+        counts = ", ".join(f"{sum(kinds.get(c) == k for c in cases)} {k}" for k in KINDS)
+        lines += [f"## {name} set ({len(cases)} cases: {counts})", "",
+                  *_accuracy_table(rep, kinds), ""]
+    rates = _rate_table({n: reports[n] for n in order})
+    if rates:
+        lines += ["## Semantic rate", "",
+                  "Each row against the same method at its own rate, mean ATE over the set.",
+                  "", *rates, ""]
+    for name in order:
+        cal = _calibration_table(reports[name])
+        if cal:
+            lines += [f"## Tracking state and spread, {name} set", "",
+                      "Frames pooled over the set's cases.", "", *cal, "",
+                      *_decile_table(reports[name], "navigator"), ""]
+    return "\n".join(lines) + "\n"
