@@ -15,7 +15,7 @@ import pytest
 from breathvl.airway.io import load_case_map
 from breathvl.io.case import read_case, read_result
 from breathvl.io.tum import read_tum
-from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.run import TrackOptions, TrackSummary, track_case
 from breathvl.tracking.tracker import initial_pose
 
 pytestmark = pytest.mark.slow
@@ -27,26 +27,52 @@ def case_dir(tracking_case: Path) -> Path:
     return tracking_case
 
 
+# what a live system has: breathvl/tracking/run.py's docstring
+LIVE_INPUTS = ("camera.json", "airway.ply", "centerline.json", "video.mp4")
+
+
 @pytest.fixture(scope="module")
 def blind_case(case_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The same case without its ground truth (poses_gt.tum, labels.jsonl)."""
+    """The same case with only what a live system has: no ground truth (poses_gt.tum,
+    labels.jsonl) and no case.json (it holds the true branch sequence, ``targets``,
+    and the trajectory's ``episodes``)."""
     out = tmp_path_factory.mktemp("blind_case")
-    for name in ("airway.ply", "centerline.json", "camera.json", "video.mp4", "case.json"):
+    for name in LIVE_INPUTS:
         shutil.copy(case_dir / name, out / name)
     return out
 
 
-def test_no_method_reads_ground_truth(case_dir: Path, blind_case: Path, tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def navigator_run(case_dir: Path, tmp_path_factory: pytest.TempPathFactory
+                  ) -> tuple[TrackSummary, Path]:
+    """The default method (the navigator) on the whole case: its summary and result
+    folder, shared by the tests that read it."""
+    out = tmp_path_factory.mktemp("navigator") / "n"
+    return track_case(case_dir, out, TrackOptions()), out
+
+
+def test_no_method_reads_ground_truth(case_dir: Path, blind_case: Path,
+                                      navigator_run: tuple[TrackSummary, Path],
+                                      tmp_path: Path) -> None:
+    assert {"targets", "episodes"} <= set(json.loads((case_dir / "case.json").read_text()))
+    assert sorted(p.name for p in blind_case.iterdir()) == sorted(LIVE_INPUTS)
     for method in ("fam", "breath-vl", "navigator"):
-        with_gt = track_case(case_dir, tmp_path / f"{method}-gt", TrackOptions(method=method))
+        if method == "navigator":
+            with_gt, gt_dir = navigator_run
+            assert with_gt.method == method
+        else:
+            gt_dir = tmp_path / f"{method}-gt"
+            with_gt = track_case(case_dir, gt_dir, TrackOptions(method=method))
         without = track_case(blind_case, tmp_path / f"{method}-blind", TrackOptions(method=method))
         assert with_gt.metrics is not None and without.metrics is None
         assert not (tmp_path / f"{method}-blind" / "metrics.json").exists()
-        _, a = read_tum(tmp_path / f"{method}-gt" / "poses.tum")
+        _, a = read_tum(gt_dir / "poses.tum")
         _, b = read_tum(tmp_path / f"{method}-blind" / "poses.tum")
         assert len(a) == len(b) == FRAMES
-        for pa, pb in zip(a, b, strict=True):  # replay is deterministic: same poses
-            np.testing.assert_allclose(pa.matrix, pb.matrix, atol=1e-9)
+        for pa, pb in zip(a, b, strict=True):  # replay is deterministic: the same poses
+            np.testing.assert_array_equal(pa.matrix, pb.matrix)
+    # tracking wrote nothing into the case folder
+    assert sorted(p.name for p in blind_case.iterdir()) == sorted(LIVE_INPUTS)
 
 
 def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path) -> None:
@@ -73,24 +99,74 @@ def test_result_files_have_the_documented_fields(case_dir: Path, tmp_path: Path)
     assert np.isfinite(metrics["ate_trans_mm"])
 
 
-def test_the_navigator_says_how_far_each_pose_can_be_trusted(case_dir: Path,
-                                                             tmp_path: Path) -> None:
-    summary = track_case(case_dir, tmp_path / "n", TrackOptions())  # the default method
+def _fit(cost: float) -> float:
+    """docs/navigator.md, part 5: 1 up to a FAM cost of 0.01, exp(-(cost - 0.01) / 0.02)
+    above."""
+    return float(np.exp(-max(0.0, cost - 0.01) / 0.02))
+
+
+def test_the_navigator_says_how_far_each_pose_can_be_trusted(
+        navigator_run: tuple[TrackSummary, Path]) -> None:
+    summary, out = navigator_run
     assert summary.method == "navigator"
-    recs = [json.loads(line) for line in (tmp_path / "n" / "frames.jsonl").read_text().splitlines()]
+    recs = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert len(recs) == FRAMES
+    # each frame's state follows docs/navigator.md, part 5, from the record's own
+    # numbers: the support (confidence / fit of the record's cost) below 0.15 makes a
+    # track lost, only above 0.35 is a lost one found again (a session starts lost);
+    # a found track is uncertain below a confidence of 0.5 or beyond a spread of 5 mm
+    lost = True
+    seen = set()
     for rec in recs:
-        assert rec["tracking_state"] in ("tracking", "uncertain", "lost")
-        assert 0.0 <= rec["confidence"] <= 1.0 and rec["position_spread_mm"] >= 0.0
-    metrics = json.loads((tmp_path / "n" / "metrics.json").read_text())
+        assert str(rec["status"]) == "ok" and rec["cost"] is not None, rec  # no degradations
+        support = rec["confidence"] / _fit(rec["cost"])
+        threshold = 0.35 if lost else 0.15
+        assert abs(support - threshold) > 1e-9, rec  # not on the edge
+        lost = support < threshold
+        if lost:
+            expected = "lost"
+        elif rec["confidence"] < 0.5 or rec["position_spread_mm"] > 5.0:
+            expected = "uncertain"
+        else:
+            expected = "tracking"
+        assert rec["tracking_state"] == expected, rec
+        seen.add(expected)
+    assert seen == {"tracking", "uncertain", "lost"}  # every rule was used
+    metrics = json.loads((out / "metrics.json").read_text())
     by_state = metrics["by_tracking_state"]
-    assert sum(v["frames"] for v in by_state.values()) == FRAMES
+    assert {k: v["frames"] for k, v in by_state.items()} == {
+        s: sum(r["tracking_state"] == s for r in recs) for s in ("tracking", "uncertain", "lost")}
+    assert summary.tracking_states == {k: v["frames"] for k, v in by_state.items()}
     # replay at 15 fps: the navigator asks the atlas every 120 ms (2 frames), one
     # frame of lag, and its proposals carry the whole frame-alone posterior
     arrivals = [r["frame"] for r in recs if r["proposal"] is not None]
     assert arrivals[:3] == [1, 3, 5]
     posterior = recs[1]["proposal"]["branch_posterior"]
     assert posterior and 0.9 <= sum(posterior.values()) <= 1.0 + 1e-9
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "on this case (the trachea only, 45 frames) the states do not separate: measured "
+    "median position error 14.2 mm on `tracking` frames (31), 10.4 mm `uncertain` (11), "
+    "8.2 mm `lost` (3). The atlas's trachea depth lags the truth by 13-20 mm (0.07 for "
+    "0.20-0.27 on frames 0-8), the belief trusts it within 6 mm, so the belief and the "
+    "pose agree on the wrong depth"))
+def test_tracking_frames_are_closer_to_the_truth_than_the_others(
+        case_dir: Path, navigator_run: tuple[TrackSummary, Path]) -> None:
+    _, out = navigator_run
+    _, truth = read_tum(case_dir / "poses_gt.tum")
+    _, poses = read_tum(out / "poses.tum")
+    states = [json.loads(line)["tracking_state"]
+              for line in (out / "frames.jsonl").read_text().splitlines()]
+    err = np.array([np.linalg.norm(p.position - t.position)
+                    for p, t in zip(poses, truth, strict=True)])  # mm, no alignment
+    tracking = err[[s == "tracking" for s in states]]
+    others = err[[s != "tracking" for s in states]]
+    assert len(tracking) >= 5 and len(others) >= 5
+    # the bench's median on `tracking` frames is 1.5 mm (docs/navigator.md); the
+    # bound is SR-5's
+    assert np.median(tracking) < 5.0, (np.median(tracking), np.median(others))
+    assert np.median(tracking) < np.median(others), (np.median(tracking), np.median(others))
 
 
 def test_every_method_starts_from_the_trachea_entrance(case_dir: Path, tmp_path: Path) -> None:

@@ -9,9 +9,10 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from breathvl.airway.map import AirwayMap
-from breathvl.geometry import Intrinsics, Pose
+from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
 from breathvl.perception.depth import ShadingDepthEstimator
 from breathvl.perception.stage import LocalPerception
@@ -104,15 +105,37 @@ def test_a_known_start_concentrates_the_belief(small_map: AirwayMap) -> None:
 
 def test_the_reported_pose_is_the_candidate_of_lowest_cost_plus_belief_cost(
         small_map: AirwayMap) -> None:
-    nav = Navigator(small_map, K, A, known_start=True)
+    # candidates at the belief's 6 strongest places besides the hypotheses, so that
+    # their belief costs differ; the belief hears no registration, so it only
+    # diffuses around A and its cost can be worked by hand
+    s = NavigatorSettings(belief_places=6, belief_from_registration=False)
+    nav = Navigator(small_map, K, A, s, known_start=True)
+    rolled = Pose(A.rotation @ Rotation.from_rotvec([0.0, 0.0, 0.6]).as_matrix(), A.position)
+    nav.hypotheses.append(Hypothesis(rolled, np.zeros(3), 0.0, np.inf))
     reg = _DistanceRegistrar(_look((0.0, 0.0, 15.0)), to_target=False)
-    for _ in range(3):
+    last = A
+    for frame in range(1, 4):
         step = _step(nav, reg)
         poses, prior, costs = reg.calls[-1]
         best = int(np.argmin(costs + prior))
         assert _same(step.pose, poses[best])
         assert step.cost == pytest.approx(costs[best])
-        assert np.all(prior >= 0.0)
+        # docs/navigator.md, part 2: the extra cost is 0.02 · -log belief (from the
+        # best-supported candidate's) + 0.005 per rad² of rotation from the last pose.
+        # The belief started as a Gaussian of 4 mm around A and spread by 2.5 mm per
+        # frame along the straight trachea, and it is read through a kernel of one
+        # place spacing (2 mm): -log belief = d² / (2 σ²) + const, d the distance from
+        # A, σ² = 4² + frames · 2.5² + 2²
+        sigma2 = 4.0 ** 2 + frame * 2.5 ** 2 + 2.0 ** 2
+        d2 = np.array([np.sum((p.position - A.position) ** 2) for p in poses])
+        angle = np.array([rotation_angle(last.rotation, p.rotation) for p in poses])
+        expected = 0.02 * (d2 - d2.min()) / (2 * sigma2) + 0.005 * angle ** 2
+        np.testing.assert_allclose(prior, expected, rtol=1e-2, atol=1e-6)
+        assert d2.max() >= 12.0 ** 2  # the belief's places reach 12 mm from A
+        if frame == 1:  # the rolled hypothesis pays its roll: 0.005 · 0.6²
+            i = next(i for i, p in enumerate(poses) if _same(p, rolled))
+            assert prior[i] == pytest.approx(0.005 * 0.6 ** 2, rel=1e-6)
+        last = step.pose
 
 
 def test_the_belief_cost_can_outweigh_a_lower_registration_cost(
@@ -142,17 +165,6 @@ def test_the_belief_cost_can_outweigh_a_lower_registration_cost(
     assert prior[0] == 0.0 and prior[1] > 0.4  # B is 10 mm (about 2 sigma) off the belief
     assert _same(with_belief.pose, A)
     assert _same(runs[False][0].pose, b_pose)
-
-
-def test_the_quality_is_a_state_a_confidence_and_a_spread(small_map: AirwayMap) -> None:
-    for known in (True, False):
-        nav = Navigator(small_map, K, A, known_start=known)
-        reg = _DistanceRegistrar(_look((0.0, 0.0, 17.0)), to_target=False)
-        for _ in range(4):
-            q = _step(nav, reg).quality
-            assert q.state in set(TrackingState)
-            assert 0.0 <= q.confidence <= 1.0
-            assert q.position_spread_mm >= 0.0
 
 
 def test_a_lost_track_is_declared_and_found_again(small_map: AirwayMap) -> None:
@@ -200,6 +212,43 @@ def _confidence_around(nav: Navigator, near_mass: float) -> None:
     p[int(np.argmin(np.linalg.norm(b.positions - [-15.0, 0.0, -20.0], axis=1)))] = \
         1.0 - near_mass
     b.probability = p
+
+
+def test_the_confidence_is_support_times_fit_and_the_state_follows_it(
+        small_map: AirwayMap) -> None:
+    # docs/navigator.md, part 5: support = the belief's mass within 6 mm of the pose;
+    # fit = 1 up to a cost of 0.01, exp(-(cost - 0.01) / 0.02) above; confidence =
+    # support × fit; `uncertain` below 0.5 or with hypotheses more than 5 mm apart
+    # (weighted RMS from the reported pose), `tracking` otherwise
+    offsets = np.arange(-20.0, 21.0, 2.0)  # the trachea's places, 2 mm apart, from A
+    moved = np.exp(-0.5 * (offsets / 2.5) ** 2)  # one frame of motion, 2.5 mm
+    kept = moved[np.abs(offsets) <= 6.0].sum() / moved.sum()  # 0.996
+    support = 0.7 * kept  # 0.7 of the belief on A's place, the rest 43 mm away
+
+    def quality(cost: float, far_weight: float = 0.0) -> tuple[float, float, TrackingState]:
+        nav = Navigator(small_map, K, A, known_start=True)
+        far = _look((0.0, 0.0, 10.0))  # 10 mm from A
+        nav.hypotheses = [Hypothesis(A, np.zeros(3), 1.0 - far_weight, cost),
+                          Hypothesis(far, np.zeros(3), far_weight, cost)]
+        _confidence_around(nav, 0.7)
+        q = nav.hold()  # the belief moves one frame, the pose is held
+        return q.confidence, q.position_spread_mm, q.state
+
+    for cost, fit in ((0.0, 1.0), (0.01, 1.0), (0.02, np.exp(-0.5)), (0.03, np.exp(-1.0)),
+                      (0.05, np.exp(-2.0))):
+        confidence, spread, state = quality(cost)
+        assert confidence == pytest.approx(support * fit, abs=1e-3), cost
+        assert spread == 0.0
+        # 0.697, 0.697, 0.423, 0.256, 0.094: tracking above 0.5; the support (0.697)
+        # is above the lost threshold, so a poor fit alone is never lost
+        assert state == (TrackingState.TRACKING if fit == 1.0 else TrackingState.UNCERTAIN)
+    # a second hypothesis 10 mm away with weight w: spread sqrt(w) · 10 mm
+    confidence, spread, state = quality(0.0, far_weight=0.2)
+    assert spread == pytest.approx(np.sqrt(0.2) * 10.0)  # 4.47 mm
+    assert confidence == pytest.approx(support, abs=1e-3) and state == TrackingState.TRACKING
+    _, spread, state = quality(0.0, far_weight=0.3)
+    assert spread == pytest.approx(np.sqrt(0.3) * 10.0)  # 5.48 mm
+    assert state == TrackingState.UNCERTAIN
 
 
 def test_lost_and_found_have_hysteresis(small_map: AirwayMap) -> None:
@@ -317,19 +366,34 @@ def test_local_tracker_navigates_shaded_frames_inside_the_airway(
     assert isinstance(tracker.strategy, NavigatorStrategy)
     assert tracker.strategy.navigator.lost  # no start hint
     start = initial_pose(small_map.tree)
-    updates = []
-    for i in range(6):  # 1.5 mm per frame down the trachea
-        truth = Pose(start.rotation, start.position + np.array([0.0, 0.0, -1.5 * i]))
-        updates.append(tracker.process(_shaded(small_map, truth), i, i / 15))
+    np.testing.assert_allclose(start.position, [0.0, 0.0, 38.0], atol=1e-9)
+    updates, truths = [], []
+    for i in range(12):  # 1.5 mm per frame down the trachea, z from 38 to 21.5
+        truths.append(Pose(start.rotation, start.position + np.array([0.0, 0.0, -1.5 * i])))
+        updates.append(tracker.process(_shaded(small_map, truths[-1]), i, i / 15))
     tracker.close()
     for u in updates:
         assert u.quality is not None
         assert str(u.status) == "ok" and u.cost is not None
         assert small_map.contains(u.pose.position[None, :])[0]
         assert u.branch == "Trachea"
-    # requested on frames 0, 2, 4, arriving one frame later
-    assert [u.proposal is not None for u in updates] == [False, True, False, True, False, True]
-    assert [u.semantic_valid for u in updates] == [False, True, False, True, False, True]
+    # requested on frames 0, 2, 4, ..., arriving one frame later
+    assert [u.proposal is not None for u in updates] == [False, True] * 6
+    assert [u.semantic_valid for u in updates] == [False, True] * 6
+    # the poses follow the frames down the trachea, not the backend's fixed answer
+    # (30 % of the trachea's 40 mm: z = 28): holding that answer would be 4.5 mm off
+    # (median over the frames) and 6.5 mm on the last frame, holding the start 8.25
+    # and 16.5 mm. Measured: median 1.5 mm, at most 5.5 mm (frame 1, where the first
+    # proposal's depth is injected), 1.5 mm on the last frame.
+    err = np.array([np.linalg.norm(u.pose.position - t.position)
+                    for u, t in zip(updates, truths, strict=True)])
+    assert np.median(err) < 3.0, err
+    assert err.max() < 7.0, err
+    assert err[-1] < 3.0, err
+    assert updates[-1].pose.position[2] < 28.0 - 3.0  # past the backend's answer
+    # a straight tube: the walls put the pose on the axis, where the truth is
+    lateral = [np.linalg.norm(u.pose.position[:2]) for u in updates]
+    assert max(lateral) < 0.5, lateral
 
 
 class _FlatDepth:
