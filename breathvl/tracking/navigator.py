@@ -70,8 +70,10 @@ class MotionEstimate(Protocol):
         """How far to trust it, in [0, 1]."""
         ...
 
-    def translation_mm(self) -> FloatArray:
-        """(3,) translation in the previous camera's axes, mm."""
+    @property
+    def translation_mm(self) -> FloatArray | None:
+        """(3,) the camera's centre in the previous camera's axes, mm (None:
+        unknown)."""
         ...
 
 
@@ -92,7 +94,10 @@ class NavigatorSettings:
         max_evaluations: compass-search budget per refined candidate.
         belief_weight: weight of ``-log belief`` in the candidates' cost.
         inject_modes: belief places re-injected on a proposal frame (or while lost).
-        inject_rolls: rolls tried per re-injected place.
+        inject_rolls: rolls tried per re-injected place while lost.
+        inject_rolls_found: rolls tried per re-injected place while found (with the
+            roll belief, 1: a found track's roll changes only as its frames
+            and its roll belief say).
         inject_separation_mm: a place within this distance of a hypothesis is not
             re-injected.
         belief_places: the belief's strongest places costed every frame (at the
@@ -146,6 +151,8 @@ class NavigatorSettings:
             from the predicted position (a found track does not jump).
         motion_sigma_mm: with a frame motion, the belief's per-frame motion error.
         motion_min_quality: a frame motion below this quality is not used.
+        motion_depth_gain: the tube depth that scales the frame motion's advance
+            (``SessionFrameMotion``) times this.
         roll_belief: part 7: the roll is kept as a distribution
             (:mod:`breathvl.tracking.roll_belief`) fed by the cost of the
             predicted pose at every roll; a frame whose roll is unresolved is not
@@ -162,6 +169,7 @@ class NavigatorSettings:
     belief_weight: float = 0.02
     inject_modes: int = 2
     inject_rolls: int = 8
+    inject_rolls_found: int = 8
     inject_separation_mm: float = 6.0
     belief_places: int = 0
     place_separation_mm: float = 4.0
@@ -189,6 +197,7 @@ class NavigatorSettings:
     motion_position_cap_mm: float = 10.0
     motion_sigma_mm: float = 1.0
     motion_min_quality: float = 0.3
+    motion_depth_gain: float = 1.0
     roll_belief: bool = True
     roll: RollSettings = field(default_factory=RollSettings)
     belief: BeliefSettings = field(default_factory=BeliefSettings)
@@ -317,9 +326,9 @@ class Navigator:
         """``pose`` moved by one frame's ``motion`` (camera frame of ``pose``): its
         rotation, and its advance along the view (the velocity without one)."""
         rotation = pose.rotation @ motion.rotation
-        if motion.advance_mm is None:
+        if motion.translation_mm is None:
             return Pose(rotation, pose.position + velocity)
-        return Pose(rotation, pose.position + pose.rotation @ motion.translation_mm())
+        return Pose(rotation, pose.position + pose.rotation @ motion.translation_mm)
 
     def step(self, registrar: Registrar, depth: NDArray[np.floating], response: DepthResponse,
              landmarks: Sequence[LandmarkDetection], proposal: SemanticProposal | None,
@@ -371,7 +380,8 @@ class Navigator:
             owner.extend([-1] * len(extra))
         if proposal is not None or self.lost:
             up = -self.hypotheses[0].pose.rotation[:, 1]
-            extra = self._injected(self._inject_places(proposal), up, rolls=s.inject_rolls)
+            extra = self._injected(self._inject_places(proposal), up,
+                                   rolls=s.inject_rolls if self.lost else s.inject_rolls_found)
             cands.extend(extra)
             owner.extend([-1] * len(extra))
         positions = np.stack([c.position for c in cands])

@@ -15,16 +15,22 @@ evaluation budget and grid width per refined hypothesis.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, ClassVar
 
+import numpy as np
+from numpy.typing import NDArray
+
+from breathvl.airway.tree import CenterlineTree
 from breathvl.errors import InvalidCheckpoint, StageUnavailable
+from breathvl.geometry import Intrinsics, Pose
+from breathvl.perception.frame_motion import FrameMotion, FrameMotionEstimator
 from breathvl.perception.lumens import Lumen
+from breathvl.perception.working import WorkingCamera
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import RegistrationOptions
 from breathvl.semantic.proposal import SemanticProposal
-from breathvl.tracking.navigator import MotionEstimate, Navigator
+from breathvl.tracking.navigator import Navigator
 from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.status import NO_STRUCTURE, OK, FrameStatus
 from breathvl.tracking.strategy import (
@@ -36,6 +42,40 @@ from breathvl.tracking.strategy import (
     UnsupportedOption,
     with_registration,
 )
+
+
+class SessionFrameMotion:
+    """The frame motion of one session (:class:`FrameMotionEstimator`), its frames
+    at the working resolution, with the depth that scales its advance taken from
+    the map: the wall of a tube of the lumen's radius at the last pose, seen from
+    its axis (``z = r / tan θ`` for a ray θ off the optical axis, at most
+    ``MAX_TUBE_DEPTH_RADII`` radii)."""
+
+    MAX_TUBE_DEPTH_RADII = 8.0
+
+    def __init__(self, intrinsics: Intrinsics, tree: CenterlineTree,
+                 depth_gain: float = 1.0) -> None:
+        self.depth_gain = depth_gain
+        self.camera = WorkingCamera.of(intrinsics)
+        k = self.camera.working
+        self.tree = tree
+        self.estimator = FrameMotionEstimator(k)
+        rays = k.pixel_rays().reshape(k.height, k.width, 3)
+        off_axis = np.hypot(rays[..., 0], rays[..., 1]) / np.maximum(rays[..., 2], 1e-9)
+        # z / r of the wall point each pixel sees: cot θ = 1 / tan θ
+        self._unit_depth = np.minimum(1.0 / np.maximum(off_axis, 1e-9),
+                                      self.MAX_TUBE_DEPTH_RADII)
+
+    def update(self, image: NDArray[np.uint8], pose: Pose) -> FrameMotion | None:
+        """The motion from the previous frame to ``image`` (camera-size RGB), the
+        advance scaled for the lumen at ``pose`` (the previous estimate)."""
+        small = self.camera.reduce(image)
+        radius = float(self.tree.closest(pose.position[None, :]).radius[0])
+        return self.estimator.update(small, self._unit_depth * (radius * self.depth_gain))
+
+    def reset(self) -> None:
+        """Forget the previous frame (the next one gives no motion)."""
+        self.estimator.reset()
 
 
 class NavigatorStrategy:
@@ -51,7 +91,10 @@ class NavigatorStrategy:
         self.navigator = Navigator(context.amap, context.intrinsics, context.state.pose,
                                    context.settings.navigator,
                                    known_start=context.start is not None)
-        self.motion_source: Callable[[FrameInput], MotionEstimate | None] | None = None
+        nav = context.settings.navigator
+        self.frame_motion = (SessionFrameMotion(context.intrinsics, context.amap.tree,
+                                                nav.motion_depth_gain)
+                             if nav.frame_motion else None)
 
     @staticmethod
     def registration(method: Method, settings: TrackerSettings
@@ -109,7 +152,8 @@ class NavigatorStrategy:
         if percept is not None:
             k = ctx.intrinsics  # lumens are in the camera's pixels
             lumens = ctx.lumens.track(percept.lumens, (k.height, k.width))
-        motion = self.motion_source(frame) if self.motion_source is not None else None
+        motion = (self.frame_motion.update(frame.image, state.pose)
+                  if self.frame_motion is not None else None)
         timing["perception"] = (time.perf_counter() - t0) * 1000.0
         t1 = time.perf_counter()
         cost: float | None = None

@@ -301,3 +301,38 @@ def test_the_evidence_is_about_places_full_at_the_matched_depth(
     assert lik2 is not None
     on = np.flatnonzero(b.branch_index == small_tree.index("LMB"))
     assert np.ptp(lik2[on]) == pytest.approx(0.0, abs=1e-12)
+
+
+def _mean_arclength(b: PlaceBelief, tree: CenterlineTree, name: str) -> float:
+    on = _on(b, tree, name)
+    return float((b.probability[on] * b.arclength[on]).sum() / b.probability[on].sum())
+
+
+def test_a_measured_advance_moves_the_belief_by_it(small_tree: CenterlineTree) -> None:
+    b = PlaceBelief(small_tree, BeliefSettings(relocalize=0.0))
+    trachea = _on(b, small_tree, "Trachea")
+    _one_hot(b, trachea[5])  # 10 mm down the trachea
+    for _ in range(4):
+        b.predict_advance(3.0, 1.0)
+    # 4 x 3 mm distal: 22 mm, still in the trachea (40 mm), spread about 2 mm
+    assert _mean_arclength(b, small_tree, "Trachea") == pytest.approx(22.0, abs=0.3)
+    assert b.mass_near(b.positions[trachea[11]], 4.0) > 0.9
+    for _ in range(4):
+        b.predict_advance(-3.0, 1.0)
+    assert _mean_arclength(b, small_tree, "Trachea") == pytest.approx(10.0, abs=0.3)
+
+
+def test_an_advance_past_the_carina_goes_into_both_children(small_tree: CenterlineTree) -> None:
+    b = PlaceBelief(small_tree, BeliefSettings(relocalize=0.0))
+    _one_hot(b, _on(b, small_tree, "Trachea")[-2])  # 2 mm above the carina
+    b.predict_advance(10.0, 1.0)
+    mass = b.branch_probabilities()
+    # 8 mm into each main bronchus, alike (the motion does not say which)
+    assert mass[small_tree.index("Trachea")] < 0.01
+    assert mass[small_tree.index("RMB")] == pytest.approx(mass[small_tree.index("LMB")], rel=1e-6)
+    assert _mean_arclength(b, small_tree, "RMB") == pytest.approx(8.0, abs=0.5)
+    # and back out: a withdrawal from RMB returns to the trachea, not into LMB
+    _one_hot(b, _on(b, small_tree, "RMB")[2])  # 3.8 mm into RMB
+    b.predict_advance(-6.0, 0.5)
+    assert b.branch_probabilities()[small_tree.index("LMB")] == 0.0
+    assert _mean_arclength(b, small_tree, "Trachea") == pytest.approx(40.0 - 2.2, abs=0.6)
