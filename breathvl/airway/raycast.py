@@ -8,6 +8,8 @@ precision.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 import trimesh
 from embreex import rtcore_scene
@@ -17,7 +19,15 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 
-def z_depth_image(raycaster: RayCaster, position: FloatArray, rotation: FloatArray,
+class CastsRays(Protocol):
+    """Anything with :meth:`RayCaster.cast` (also :class:`~breathvl.airway.
+    deformable_raycast.DeformableRayCaster`)."""
+
+    def cast(self, origins: FloatArray, directions: FloatArray
+             ) -> tuple[FloatArray, NDArray[np.int64]]: ...
+
+
+def z_depth_image(raycaster: CastsRays, position: FloatArray, rotation: FloatArray,
                   rays: FloatArray, width: int, height: int) -> NDArray[np.float32]:
     """(height, width) float32 z-depth (mm along the optical axis, 0 where no surface
     is hit) seen from a camera at ``position`` with camera-to-world ``rotation``.

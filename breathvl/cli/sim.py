@@ -40,6 +40,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                       "drawn from --seed (field-of-view mask, vignetting, white balance and "
                       "gain, highlights, mucus films, contrast, blur, JPEG) applied to every "
                       "frame and written to case.json; labels skip landmarks outside the mask")
+    case.add_argument("--divergence", choices=["none", "breathing", "static", "both"],
+                      default="none",
+                      help="none: render through the map (default); static: through a body "
+                      "warped a few mm from it (as between a breath-hold CT and the "
+                      "procedure); breathing: a body moving with a 3.5-4.5 s breathing "
+                      "cycle; both: the two. Map, poses and labels stay in the CT frame; "
+                      "the warp is written to case.json")
     case.set_defaults(func=_cmd_sim_case)
 
 
@@ -62,7 +69,8 @@ def _cmd_sim_case(args: argparse.Namespace) -> int:
         return 2
     settings = CaseSettings(seed=args.seed, frames=args.frames, degradations=args.degradations,
                             fps=args.fps, width=args.width, height=args.height,
-                            focal=args.focal, write_depth=args.depth, scope=args.scope)
+                            focal=args.focal, write_depth=args.depth, scope=args.scope,
+                            divergence=args.divergence)
     summary = generate_case(args.out, settings, mesh=args.mesh, centerline=args.centerline,
                             progress=True)
     print(summary)

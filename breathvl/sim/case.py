@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
+from numpy.typing import NDArray
 
 from breathvl import __version__
 from breathvl.airway.io import load_map, save_map
@@ -23,12 +26,20 @@ from breathvl.io.case import write_camera, write_jsonl
 from breathvl.io.tum import write_tum
 from breathvl.progress import progress_bar
 from breathvl.sim.degradations import Degrader, plan_degradations
+from breathvl.sim.divergence import (
+    BodyWarp,
+    check_divergence,
+    describe_warp,
+    make_warp,
+    scope_statistics,
+)
 from breathvl.sim.labels import label_frame
 from breathvl.sim.render import BronchoscopeRenderer, auto_gain
 from breathvl.sim.scope_variation import apply_scope_look, check_scope, draw_scope_look, fov_mask
 from breathvl.sim.trajectory import generate_trajectory
 
 CASE_FORMAT_VERSION = 1
+FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -47,6 +58,12 @@ class CaseSettings:
             from ``seed``, :mod:`breathvl.sim.scope_variation`, applied to every frame
             and written to ``case.json`` under ``scope_look``). Another value raises
             UnknownScope (a ValueError).
+        divergence: ``none`` (the video is rendered through the map), ``static``,
+            ``breathing`` or ``both``: rendered through a body that differs from the map
+            by a warp drawn from ``seed`` (:mod:`breathvl.sim.divergence`); the map,
+            poses and labels stay in the CT frame and the warp is written to
+            ``case.json`` under ``divergence``. Another value raises UnknownDivergence
+            (a ValueError).
     """
 
     seed: int = 0
@@ -58,9 +75,11 @@ class CaseSettings:
     focal: float | None = None
     write_depth: bool = False
     scope: str = "renderer"
+    divergence: str = "none"
 
     def __post_init__(self) -> None:
         check_scope(self.scope)
+        check_divergence(self.divergence)
 
     def intrinsics(self) -> Intrinsics:
         f = self.focal if self.focal is not None else 127.0 * self.width / 200.0
@@ -69,11 +88,13 @@ class CaseSettings:
 
 
 def _settings_record(settings: CaseSettings) -> dict[str, object]:
-    """``settings`` as written to case.json; the default scope is left out, so that a
-    case rendered as before this setting existed is written as before."""
+    """``settings`` as written to case.json; the default scope and divergence are left
+    out, so that a case rendered as before these settings existed is written as before."""
     d = asdict(settings)
     if d["scope"] == "renderer":
         del d["scope"]
+    if d["divergence"] == "none":
+        del d["divergence"]
     return d
 
 
@@ -90,6 +111,18 @@ def _map_for(settings: CaseSettings, mesh: Path | None, centerline: Path | None,
 
         amap = AirwayMap(amap.mesh, compute_landmarks(amap), amap.meta)
     return amap
+
+
+def _body(amap: AirwayMap, warp: BodyWarp
+          ) -> tuple[trimesh.Trimesh, Callable[[float], tuple[FloatArray, FloatArray]] | None]:
+    """The mesh to render through and, for a warp that changes over time, the function of
+    t giving its vertices and normals (None: the mesh is warped once, or not at all)."""
+    if warp.is_identity:
+        return amap.mesh, None
+    if warp.is_static:
+        return trimesh.Trimesh(warp.displace(amap.mesh.vertices), amap.mesh.faces,
+                               process=False), None
+    return amap.mesh, warp.follow_surface(amap.mesh.vertices, amap.mesh.vertex_normals)
 
 
 def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = None,
@@ -122,23 +155,32 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
     labels = []
     depths = []
     gain = None
+    warp = make_warp(settings.divergence, amap.tree, settings.seed)
+    body_mesh, body_surface = _body(amap, warp)
     t1 = time.perf_counter()
-    with BronchoscopeRenderer(amap.mesh, k) as renderer:
+    with BronchoscopeRenderer(body_mesh, k, deformable=body_surface is not None) as renderer:
         for f in progress_bar(range(settings.frames), desc="frames", unit="frame",
                               disable=not progress):
-            pose = traj.poses[f]
-            rad, depth = renderer.radiance(pose)
+            t = float(traj.timestamps[f])
+            if body_surface is not None:
+                renderer.set_vertices(*body_surface(t))
+            # the scope in the body: the planned CT pose carried through the warp
+            body = warp.carry_pose(traj.poses[f], t)
+            rad, depth = renderer.radiance(body)
             target = auto_gain(rad)
             # auto exposure follows the scene with a lag of a few frames
             gain = target if gain is None else float(np.exp(
                 np.log(gain) + 0.35 * (np.log(target) - np.log(gain))))
             rgb = renderer.expose(rad, gain * degrader.exposure_factor(f))
-            prev = traj.poses[f - 1] if f > 0 else None
-            rgb, deg = degrader.apply(f, rgb, depth, pose, prev)
+            # blur follows the scope's motion relative to the tissue: the previous CT
+            # pose carried through this frame's warp
+            prev = warp.carry_pose(traj.poses[f - 1], t) if f > 0 else None
+            rgb, deg = degrader.apply(f, rgb, depth, body, prev)
             if look is not None:
                 rgb = apply_scope_look(rgb, depth, look, f)
             writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            labels.append(label_frame(amap, pose, k, float(traj.timestamps[f]), f,
+            # labels are of the CT: the map and the planned pose
+            labels.append(label_frame(amap, traj.poses[f], k, t, f,
                                       has_gt=not deg.severe, degradations=deg.kinds, fov=fov))
             if settings.write_depth:
                 depths.append(depth.astype(np.float16))
@@ -172,6 +214,9 @@ def generate_case(out: str | Path, settings: CaseSettings, mesh: Path | None = N
     }
     if look is not None:
         info["scope_look"] = asdict(look)
+    if not warp.is_identity:
+        info["divergence"] = {**describe_warp(warp, amap.tree),
+                              "at_scope": scope_statistics(warp, traj.poses, traj.timestamps)}
     (out / "case.json").write_text(json.dumps(info, indent=2, default=str) + "\n")
     visited = list(dict.fromkeys(lb.branch for lb in labels if lb.branch))
     return (f"case -> {out}: {settings.frames} frames ({n_gt} with ground truth), "

@@ -31,7 +31,8 @@ import trimesh
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from breathvl.airway.raycast import RayCaster, z_depth_image
+from breathvl.airway.deformable_raycast import DeformableRayCaster
+from breathvl.airway.raycast import CastsRays, RayCaster, z_depth_image
 from breathvl.errors import RenderingUnavailable
 from breathvl.geometry import Intrinsics, Pose
 
@@ -161,7 +162,9 @@ class BronchoscopeRenderer:
 
     def __init__(self, mesh: trimesh.Trimesh, intrinsics: Intrinsics,
                  appearance: Appearance | None = None, znear: float = 0.2,
-                 zfar: float = 400.0) -> None:
+                 zfar: float = 400.0, deformable: bool = False) -> None:
+        """``deformable``: the mesh's vertices will move (:meth:`set_vertices`); its ray
+        caster is then a :class:`~breathvl.airway.deformable_raycast.DeformableRayCaster`."""
         self.intrinsics = intrinsics
         self.appearance = appearance or Appearance()
         self.texture = SolidTexture(self.appearance)
@@ -175,13 +178,20 @@ class BronchoscopeRenderer:
                                   indices=np.asarray(inside.faces, dtype=np.uint32),
                                   color_0=colors, mode=pyrender.GLTF.TRIANGLES)
         self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0, 0, 0])
-        self._scene.add(pyrender.Mesh([prim]))
+        self._mesh_node = self._scene.add(pyrender.Mesh([prim]))
         k = intrinsics
         cam = pyrender.IntrinsicsCamera(k.fx, k.fy, k.cx, k.cy, znear=znear, zfar=zfar)
         self._cam_node = self._scene.add(cam, pose=np.eye(4))
         self._renderer = _offscreen(pyrender, k.width, k.height)
         self._rays = intrinsics.pixel_rays().reshape(k.height, k.width, 3)
-        self._raycaster = RayCaster(mesh)
+        self._raycaster: CastsRays
+        self._deformable: DeformableRayCaster | None = None
+        if deformable:
+            self._inside_faces = np.ascontiguousarray(inside.faces, dtype=np.uint32)
+            self._deformable = DeformableRayCaster(mesh.vertices, mesh.faces)
+            self._raycaster = self._deformable
+        else:
+            self._raycaster = RayCaster(mesh)
         self._vignette = k.vignetting(self.appearance.vignetting)[..., None]
         self._distortion_map = self._build_distortion_map() if k.has_distortion else None
         self._rng = np.random.default_rng(self.appearance.texture_seed + 1)
@@ -199,9 +209,34 @@ class BronchoscopeRenderer:
         m = und.reshape(k.height, k.width, 2).astype(np.float32)
         return m[..., 0], m[..., 1]
 
+    def set_vertices(self, vertices: FloatArray, normals: FloatArray | None = None) -> None:
+        """Move the mesh's (V, 3) vertices, mm (same order as the mesh given; the renderer
+        must be ``deformable``): rasterization, shading and ray casting all follow.
+
+        ``normals``: (V, 3) unit vertex normals of the moved mesh, pointing out of the
+        lumen as the mesh's own do; None = computed as trimesh computes them
+        (:func:`inside_vertex_normals`, about as costly as a tenth of a frame), so a frame
+        rendered after ``set_vertices(mesh.vertices)`` is the frame rendered before.
+        """
+        if self._deformable is None:
+            raise RuntimeError("set_vertices needs BronchoscopeRenderer(..., deformable=True)")
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        pyrender = self._pyrender
+        inside = (inside_vertex_normals(v, self._inside_faces) if normals is None
+                  else -np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+        colors = np.ones((len(v), 4), dtype=np.float32)
+        colors[:, :3] = (inside + 1.0) / 2.0
+        prim = pyrender.Primitive(positions=v.astype(np.float32), indices=self._inside_faces,
+                                  color_0=colors, mode=pyrender.GLTF.TRIANGLES)
+        self._scene.remove_node(self._mesh_node)
+        self._mesh_node = self._scene.add(pyrender.Mesh([prim]))
+        self._deformable.move(v)
+
     def close(self) -> None:
         """Release the scene (the GL context is shared by the process, see _offscreen)."""
         self._scene.clear()
+        if self._deformable is not None:
+            self._deformable.close()
 
     def __enter__(self) -> BronchoscopeRenderer:
         return self
@@ -273,6 +308,35 @@ class BronchoscopeRenderer:
             rad = np.asarray(cv2.remap(rad, mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0)),
                              dtype=np.float32)
         return RenderedFrame(rgb=rgb, depth=depth, radiance=rad)
+
+
+def inside_vertex_normals(vertices: FloatArray, faces: NDArray[np.integer]) -> FloatArray:
+    """(V, 3) unit vertex normals of a mesh, as trimesh computes them: face normals
+    (right-handed in the faces' winding) summed at each vertex, weighted by the face's
+    angle there; 0 at a vertex of no face.
+
+    ``faces`` (F, 3) wound as the renderer's inverted mesh, so the normals point into
+    the lumen."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[f]  # (F, 3, 3)
+    e01, e02, e12 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], tri[:, 2] - tri[:, 1]
+    fn = np.cross(e01, e02)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+
+    def unit(x: FloatArray) -> FloatArray:
+        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
+
+    u, w, x = unit(e01), unit(e02), unit(e12)
+    angles = np.empty((len(f), 3))
+    angles[:, 0] = np.arccos(np.clip((u * w).sum(axis=1), -1.0, 1.0))
+    angles[:, 1] = np.arccos(np.clip((-u * x).sum(axis=1), -1.0, 1.0))
+    angles[:, 2] = np.pi - angles[:, 0] - angles[:, 1]
+    angles[(angles < 1e-8).any(axis=1)] = 0.0  # degenerate faces count for nothing
+    rows = f.ravel()
+    out = np.stack([np.bincount(rows, weights=(angles * fn[:, k:k + 1]).ravel(),
+                                minlength=len(v)) for k in range(3)], axis=1)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
 
 
 def auto_gain(radiance: NDArray[np.float32], target: float = 1.6,
