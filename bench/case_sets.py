@@ -15,6 +15,8 @@ OUT/maps/<source>/ (the real data is read in place, never copied).
 | held-out | seeds 201-220 | 600 | default | phantom of the seed |
 | held-out | seeds 251-255 | 400 | heavy | phantom of the seed |
 | held-out | seeds 271-275 | 300 | default | real: LIDC patients 1-5 |
+| tuning-divergence | seeds 101-102 | 600 | default | phantom, `--divergence both` |
+| held-out-divergence | seeds 201-205 | 600 | default | phantom, `--divergence both` |
 
 The held-out cases share nothing with the tuning cases: other phantoms, other
 trajectories, other real airways.
@@ -46,12 +48,21 @@ class BenchCase:
     frames: int
     degradations: str = "default"
     source: str | None = None
+    divergence: str = "none"
+    same_as: str | None = None
 
     @property
     def kind(self) -> str:
+        if self.divergence != "none":
+            return "divergence"
         if self.source is not None:
             return "real"
         return "heavy" if self.degradations == "heavy" else "default"
+
+    def settings(self) -> CaseSettings:
+        """The simulator's settings of this case."""
+        return CaseSettings(seed=self.seed, frames=self.frames, degradations=self.degradations,
+                            divergence=self.divergence)
 
 
 def _phantoms(seeds: range, frames: int, degradations: str = "default") -> list[BenchCase]:
@@ -66,13 +77,22 @@ SETS: dict[str, list[BenchCase]] = {
                  *[BenchCase(f"real-lidc-patient{i}-{270 + i}", 270 + i, 300,
                              source=f"lidc-patient{i}") for i in range(1, 6)]],
 }
-"""Set name -> its cases. Settings are chosen on ``tuning`` only."""
+SETS["tuning-divergence"] = [
+    BenchCase(f"{c.name}-both", c.seed, c.frames, divergence="both", same_as=c.name)
+    for c in SETS["tuning"][:2]]
+SETS["held-out-divergence"] = [
+    BenchCase(f"{c.name}-both", c.seed, c.frames, divergence="both", same_as=c.name)
+    for c in SETS["held-out"][:5]]
+"""Set name -> its cases. Settings are chosen on ``tuning`` (and
+``tuning-divergence``) only. A ``*-divergence`` set renders the first cases of its
+set through a body that differs from the map (``--divergence both``); each case's
+``same_as`` names the case it is compared with."""
 
 
 def set_cases(name: str) -> list[BenchCase]:
-    """The cases of set ``name`` (``tuning``, ``held-out``, or ``all`` for both)."""
+    """The cases of set ``name`` (a key of :data:`SETS`, or ``all``)."""
     if name == "all":
-        return [*SETS["tuning"], *SETS["held-out"]]
+        return [c for cases in SETS.values() for c in cases]
     if name not in SETS:
         raise SystemExit(f"unknown case set {name!r}: choose from {', '.join(SETS)} or all")
     return SETS[name]
@@ -95,13 +115,15 @@ def _matches(out: Path, settings: CaseSettings) -> bool:
     if not (info.is_file() and (out / "video.mp4").is_file()):
         return False
     got = json.loads(info.read_text()).get("settings", {})
-    return all(got.get(k) == getattr(settings, k) for k in ("seed", "frames", "degradations"))
+    got.setdefault("divergence", "none")  # written only when it is not none
+    return all(got.get(k) == getattr(settings, k)
+               for k in ("seed", "frames", "degradations", "divergence"))
 
 
 def cached_case(root: Path, case: BenchCase) -> Path:
     """The folder of ``case`` under ROOT/cases/, generated unless a matching one is there."""
     out = root / "cases" / case.name
-    settings = CaseSettings(seed=case.seed, frames=case.frames, degradations=case.degradations)
+    settings = case.settings()
     if _matches(out, settings):
         return out
     mesh = centerline = None

@@ -17,7 +17,7 @@ import numpy as np
 
 from breathvl.evaluation.bench import SEMANTIC_RATES
 
-KINDS = ("default", "heavy", "real")
+KINDS = ("default", "heavy", "real", "divergence")
 
 
 def _f(v: Any, scale: float = 1.0, digits: int = 2) -> str:
@@ -49,8 +49,8 @@ def worst_case(row: Mapping[str, Any], kinds: Mapping[str, str], kind: str = "de
 
 def _accuracy_table(report: Mapping[str, Any], kinds: Mapping[str, str]) -> list[str]:
     lines = ["| method | ATE (mm) | worst default case (mm) | rot (°) | SR-5 | SR-10 | "
-             "branch acc | default ATE | heavy ATE | real-map ATE | fps |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "branch acc | " + " | ".join(f"{k} ATE" for k in KINDS) + " | fps |",
+             "|---|---|---|---|---|---|---|" + "---|" * len(KINDS) + "---|"]
     for run, r in report["methods"].items():
         m, sd = r["mean"], r["std"]
         by_kind = kind_means(r, kinds)
@@ -124,11 +124,35 @@ def _decile_table(report: Mapping[str, Any], run: str) -> list[str]:
     return lines
 
 
+def divergence_ratios(reports: Mapping[str, Mapping[str, Any]], pairs: Mapping[str, str]
+                      ) -> dict[str, dict[str, Any]]:
+    """``method -> {"cases", "ate_mm", "ate_same_mm", "ratio"}``: each divergent case's
+    ATE against the same case's without divergence (``pairs``: divergent case ->
+    that case), mean over the pairs both of which the method tracked; ``ratio`` is
+    the ratio of the means."""
+    per_case: dict[str, dict[str, float]] = {}
+    for rep in reports.values():
+        for run, row in rep["methods"].items():
+            for case, m in row["per_case"].items():
+                if m.get("ate_trans_mm") is not None:
+                    per_case.setdefault(run, {})[case] = m["ate_trans_mm"]
+    out: dict[str, dict[str, Any]] = {}
+    for run, ates in per_case.items():
+        both = [(ates[d], ates[c]) for d, c in pairs.items() if d in ates and c in ates]
+        if not both:
+            continue
+        a, b = float(np.mean([x for x, _ in both])), float(np.mean([y for _, y in both]))
+        out[run] = {"cases": len(both), "ate_mm": a, "ate_same_mm": b,
+                    "ratio": a / b if b > 0 else None}
+    return out
+
+
 def format_summary(reports: Mapping[str, Mapping[str, Any]], kinds: Mapping[str, str],
-                   headline: str = "held-out") -> str:
-    """The bench's summary page (Markdown) from ``{set: bench.json}`` and
-    ``{case name: kind}``; the ``headline`` set comes first."""
-    order = sorted(reports, key=lambda n: n != headline)
+                   pairs: Mapping[str, str] | None = None, headline: str = "held-out") -> str:
+    """The bench's summary page (Markdown) from ``{set: bench.json}``, ``{case name:
+    kind}`` and the divergence ``pairs`` (:func:`divergence_ratios`); the
+    ``headline`` set comes first."""
+    order = sorted(reports, key=lambda n: (n != headline, n.endswith("-divergence"), n))
     lines = ["# Tracking bench: held-out and tuning sets", "",
              "Settings are chosen on the tuning set only; the held-out set is the headline.",
              ""]
@@ -143,6 +167,18 @@ def format_summary(reports: Mapping[str, Mapping[str, Any]], kinds: Mapping[str,
         lines += ["## Semantic rate", "",
                   "Each row against the same method at its own rate, mean ATE over the set.",
                   "", *rates, ""]
+    for name in [n for n in order if n.endswith("-divergence")]:
+        base = name.removesuffix("-divergence")
+        ratios = divergence_ratios({n: reports[n] for n in (name, base) if n in reports},
+                                   pairs or {})
+        if ratios:
+            lines += [f"## CT-to-body divergence, {base} set", "",
+                      "Each case rendered through a body that differs from the map "
+                      "(`--divergence both`) against the same case without.", "",
+                      "| method | cases | ATE with (mm) | ATE without (mm) | × |",
+                      "|---|---|---|---|---|",
+                      *[f"| {run} | {r['cases']} | {_f(r['ate_mm'])} | {_f(r['ate_same_mm'])} | "
+                        f"{_f(r['ratio'])} |" for run, r in ratios.items()], ""]
     for name in order:
         cal = _calibration_table(reports[name])
         if cal:

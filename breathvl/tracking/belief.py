@@ -300,6 +300,15 @@ class PlaceBelief:
         d = np.linalg.norm(self.positions - np.asarray(position, dtype=np.float64)[None], axis=1)
         return float(self.probability[d <= radius_mm].sum())
 
+    def radius_holding(self, position: FloatArray, mass: float) -> float:
+        """The smallest distance (mm) from ``position`` within which the places hold
+        ``mass`` (in (0, 1]) of the belief, at least half a place spacing."""
+        d = np.linalg.norm(self.positions - np.asarray(position, dtype=np.float64)[None], axis=1)
+        order = np.argsort(d, kind="stable")
+        held = np.cumsum(self.probability[order])
+        at = min(int(np.searchsorted(held, float(mass) * held[-1])), len(order) - 1)
+        return float(max(d[order[at]], 0.5 * self.settings.spacing))
+
     def modes(self, count: int, separation_mm: float) -> list[int]:
         """Indices of up to ``count`` places of highest belief, at least
         ``separation_mm`` apart, best first."""

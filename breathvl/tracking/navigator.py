@@ -26,6 +26,7 @@ Each part has an ablation switch in :class:`NavigatorSettings`.
 from __future__ import annotations
 
 import base64
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -153,6 +154,11 @@ class NavigatorSettings:
         motion_min_quality: a frame motion below this quality is not used.
         motion_depth_gain: the tube depth that scales the frame motion's advance
             (``SessionFrameMotion``) times this.
+        spread_mass, spread_scale: the reported ``position_spread_mm`` is
+            ``spread_scale`` times the radius around the reported position that
+            holds ``spread_mass`` of the belief (or the hypotheses' spread, when
+            larger; 0: the hypotheses' spread alone).
+        tracking_spread_mm: a reported spread above this is ``uncertain``.
         roll_belief: part 7: the roll is kept as a distribution
             (:mod:`breathvl.tracking.roll_belief`) fed by the cost of the
             predicted pose at every roll; a frame whose roll is unresolved is not
@@ -169,7 +175,7 @@ class NavigatorSettings:
     belief_weight: float = 0.02
     inject_modes: int = 2
     inject_rolls: int = 8
-    inject_rolls_found: int = 8
+    inject_rolls_found: int = 1
     inject_separation_mm: float = 6.0
     belief_places: int = 0
     place_separation_mm: float = 4.0
@@ -193,11 +199,14 @@ class NavigatorSettings:
     render_width: int = 16
     frame_motion: bool = True
     motion_rotation_weight: float = 0.05
-    motion_position_weight: float = 0.001
+    motion_position_weight: float = 0.0
     motion_position_cap_mm: float = 10.0
     motion_sigma_mm: float = 1.0
-    motion_min_quality: float = 0.3
-    motion_depth_gain: float = 1.0
+    motion_min_quality: float = 0.05
+    motion_depth_gain: float = 1.3
+    spread_mass: float = 0.9
+    spread_scale: float = 1.0
+    tracking_spread_mm: float = math.inf
     roll_belief: bool = True
     roll: RollSettings = field(default_factory=RollSettings)
     belief: BeliefSettings = field(default_factory=BeliefSettings)
@@ -525,14 +534,20 @@ class Navigator:
             self.lost = support < s.lost_below
         confidence = support * self.fit(cost)
         roll_unresolved = s.roll_belief and not self.roll.resolved
+        # the reported spread: the radius that holds spread_mass of the belief
+        # around the pose (a single hypothesis has no spread of its own)
+        reported = spread
+        if s.use_belief and s.spread_mass > 0:
+            reported = max(spread, s.spread_scale * self.belief.radius_holding(
+                pose.position, s.spread_mass))
         if self.lost:
             state = TrackingState.LOST
         elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm or \
-                roll_unresolved:
+                roll_unresolved or reported > s.tracking_spread_mm:
             state = TrackingState.UNCERTAIN
         else:
             state = TrackingState.TRACKING
-        return TrackingQuality(state, confidence, spread)
+        return TrackingQuality(state, confidence, reported)
 
     # -- checkpoints ---------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -1,5 +1,5 @@
-"""How much a frame's pose can be trusted: the tracking state, a confidence and the
-spread of the supported hypotheses.
+"""How much a frame's pose can be trusted: the tracking state, a confidence and a
+radius the true position is likely within.
 
 A navigation UI greys out a pose whose state is not ``tracking``. Methods that keep
 a single hypothesis (the paper's ``breath-vl`` and its baselines) do not estimate
@@ -32,8 +32,9 @@ class TrackingQuality:
         confidence: in [0, 1]: the probability mass the tracker gives to the
             reported pose's neighbourhood (its branch and the hypotheses within a
             few millimetres).
-        position_spread_mm: weighted RMS distance (mm) of the supported hypotheses
-            from the reported position; 0 when they all agree.
+        position_spread_mm: how far (mm) the true position can be from the
+            reported one: for the navigator the radius that holds 90 % of its place
+            belief (or the weighted RMS distance of its hypotheses, when larger).
     """
 
     state: TrackingState

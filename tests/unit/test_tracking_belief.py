@@ -336,3 +336,18 @@ def test_an_advance_past_the_carina_goes_into_both_children(small_tree: Centerli
     b.predict_advance(-6.0, 0.5)
     assert b.branch_probabilities()[small_tree.index("LMB")] == 0.0
     assert _mean_arclength(b, small_tree, "Trachea") == pytest.approx(40.0 - 2.2, abs=0.6)
+
+
+def test_the_radius_holding_a_mass_is_hand_worked(small_tree: CenterlineTree) -> None:
+    b = PlaceBelief(small_tree)
+    trachea = _on(b, small_tree, "Trachea")
+    p = np.zeros(b.size)
+    p[trachea[[5, 6, 9]]] = [0.5, 0.3, 0.2]  # 10, 12 and 18 mm down the trachea
+    b.probability = p
+    at = b.positions[trachea[5]]
+    assert b.radius_holding(at, 0.5) == 1.0  # the place itself: half a spacing
+    assert b.radius_holding(at, 0.8) == pytest.approx(2.0)
+    assert b.radius_holding(at, 0.9) == pytest.approx(8.0)
+    assert b.radius_holding(b.positions[trachea[9]], 0.2) == 1.0
+    assert b.radius_holding(b.positions[trachea[9]], 0.5) == pytest.approx(6.0)
+    assert b.radius_holding(b.positions[trachea[9]], 0.6) == pytest.approx(8.0)

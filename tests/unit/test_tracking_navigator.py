@@ -36,6 +36,10 @@ K = Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=32.0, width=64, height=64)
 DEPTH = np.ones((64, 64), dtype=np.float32)  # the fake registrar does not look at it
 MM_COST = 0.2  # the fake registrar's cost per mm from its target
 
+CLASSIC = {"roll_belief": False, "spread_mass": 0.0}
+"""Parts 1, 2 and 5 on their own: no roll belief (its candidates and its say in the
+state) and the spread of the hypotheses only (these tests pass no frame motion)."""
+
 
 def _look(position: Sequence[float] | NDArray[np.float64],
           forward: Sequence[float] | NDArray[np.float64] = (0.0, 0.0, -1.0)) -> Pose:
@@ -108,7 +112,7 @@ def test_the_reported_pose_is_the_candidate_of_lowest_cost_plus_belief_cost(
     # candidates at the belief's 6 strongest places besides the hypotheses, so that
     # their belief costs differ; the belief hears no registration, so it only
     # diffuses around A and its cost can be worked by hand
-    s = NavigatorSettings(belief_places=6, belief_from_registration=False)
+    s = NavigatorSettings(**CLASSIC, belief_places=6, belief_from_registration=False)
     nav = Navigator(small_map, K, A, s, known_start=True)
     rolled = Pose(A.rotation @ Rotation.from_rotvec([0.0, 0.0, 0.6]).as_matrix(), A.position)
     nav.hypotheses.append(Hypothesis(rolled, np.zeros(3), 0.0, np.inf))
@@ -146,7 +150,7 @@ def test_the_belief_cost_can_outweigh_a_lower_registration_cost(
     target = _look((0.0, 0.0, 26.0))  # A costs 6 mm · 0.2 = 1.2, B 4 mm · 0.2 = 0.8
     runs = {}
     for use_belief in (True, False):
-        s = NavigatorSettings(use_belief=use_belief, belief_places=0, belief_weight=1.0,
+        s = NavigatorSettings(**CLASSIC, use_belief=use_belief, belief_places=0, belief_weight=1.0,
                               velocity_gain=0.0, lumen_roll=False)
         nav = Navigator(small_map, K, A, s, known_start=True)
         nav.hypotheses = [Hypothesis(A, np.zeros(3), 0.5, np.inf),
@@ -172,7 +176,7 @@ def test_a_lost_track_is_declared_and_found_again(small_map: AirwayMap) -> None:
     # only the semantic loop, so the contradiction lasts while the costs say T
     # (and, without proposals here, nothing would bring a belief spread over the
     # tree back: relocalize_spread 0 keeps it where it was)
-    s = NavigatorSettings(belief_from_registration=False, relocalize_spread=0.0)
+    s = NavigatorSettings(**CLASSIC, belief_from_registration=False, relocalize_spread=0.0)
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _DistanceRegistrar(A)
     states = [_step(nav, reg).quality.state for _ in range(3)]
@@ -193,7 +197,7 @@ def test_a_lost_track_is_declared_and_found_again(small_map: AirwayMap) -> None:
 def test_registration_evidence_moves_the_belief_to_where_the_cost_is_low(
         small_map: AirwayMap) -> None:
     # belief_from_registration on; the belief's places costed every frame
-    nav = Navigator(small_map, K, A, NavigatorSettings(belief_places=12), known_start=True)
+    nav = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC, belief_places=12), known_start=True)
     reg = _DistanceRegistrar(A)
     _step(nav, reg)
     reg.target = T
@@ -226,7 +230,7 @@ def test_the_confidence_is_support_times_fit_and_the_state_follows_it(
     support = 0.7 * kept  # 0.7 of the belief on A's place, the rest 43 mm away
 
     def quality(cost: float, far_weight: float = 0.0) -> tuple[float, float, TrackingState]:
-        nav = Navigator(small_map, K, A, known_start=True)
+        nav = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC), known_start=True)
         far = _look((0.0, 0.0, 10.0))  # 10 mm from A
         nav.hypotheses = [Hypothesis(A, np.zeros(3), 1.0 - far_weight, cost),
                           Hypothesis(far, np.zeros(3), far_weight, cost)]
@@ -252,7 +256,7 @@ def test_the_confidence_is_support_times_fit_and_the_state_follows_it(
 
 
 def test_lost_and_found_have_hysteresis(small_map: AirwayMap) -> None:
-    s = NavigatorSettings()
+    s = NavigatorSettings(**CLASSIC)
     assert s.lost_below < 0.25 < s.found_above
     nav = Navigator(small_map, K, A, s, known_start=True)  # the held pose is A
     # a confidence between the two thresholds keeps the state it had
@@ -272,7 +276,7 @@ def test_lost_and_found_have_hysteresis(small_map: AirwayMap) -> None:
 
 def test_a_lost_navigator_re_injects_rolled_poses_at_the_belief_modes(
         small_map: AirwayMap) -> None:
-    s = NavigatorSettings(belief_places=0)
+    s = NavigatorSettings(**CLASSIC, belief_places=0)
     nav = Navigator(small_map, K, A, s)  # unknown start: lost
     reg = _DistanceRegistrar(A, to_target=False)
     _step(nav, reg)
@@ -305,7 +309,7 @@ class _SecondRefinesBetter(_DistanceRegistrar):
 
 def test_a_single_hypothesis_keeps_the_best_refinement(small_map: AirwayMap) -> None:
     target = _look((0.0, 0.0, 17.0))
-    s = NavigatorSettings(hypotheses=1, refine=2, rotation_weight=0.0, belief_places=12)
+    s = NavigatorSettings(**CLASSIC, hypotheses=1, refine=2, rotation_weight=0.0, belief_places=12)
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _SecondRefinesBetter(target, to_target=False)
     step = _step(nav, reg)
@@ -318,7 +322,7 @@ def test_a_single_hypothesis_keeps_the_best_refinement(small_map: AirwayMap) -> 
 
 
 def test_no_refinement_reports_the_best_costed_candidate(small_map: AirwayMap) -> None:
-    nav = Navigator(small_map, K, A, NavigatorSettings(refine=0), known_start=True)
+    nav = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC, refine=0), known_start=True)
     reg = _DistanceRegistrar(_look((0.0, 0.0, 15.0)), to_target=False)
     step = _step(nav, reg)
     poses, prior, costs = reg.calls[0]
