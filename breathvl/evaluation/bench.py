@@ -64,6 +64,10 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "several-hypotheses": lambda o: _navigator(o, hypotheses=3, refine=2, belief_places=12),
     "paper-cost": lambda o: _navigator(o, weights=CostWeights()),
     "lumen-roll": lambda o: _navigator(o, lumen_roll=True),
+    "no-frame-motion": lambda o: _navigator(o, frame_motion=False),
+    "no-roll-belief": lambda o: _navigator(o, roll_belief=False, inject_rolls_found=8),
+    "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
+                                            inject_rolls_found=8, spread_mass=0.0),
 }
 """``variant -> options with that part off``: ``no-context`` (the backend gets no
 motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
@@ -71,10 +75,13 @@ their own branch), ``several-hypotheses`` (part 2 with three hypotheses kept, tw
 belief's 12 strongest places costed every frame: the shipped settings keep one),
 ``paper-cost`` (part 4: the paper's FAM weights instead of the navigator's cost),
 ``lumen-roll`` (part 3, roll from the lumens, switched *on*: it is off in the
-shipped settings because it made the rotation worse)."""
+shipped settings because it made the rotation worse), ``no-frame-motion`` (part 6:
+no motion read from the frames), ``no-roll-belief`` (part 7: the roll is the
+cheapest candidate's, re-injected places at 8 rolls), ``before-issue-26`` (both,
+and the spread of the hypotheses: the navigator as it was)."""
 
-NAVIGATOR_ABLATIONS = ("no-belief", "several-hypotheses", "lumen-roll", "paper-cost",
-                       "no-context")
+NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "before-issue-26", "no-belief",
+                       "several-hypotheses", "lumen-roll", "paper-cost", "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 
 SEMANTIC_RATES: dict[str, tuple[float, float]] = {

@@ -50,8 +50,10 @@ docs/frame-motion.md has the measured comparison.
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -460,6 +462,43 @@ class FrameMotionEstimator:
         """Forget the previous frame (a cut in the video, a new session)."""
         self._rng = np.random.default_rng(self._seed)
         self._prev = None
+
+    def state(self) -> dict[str, Any]:
+        """What the next :meth:`update` depends on, JSON-ready (:meth:`restore` takes
+        it back exactly): the previous frame's tracking image (PNG, base64), its
+        corners (little-endian float32, base64) and the RANSAC's random state."""
+        prev = None
+        if self._prev is not None:
+            ok, png = cv2.imencode(".png", self._prev[0])
+            if not ok:
+                raise RuntimeError("OpenCV could not encode the tracking image as PNG")
+            prev = {"image": base64.b64encode(png.tobytes()).decode("ascii"),
+                    "corners": base64.b64encode(
+                        np.ascontiguousarray(self._prev[1], dtype="<f4").tobytes()
+                    ).decode("ascii"),
+                    "corners_shape": list(self._prev[1].shape)}
+        return {"previous": prev, "rng": self._rng.bit_generator.state}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take back what :meth:`state` returned. Raises ValueError when it is
+        malformed or its image is not this camera's size."""
+        try:
+            prev = state["previous"]
+            rng = np.random.default_rng()
+            rng.bit_generator.state = state["rng"]
+            restored = None
+            if prev is not None:
+                png = np.frombuffer(base64.b64decode(prev["image"], validate=True), np.uint8)
+                image = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+                k = self.intrinsics
+                if image is None or image.shape != (k.height, k.width):
+                    raise ValueError(f"the tracking image is not {k.width}x{k.height} px")
+                corners = np.frombuffer(base64.b64decode(prev["corners"], validate=True),
+                                        "<f4").astype(np.float32).reshape(prev["corners_shape"])
+                restored = (image, corners)
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"malformed frame motion state: {e!r}") from None
+        self._prev, self._rng = restored, rng
 
     def update(self, frame: NDArray[np.uint8],
                depth: NDArray[np.floating] | None = None) -> FrameMotion | None:

@@ -127,12 +127,24 @@ class NavigatorStrategy:
         return replace(settings, navigator=replace(settings.navigator, **changes))
 
     def state(self) -> dict[str, Any]:
-        return self.navigator.state()
+        out = self.navigator.state()
+        if self.frame_motion is not None:
+            out["frame_motion"] = self.frame_motion.estimator.state()
+        return out
 
     def restore(self, state: Any) -> None:
         if not isinstance(state, dict):
             raise InvalidCheckpoint("the checkpoint's navigator state is not an object")
         self.navigator.restore(state)
+        if self.frame_motion is not None:
+            motion = state.get("frame_motion")
+            if motion is None:  # a checkpoint from before it: the next frame has none
+                self.frame_motion.reset()
+                return
+            try:
+                self.frame_motion.estimator.restore(motion)
+            except ValueError as e:
+                raise InvalidCheckpoint(f"the checkpoint's frame motion: {e}") from None
 
     def track(self, frame: FrameInput, proposal: SemanticProposal | None) -> FrameUpdate:
         ctx = self.context

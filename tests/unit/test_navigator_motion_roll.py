@@ -17,7 +17,7 @@ from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDe
 from breathvl.registration.stage import ScoredHypotheses
 from breathvl.tracking.navigator import Navigator, NavigatorSettings
 from breathvl.tracking.quality import TrackingState
-from tests.unit.test_tracking_navigator import DEPTH, K, A, _DistanceRegistrar, _look
+from tests.unit.test_tracking_navigator import DEPTH, A, K, _DistanceRegistrar, _look
 
 FloatArray = NDArray[np.float64]
 
@@ -36,7 +36,9 @@ def _roll(angle: float) -> FloatArray:
 
 def test_the_frame_motion_predicts_a_candidate_and_anchors_the_rotation_prior(
         small_map: AirwayMap) -> None:
-    s = NavigatorSettings(roll_belief=False, belief_places=0, rotation_weight=0.0)
+    # no belief (its cost would add to the prior), no roll belief, no rotation prior
+    # from the last pose: the motion's rotation prior alone
+    s = NavigatorSettings(use_belief=False, roll_belief=False, rotation_weight=0.0)
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _DistanceRegistrar(_look((0.0, 0.0, 17.0)), to_target=False)
     motion = _Motion(_roll(0.3), 3.0, 0.5, np.array([0.0, 0.0, 3.0]))
@@ -113,8 +115,8 @@ def test_a_flipped_roll_is_unresolved_then_turned_once_the_evidence_settles(
     # the flipped pose never reads as tracking; several frames of evidence, not one,
     # turn it (the same frame reports the turned pose), and then it is resolved
     assert turned_at is not None and 2 <= turned_at <= 10
-    assert all(st != TrackingState.TRACKING for st in states[:turned_at])
-    assert states[-1] == TrackingState.TRACKING and nav.roll.resolved
+    assert all(st != TrackingState.TRACKING for st in states[:turned_at + 1])
+    assert states[turned_at + 1] == TrackingState.TRACKING and nav.roll.resolved
 
 
 def test_a_round_tube_never_resolves_the_roll(small_map: AirwayMap) -> None:
