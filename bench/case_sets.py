@@ -1,7 +1,7 @@
 """The tracking bench's two case sets: a tuning set that settings are chosen on,
 and a held-out set that no setting is ever chosen on (issue 26, part 1).
 
-    python bench/case_sets.py --out out/bench [--set tuning|held-out|all] [--list]
+    python bench/case_sets.py --out out/bench [--set NAME|all] [--only CASE,...] [--list]
 
 generates (or reuses) every case of the set under OUT/cases/<case>/. A case through a
 real map first builds the map with ``breathvl map build`` into
@@ -155,8 +155,12 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--set", default="all", help="tuning, held-out or all")
     ap.add_argument("--list", action="store_true", help="print the cases, generate nothing")
+    ap.add_argument("--only", default="", help="only these cases of the set (comma-separated)")
     args = ap.parse_args()
+    only = {c for c in args.only.split(",") if c}
     for case in set_cases(args.set):
+        if only and case.name not in only:
+            continue
         if args.list:
             print(case)
         else:

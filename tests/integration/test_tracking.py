@@ -114,7 +114,8 @@ def test_the_navigator_says_how_far_each_pose_can_be_trusted(
     # each frame's state follows docs/navigator.md, part 5, from the record's own
     # numbers: the support (confidence / fit of the record's cost) below 0.15 makes a
     # track lost, only above 0.35 is a lost one found again (a session starts lost);
-    # a found track is uncertain below a confidence of 0.5 or beyond a spread of 5 mm
+    # a found track is uncertain below a confidence of 0.5; above it, it is tracking
+    # unless its roll is unresolved (part 7, not in the record)
     lost = True
     seen = set()
     for rec in recs:
@@ -124,13 +125,16 @@ def test_the_navigator_says_how_far_each_pose_can_be_trusted(
         assert abs(support - threshold) > 1e-9, rec  # not on the edge
         lost = support < threshold
         if lost:
-            expected = "lost"
-        elif rec["confidence"] < 0.5 or rec["position_spread_mm"] > 5.0:
-            expected = "uncertain"
+            expected = {"lost"}
+        elif rec["confidence"] < 0.5:
+            expected = {"uncertain"}
         else:
-            expected = "tracking"
-        assert rec["tracking_state"] == expected, rec
-        seen.add(expected)
+            expected = {"tracking", "uncertain"}
+        assert rec["tracking_state"] in expected, rec
+        # part 8: the spread is the belief's 90 % radius, never less than half a
+        # place spacing (1 mm)
+        assert rec["position_spread_mm"] >= 1.0, rec
+        seen.add(rec["tracking_state"])
     assert seen == {"tracking", "uncertain", "lost"}  # every rule was used
     metrics = json.loads((out / "metrics.json").read_text())
     by_state = metrics["by_tracking_state"]
