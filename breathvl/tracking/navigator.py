@@ -157,7 +157,9 @@ class NavigatorSettings:
         spread_mass, spread_scale: the reported ``position_spread_mm`` is
             ``spread_scale`` times the radius around the reported position that
             holds ``spread_mass`` of the belief (or the hypotheses' spread, when
-            larger; 0: the hypotheses' spread alone).
+            larger; 0: the hypotheses' spread alone). 1.3 × the 90 % radius covered
+            the error on 84.7 % of the tuning set's frames (1.0: 77.4 %, 1.85 would
+            be needed for 90 %: the belief's tails are too thin).
         tracking_spread_mm: a reported spread above this is ``uncertain``.
         roll_belief: part 7: the roll is kept as a distribution
             (:mod:`breathvl.tracking.roll_belief`) fed by the cost of the
@@ -205,7 +207,7 @@ class NavigatorSettings:
     motion_min_quality: float = 0.05
     motion_depth_gain: float = 1.3
     spread_mass: float = 0.9
-    spread_scale: float = 1.0
+    spread_scale: float = 1.3
     tracking_spread_mm: float = math.inf
     roll_belief: bool = True
     roll: RollSettings = field(default_factory=RollSettings)

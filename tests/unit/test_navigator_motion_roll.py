@@ -132,9 +132,10 @@ def test_a_round_tube_never_resolves_the_roll(small_map: AirwayMap) -> None:
     np.testing.assert_allclose(again.roll.probability, nav.roll.probability)
 
 
-def test_the_reported_spread_is_the_belief_radius_that_holds_90_percent(
+def test_the_reported_spread_is_a_multiple_of_the_belief_radius_that_holds_90_percent(
         small_map: AirwayMap) -> None:
     nav = Navigator(small_map, K, A, known_start=True)
     q = nav.hold()
-    assert q.position_spread_mm == pytest.approx(nav.belief.radius_holding(A.position, 0.9))
-    assert 4.0 < q.position_spread_mm < 15.0  # a 4 mm start, one frame of 2.5 mm motion
+    radius = nav.belief.radius_holding(A.position, 0.9)
+    assert q.position_spread_mm == pytest.approx(nav.settings.spread_scale * radius)
+    assert 4.0 < radius < 15.0  # a 4 mm start, one frame of 2.5 mm motion
