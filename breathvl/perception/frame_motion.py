@@ -489,12 +489,15 @@ class FrameMotionEstimator:
             restored = None
             if prev is not None:
                 png = np.frombuffer(base64.b64decode(prev["image"], validate=True), np.uint8)
-                image = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+                decoded = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
                 k = self.intrinsics
-                if image is None or image.shape != (k.height, k.width):
-                    raise ValueError(f"the tracking image is not {k.width}x{k.height} px")
-                corners = np.frombuffer(base64.b64decode(prev["corners"], validate=True),
-                                        "<f4").astype(np.float32).reshape(prev["corners_shape"])
+                if decoded is None or decoded.shape != (k.height, k.width) or \
+                        decoded.dtype != np.uint8:
+                    raise ValueError(f"the tracking image is not {k.width}x{k.height} px, 8 bit")
+                image: NDArray[np.uint8] = np.asarray(decoded, dtype=np.uint8)
+                corners: NDArray[np.float32] = np.frombuffer(
+                    base64.b64decode(prev["corners"], validate=True), "<f4"
+                ).astype(np.float32).reshape(prev["corners_shape"])
                 restored = (image, corners)
         except (KeyError, TypeError) as e:
             raise ValueError(f"malformed frame motion state: {e!r}") from None

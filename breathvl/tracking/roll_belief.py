@@ -64,7 +64,7 @@ class RollBelief:
     @property
     def angles(self) -> FloatArray:
         """(bins,) the bins' rolls from the reported pose, rad (bin 0 is 0)."""
-        return np.arange(self.settings.bins) * (2 * np.pi / self.settings.bins)
+        return np.arange(self.settings.bins, dtype=np.float64) * (2 * np.pi / self.settings.bins)
 
     def rolled(self, pose: Pose) -> list[Pose]:
         """``pose`` rolled about its optical axis to every bin but 0."""
