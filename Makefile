@@ -77,6 +77,8 @@ test: lint
 bench: setup
 	$(BIN)/python bench/case_generation.py --frames 1000 --out $(OUT)/bench
 	$(BIN)/python bench/tracking.py --out $(OUT)/bench
+	$(BIN)/python bench/frame_motion.py --out $(OUT)/bench/frame-motion --cases \
+	  $(OUT)/bench/cases/seed-201,$(OUT)/bench/cases/seed-202,$(OUT)/bench/cases/seed-203,$(OUT)/bench/cases/heavy-251
 	$(BIN)/python bench/stack_throughput.py --out $(OUT)/bench
 	$(BIN)/python bench/load.py --out $(OUT)/bench
 	$(BIN)/python bench/perception.py --out $(OUT)/bench
