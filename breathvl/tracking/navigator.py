@@ -26,7 +26,6 @@ Each part has an ablation switch in :class:`NavigatorSettings`.
 from __future__ import annotations
 
 import base64
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -146,10 +145,6 @@ class NavigatorSettings:
         motion_rotation_weight: with a frame motion of quality q, the extra cost is
             ``q · motion_rotation_weight`` per rad² of rotation from the predicted
             rotation (on top of ``rotation_weight`` from the last one).
-        motion_position_weight, motion_position_cap_mm: with a frame motion of
-            quality q and a track that is not lost, the extra cost is
-            ``q · motion_position_weight · min(d, cap)²`` for a candidate ``d`` mm
-            from the predicted position (a found track does not jump).
         motion_sigma_mm: with a frame motion, the belief's per-frame motion error.
         motion_min_quality: a frame motion below this quality is not used.
         motion_depth_gain: the tube depth that scales the frame motion's advance
@@ -160,7 +155,6 @@ class NavigatorSettings:
             larger; 0: the hypotheses' spread alone). 1.3 × the 90 % radius covered
             the error on 84.7 % of the tuning set's frames (1.0: 77.4 %, 1.85 would
             be needed for 90 %: the belief's tails are too thin).
-        tracking_spread_mm: a reported spread above this is ``uncertain``.
         roll_belief: part 7: the roll is kept as a distribution
             (:mod:`breathvl.tracking.roll_belief`) fed by the cost of the
             predicted pose at every roll; a frame whose roll is unresolved is not
@@ -201,14 +195,11 @@ class NavigatorSettings:
     render_width: int = 16
     frame_motion: bool = True
     motion_rotation_weight: float = 0.05
-    motion_position_weight: float = 0.0
-    motion_position_cap_mm: float = 10.0
     motion_sigma_mm: float = 1.0
     motion_min_quality: float = 0.05
     motion_depth_gain: float = 1.3
     spread_mass: float = 0.9
     spread_scale: float = 1.3
-    tracking_spread_mm: float = math.inf
     roll_belief: bool = True
     roll: RollSettings = field(default_factory=RollSettings)
     belief: BeliefSettings = field(default_factory=BeliefSettings)
@@ -408,10 +399,6 @@ class Navigator:
             ahead = self.hypotheses[0].pose.rotation @ motion.rotation
             angles = np.array([rotation_angle(ahead, c.rotation) for c in cands])
             prior = prior + motion.quality * s.motion_rotation_weight * angles ** 2
-        if motion is not None and not self.lost and s.motion_position_weight > 0:
-            d = np.linalg.norm(positions - roll_base.position[None, :], axis=1)
-            prior = prior + motion.quality * s.motion_position_weight * np.minimum(
-                d, s.motion_position_cap_mm) ** 2
         selectable = np.array([o != -2 for o in owner])
         prior = np.where(selectable, prior, np.inf)
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
@@ -545,7 +532,7 @@ class Navigator:
         if self.lost:
             state = TrackingState.LOST
         elif confidence < s.uncertain_below or spread > s.uncertain_spread_mm or \
-                roll_unresolved or reported > s.tracking_spread_mm:
+                roll_unresolved:
             state = TrackingState.UNCERTAIN
         else:
             state = TrackingState.TRACKING
