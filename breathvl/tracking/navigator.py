@@ -61,11 +61,6 @@ class MotionEstimate(Protocol):
         ...
 
     @property
-    def advance_mm(self) -> float | None:
-        """Translation along the previous camera's optical axis, mm (None: unknown)."""
-        ...
-
-    @property
     def quality(self) -> float:
         """How far to trust it, in [0, 1]."""
         ...
@@ -318,8 +313,10 @@ class Navigator:
     def predict_belief(self, motion: MotionEstimate | None) -> None:
         """One frame of motion for the belief: moved by the frame motion's advance
         when there is one, else diffused."""
-        if motion is not None and motion.advance_mm is not None:
-            self.belief.predict_advance(motion.advance_mm, self.settings.motion_sigma_mm)
+        if motion is not None and motion.translation_mm is not None:
+            # the advance: the translation along the previous camera's optical axis
+            self.belief.predict_advance(float(motion.translation_mm[2]),
+                                        self.settings.motion_sigma_mm)
         else:
             self.belief.predict(1)
 

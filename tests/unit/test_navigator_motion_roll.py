@@ -25,7 +25,6 @@ FloatArray = NDArray[np.float64]
 @dataclass(frozen=True)
 class _Motion:
     rotation: FloatArray
-    advance_mm: float | None
     quality: float
     translation_mm: FloatArray | None
 
@@ -41,7 +40,7 @@ def test_the_frame_motion_predicts_a_candidate_and_anchors_the_rotation_prior(
     s = NavigatorSettings(use_belief=False, roll_belief=False, rotation_weight=0.0)
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _DistanceRegistrar(_look((0.0, 0.0, 17.0)), to_target=False)
-    motion = _Motion(_roll(0.3), 3.0, 0.5, np.array([0.0, 0.0, 3.0]))
+    motion = _Motion(_roll(0.3), 0.5, np.array([0.0, 0.0, 3.0]))
     nav.step(reg, DEPTH, Z_DEPTH_RESPONSE, (), None, motion=motion)
     poses, prior, _ = reg.calls[0]
     # the hypothesis where it was, then moved by the motion: 3 mm along its view
@@ -59,7 +58,7 @@ def test_the_belief_moves_by_the_measured_advance(small_map: AirwayMap) -> None:
     s = NavigatorSettings(roll_belief=False, belief_from_registration=False)
     moved = Navigator(small_map, K, A, s, known_start=True)
     held = Navigator(small_map, K, A, s, known_start=True)
-    forward = _Motion(np.eye(3), 4.0, 1.0, np.array([0.0, 0.0, 4.0]))
+    forward = _Motion(np.eye(3), 1.0, np.array([0.0, 0.0, 4.0]))
     for _ in range(3):
         moved.hold(forward)
         held.hold(None)
@@ -70,7 +69,7 @@ def test_the_belief_moves_by_the_measured_advance(small_map: AirwayMap) -> None:
     # a motion below the quality floor is no motion: the belief diffuses
     weak = Navigator(small_map, K, A, s, known_start=True)
     for _ in range(3):
-        weak.hold(_Motion(np.eye(3), 4.0, s.motion_min_quality / 2, None))
+        weak.hold(_Motion(np.eye(3), s.motion_min_quality / 2, np.array([0.0, 0.0, 4.0])))
     np.testing.assert_allclose(weak.belief.probability, held.belief.probability)
 
 
