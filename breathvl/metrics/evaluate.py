@@ -128,17 +128,21 @@ class FrameQuality:
     rot_errors_deg: NDArray[np.float64]
 
 
-def frame_quality(case: Case, result: Result) -> FrameQuality:
-    """The :class:`FrameQuality` of ``result`` on ``case`` (the bench pools it over
-    cases for :func:`errors_by_tracking_state` and :func:`spread_calibration`)."""
-    _, records = match_frames(case, result)
-    idx = evaluated_frames(case)
-    _, traj = trajectory_errors(case, result)
-    recs = [records[i] for i in idx]
+def _frame_quality(recs: Sequence[FrameEstimate | None], traj: TrajectoryMetrics
+                   ) -> FrameQuality:
     return FrameQuality([r.tracking_state if r is not None else None for r in recs],
                         [r.confidence if r is not None else None for r in recs],
                         [r.position_spread_mm if r is not None else None for r in recs],
                         traj.trans_errors_mm, traj.rot_errors_deg)
+
+
+def frame_quality(case: Case, result: Result) -> FrameQuality:
+    """The :class:`FrameQuality` of ``result`` on ``case`` (the bench pools it over
+    cases for :func:`errors_by_tracking_state` and :func:`spread_calibration`)."""
+    poses, records = match_frames(case, result)
+    idx = evaluated_frames(case)
+    traj = trajectory_metrics([case.poses_gt[i] for i in idx], [poses[i] for i in idx])
+    return _frame_quality([records[i] for i in idx], traj)
 
 
 def errors_by_tracking_state(states: Sequence[str | None],
@@ -270,13 +274,11 @@ def evaluate(case: Case, result: Result) -> dict[str, Any]:
     f1_01, c01 = landmark_f1(pairs, landmark_threshold_px(0.1, w, h))
     f1_1, c1 = landmark_f1(pairs, landmark_threshold_px(1.0, w, h))
 
-    by_state = errors_by_tracking_state(
-        [r.tracking_state if r is not None else None for r in recs], traj.trans_errors_mm,
-        traj.rot_errors_deg)
-    calibration = spread_calibration(
-        [r.position_spread_mm if r is not None else None for r in recs],
-        [r.confidence if r is not None else None for r in recs],
-        traj.trans_errors_mm, traj.rot_errors_deg)
+    quality = _frame_quality(recs, traj)
+    by_state = errors_by_tracking_state(quality.states, quality.trans_errors_mm,
+                                        quality.rot_errors_deg)
+    calibration = spread_calibration(quality.spreads_mm, quality.confidences,
+                                     quality.trans_errors_mm, quality.rot_errors_deg)
 
     return {
         "ate_trans_mm": _clean(traj.ate_trans_mm),
