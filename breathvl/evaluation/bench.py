@@ -95,9 +95,6 @@ late), a slow one (every second, a second late), and none after the first (which
 arrives 240 ms late). Without a variant a method runs at its own rate
 (``Method.semantic_interval_s``)."""
 
-SEMANTIC_RATE_ROWS = tuple(SEMANTIC_RATES)
-"""The rows ``run_bench`` adds after ``navigator`` with ``semantic_rates``."""
-
 
 def semantic_rate_options(opts: TrackOptions, variant: str, fps: float) -> TrackOptions:
     """``opts`` with the replay schedule of :data:`SEMANTIC_RATES` ``[variant]`` at
@@ -192,7 +189,7 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
             ``semantic-only`` and the :data:`NAVIGATOR_ABLATIONS` follow
             ``navigator``.
         options: common tracking options (the method is replaced per run).
-        semantic_rates: add the :data:`SEMANTIC_RATE_ROWS` after ``navigator``
+        semantic_rates: add a row per :data:`SEMANTIC_RATES` after ``navigator``
             (``method/semantic-1s`` in ``methods`` runs any method at that rate).
         jobs: rows tracked in parallel processes (the timings and ``fps`` of rows
             that ran side by side share the machine's cores: measure speed with 1).
@@ -208,7 +205,7 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
                        if f"navigator/{a}" not in runs]
     if semantic_rates and "navigator" in runs:
         at = runs.index("navigator") + 1
-        runs[at:at] = [f"navigator/{a}" for a in SEMANTIC_RATE_ROWS
+        runs[at:at] = [f"navigator/{a}" for a in SEMANTIC_RATES
                        if f"navigator/{a}" not in runs]
     for run in runs:
         _, _, variant = run.partition("/")
