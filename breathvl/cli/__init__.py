@@ -7,7 +7,7 @@ exit code 141 (128 + SIGPIPE, what a shell reports for a command a closed pipe
 stopped).
 The parser of each command group is in its own module (:mod:`.sim`, :mod:`.maps`,
 :mod:`.evaluation`, :mod:`.tracking`, :mod:`.vqa`, :mod:`.perception`,
-:mod:`.camera`, :mod:`.models`); ``python -m breathvl.cli`` runs :func:`main`.
+:mod:`.camera`, :mod:`.models`, :mod:`.vlm`); ``python -m breathvl.cli`` runs :func:`main`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,17 @@ import sys
 from collections.abc import Sequence
 
 from breathvl import __version__
-from breathvl.cli import camera, evaluation, maps, models, perception, sim, tracking, vqa
+from breathvl.cli import (
+    camera,
+    evaluation,
+    maps,
+    models,
+    perception,
+    sim,
+    tracking,
+    vlm,
+    vqa,
+)
 from breathvl.errors import BreathVLError
 
 
@@ -31,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"breathvl {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (sim, maps, evaluation, tracking, vqa, perception, camera, models):
+    for group in (sim, maps, evaluation, tracking, vqa, vlm, perception, camera, models):
         group.add_commands(sub)
     return parser
 

@@ -39,6 +39,8 @@ class CaseSpec:
         source: a real source of :func:`map_build_arguments`, None = a phantom.
         scope: ``renderer`` (frames as rendered) or ``varied`` (a per-case scope look,
             ``breathvl sim case --scope varied``).
+        depth: write the ground-truth depth maps (``depth.npz``; the perception models
+            train on them, the VLM does not need them).
     """
 
     name: str
@@ -48,6 +50,7 @@ class CaseSpec:
     degradations: str
     source: str | None = None
     scope: str = "renderer"
+    depth: bool = True
 
     def __post_init__(self) -> None:
         check_scope(self.scope)
@@ -122,11 +125,13 @@ def real_map(source: str, maps_dir: Path) -> Path:
 
 
 def _marker(spec: CaseSpec) -> str:
-    """What ``training-spec.json`` holds: the spec, without the default scope (so
-    that cases generated before the setting existed are reused)."""
+    """What ``training-spec.json`` holds: the spec, without the default scope and
+    depth (so that cases generated before those settings existed are reused)."""
     d = asdict(spec)
     if d["scope"] == "renderer":
         del d["scope"]
+    if d["depth"]:
+        del d["depth"]
     return json.dumps(d, sort_keys=True)
 
 
@@ -135,11 +140,13 @@ def generate(spec: CaseSpec, cases_dir: Path, maps_dir: Path) -> Path:
     out = cases_dir / spec.name
     marker = out / "training-spec.json"
     want = _marker(spec)
-    if marker.is_file() and marker.read_text() == want and (out / "depth.npz").is_file():
+    if (marker.is_file() and marker.read_text() == want
+            and (not spec.depth or (out / "depth.npz").is_file())):
         return out
     cmd = [*_breathvl(), "sim", "case", "--seed", str(spec.seed), "--frames", str(spec.frames),
-           "--fps", str(spec.fps), "--degradations", spec.degradations, "--depth",
-           "--out", str(out)]
+           "--fps", str(spec.fps), "--degradations", spec.degradations, "--out", str(out)]
+    if spec.depth:
+        cmd.append("--depth")
     if spec.scope != "renderer":
         cmd += ["--scope", spec.scope]
     if spec.source is not None:

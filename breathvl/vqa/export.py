@@ -20,7 +20,8 @@ fine-tuning scripts (single-image data)::
      "conversations": [{"from": "system", "value": "<prompt system text>"},
                        {"from": "human", "value": "<image>\\n<prompt user text>"},
                        {"from": "gpt", "value": "<Answer JSON>"}],
-     "case": "<case>", "frame": i, "motion_context": ["Trachea", "RMB"]}
+     "case": "<case>", "frame": i, "motion_context": ["Trachea", "RMB"],
+     "degradations": ["motion_blur"]}
 
 The texts are the ``openai`` backend's own (:mod:`breathvl.semantic.prompts`, the
 same prompt file and the patient's branch names in tree order), so a model is served
@@ -30,8 +31,10 @@ the prompt it was trained on: the system text as a leading ``system`` turn (Inte
 of the labels (coordinates to 0.1 px of the model image, depth to 0.001).
 
 ``root`` in the meta files is the absolute path of ``OUT`` (InternVL joins it with
-``image``); ``annotation`` is absolute too. The extra keys ``case``, ``frame`` and
-``motion_context`` are ignored by InternVL's loader and let a record be traced back.
+``image``); ``annotation`` is absolute too. The extra keys ``case``, ``frame``,
+``motion_context`` and ``degradations`` (the frame's simulated degradations, as in
+labels.jsonl) are ignored by InternVL's loader and let a record be traced back (and
+a trainer re-render the prompt or the description: :mod:`breathvl.vlm.records`).
 
 The split is by case, never by frame: frames of one procedure are too alike for a
 frame split to measure anything. It is deterministic: the case names (folder names,
@@ -174,6 +177,7 @@ def record(case_name: str, frame: LabelledFrame, turns: list[dict[str, str]],
         "conversations": turns,
         "case": case_name, "frame": frame.index,
         "motion_context": list(frame.context.branches),
+        "degradations": list(frame.label.degradations),
     }
 
 

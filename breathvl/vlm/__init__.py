@@ -1,0 +1,1 @@
+"""The semantic module as a vision-language model trained here."""

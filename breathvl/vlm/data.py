@@ -1,0 +1,141 @@
+"""Samples as model inputs: token ids, labels and images through the model's own
+processor, and the batches of a training step.
+
+Each sample is encoded the way ``transformers serve`` encodes the backend's request:
+the processor's chat template over :meth:`~breathvl.vlm.records.VqaSample.messages`
+with the generation prompt, the image through the processor, then the answer and the
+end-of-sequence token. Only the answer and that token are learned (the prompt's
+labels are -100). Every sample is encoded twice, with its motion context and
+without (:func:`~breathvl.vlm.records.without_context`); a batch takes the second
+for a ``no_context_fraction`` of its samples, so one model answers both ways.
+
+:func:`photometric_jitter` changes brightness and colour balance of a batch's
+images on the fly (the case-level scope looks of :mod:`breathvl.vlm.plan` do the
+rest).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from breathvl.vlm.records import InvalidRecords, VqaSample, without_context
+
+IGNORE = -100
+"""The label of a token that is not learned."""
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """One sample, encoded.
+
+    Attributes:
+        with_context, without_context: (input_ids, labels), 1-D int64 tensors each.
+        images: the processor's image tensors of the sample (``pixel_values`` and
+            whatever else the processor returns for images), float16 where float.
+        prompt_length: tokens before the answer, with the context.
+    """
+
+    with_context: tuple[Any, Any]
+    without_context: tuple[Any, Any]
+    images: dict[str, Any]
+    prompt_length: int
+
+
+def prompt_text(processor: Any, sample: VqaSample) -> str:
+    """The prompt as the server renders it (chat template, generation prompt)."""
+    return str(processor.apply_chat_template(sample.messages(), add_generation_prompt=True,
+                                             tokenize=False))
+
+
+def load_image(sample: VqaSample) -> Any:
+    from PIL import Image
+
+    with Image.open(sample.image) as im:
+        return im.convert("RGB")
+
+
+def _ids(processor: Any, sample: VqaSample, image: Any) -> tuple[Any, Any, dict[str, Any], int]:
+    import torch
+
+    prompt = prompt_text(processor, sample)
+    eos = processor.tokenizer.eos_token
+    enc = processor(text=[prompt + sample.answer + eos], images=[image],
+                    add_special_tokens=False, return_tensors="pt")
+    head = processor(text=[prompt], images=[image], add_special_tokens=False,
+                     return_tensors="pt")["input_ids"]
+    ids = enc["input_ids"][0].to(torch.int64)
+    n = int(head.shape[1])
+    if not bool((ids[:n] == head[0]).all()):
+        raise InvalidRecords(f"record {sample.id}: the prompt's tokens change when the answer "
+                             "follows (the tokenizer merges across the assistant marker)")
+    labels = ids.clone()
+    labels[:n] = IGNORE
+    images = {k: v for k, v in enc.items() if k not in ("input_ids", "attention_mask")}
+    return ids, labels, images, n
+
+
+def encode(processor: Any, sample: VqaSample) -> Encoded:
+    """:class:`Encoded` of ``sample`` (both context modes)."""
+    import torch
+
+    image = load_image(sample)
+    ids, labels, images, n = _ids(processor, sample, image)
+    ids0, labels0, _, _ = _ids(processor, without_context(sample), image)
+    images = {k: (v.to(torch.float16) if v.is_floating_point() else v)
+              for k, v in images.items()}
+    return Encoded((ids, labels), (ids0, labels0), images, n)
+
+
+def collate(items: Sequence[tuple[Any, Any, dict[str, Any]]], pad_id: int) -> dict[str, Any]:
+    """A batch: ids and labels right-padded (``pad_id``, IGNORE), the attention mask,
+    and the image tensors concatenated along their first axis (float32)."""
+    import torch
+
+    width = max(int(ids.shape[0]) for ids, _, _ in items)
+    n = len(items)
+    input_ids = torch.full((n, width), pad_id, dtype=torch.int64)
+    labels = torch.full((n, width), IGNORE, dtype=torch.int64)
+    mask = torch.zeros((n, width), dtype=torch.int64)
+    for i, (ids, lab, _) in enumerate(items):
+        k = int(ids.shape[0])
+        input_ids[i, :k], labels[i, :k], mask[i, :k] = ids, lab, 1
+    batch: dict[str, Any] = {"input_ids": input_ids, "labels": labels, "attention_mask": mask}
+    for key in items[0][2]:
+        parts = [img[key] for _, _, img in items]
+        batch[key] = torch.cat([p.float() if p.is_floating_point() else p for p in parts])
+    return batch
+
+
+def pick(data: Sequence[Encoded], index: Sequence[int], rng: np.random.Generator,
+         no_context_fraction: float) -> list[tuple[Any, Any, dict[str, Any]]]:
+    """The batch items of samples ``index``: each without its context with
+    probability ``no_context_fraction``."""
+    if not 0.0 <= no_context_fraction <= 1.0:
+        raise ValueError(f"no_context_fraction must be in [0, 1], got {no_context_fraction}")
+    drop = rng.random(len(index)) < no_context_fraction
+    out = []
+    for i, d in zip(index, drop, strict=True):
+        ids, lab = data[i].without_context if d else data[i].with_context
+        out.append((ids, lab, data[i].images))
+    return out
+
+
+def photometric_jitter(pixel_values: Any, rng: np.random.Generator, mean: Sequence[float],
+                       std: Sequence[float], gain: float = 0.25, channel: float = 0.08) -> Any:
+    """(N, 3, H, W) normalized images with a random brightness gain (1 ± ``gain``,
+    log-uniform) and per-channel gains (1 ± ``channel``) each, clipped to the valid
+    range; ``mean``, ``std``: the processor's normalization."""
+    import torch
+
+    n = pixel_values.shape[0]
+    m = torch.tensor(mean, dtype=pixel_values.dtype).view(1, 3, 1, 1)
+    s = torch.tensor(std, dtype=pixel_values.dtype).view(1, 3, 1, 1)
+    g = np.exp(rng.uniform(np.log(1 - gain), np.log(1 + gain), (n, 1)))
+    c = rng.uniform(1 - channel, 1 + channel, (n, 3))
+    f = torch.tensor(g * c, dtype=pixel_values.dtype).view(n, 3, 1, 1)
+    rgb = (pixel_values * s + m) * f
+    return (rgb.clamp(0.0, 1.0) - m) / s
