@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 # module fixtures, a stack or a redis-server, are started once); 0 = in this process
 TEST_WORKERS ?= 2
 
-.PHONY: setup demo up down status protos dist test lint unit bench models clean help
+.PHONY: setup demo up down status protos dist test lint unit bench models vlm clean help
 
 help:
 	@echo "make setup   - Debian packages + .venv with pinned Python packages (idempotent)"
@@ -26,6 +26,10 @@ help:
 	@echo "make models  - retrain the shipped perception models from scratch (cases, torch"
 	@echo "               training, ONNX export + cards, held-out evaluation) -> $(OUT)/models,"
 	@echo "               copied into breathvl/perception/models"
+	@echo "make vlm     - retrain the shipped vision-language model from scratch (phantoms,"
+	@echo "               VQA export, training on CPU, served by transformers serve and"
+	@echo "               measured with breathvl vqa eval beside the atlas, model card)"
+	@echo "               -> $(OUT)/vlm, copied into breathvl/vlm/model (about an hour)"
 	@echo "make bench   - timed measurements, printed, not asserted: case generation speed;"
 	@echo "               every tracking method on five cached phantom cases; the Track"
 	@echo "               stream's frame rate against the library's; concurrent live"
@@ -87,6 +91,10 @@ bench: setup
 
 models: setup
 	$(BIN)/breathvl models train --out $(OUT)/models --ship breathvl/perception/models
+
+# two torch threads: the machine's two cores (docs/vlm-model-card.md)
+vlm: setup
+	$(BIN)/breathvl vlm build --out $(OUT)/vlm --ship breathvl/vlm/model --threads 2
 
 clean:
 	rm -rf $(OUT) dist .pytest_cache .mypy_cache .ruff_cache

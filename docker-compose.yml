@@ -15,6 +15,11 @@
 #     docker-compose --profile vlm-gpu up -d      # + vllm (the hospital's BREA-VL checkpoint,
 #                                                 # mounted read-only, on a GPU) and
 #                                                 # vlm-openai (the vlm service, backend openai)
+#   BREATHVL_VLM_HOST=vlm-served docker-compose --profile vlm-cpu up -d --build
+#                                                 # + vlm-engine (the shipped VLM served by
+#                                                 # `breathvl vlm serve`, transformers serve on
+#                                                 # CPU; image breathvl-vlm:0.1.0) and
+#                                                 # vlm-served (the vlm service, backend openai)
 #
 # Networks: `internal` (internal: true, no way in or out) holds redis and every
 # service; only the gateway also joins `public`, the one network with published
@@ -255,6 +260,56 @@ services:
       redis:
         condition: service_healthy
       vllm:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "python", "-m", "services.common.healthcheck", "50054"]
+
+  # -- profile vlm-cpu: the shipped VLM on CPU, and the vlm service asking it ---------
+  # `breathvl vlm serve` runs the existing engine `transformers serve` on the model
+  # shipped in the package (make vlm), on CPU; its model id is the shipped card's name
+  # and version. Point the gateway at vlm-served with BREATHVL_VLM_HOST=vlm-served.
+  vlm-engine:
+    <<: *service
+    image: breathvl-vlm:0.1.0
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+      args:
+        VLM: "1"
+    profiles: [vlm-cpu]
+    depends_on: {}
+    secrets: []
+    command: ["breathvl", "vlm", "serve", "--host", "0.0.0.0", "--port", "8000",
+              "--threads", "${BREATHVL_VLM_ENGINE_THREADS:-2}"]
+    environment:
+      HF_HUB_OFFLINE: "1"
+      HOME: /tmp
+      TMPDIR: /tmp
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4)"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 120s
+
+  vlm-served:
+    <<: *service
+    profiles: [vlm-cpu]
+    command: ["python", "-m", "services.vlm"]
+    environment:
+      <<: *env
+      BREATHVL_VLM_PORT: "50054"
+      BREATHVL_SEMANTIC_BACKEND: openai
+      BREATHVL_VLM_BASE_URL: http://vlm-engine:8000/v1
+      # the first line of `breathvl vlm serve`: the shipped card's name-version
+      BREATHVL_VLM_MODEL: ${BREATHVL_VLM_SERVED_MODEL:-breathvl-vlm-1.0.0}
+      BREATHVL_VLM_TIMEOUT_S: ${BREATHVL_VLM_TIMEOUT_S:-5}
+    depends_on:
+      redis:
+        condition: service_healthy
+      vlm-engine:
         condition: service_healthy
     healthcheck:
       <<: *healthcheck

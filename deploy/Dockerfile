@@ -16,9 +16,13 @@
 # Build args:
 #   ONNX_GPU=1  replace onnxruntime by onnxruntime-gpu (CUDA 12 + cuDNN from PyPI) for
 #               the `gpu` compose profile (image breathvl:0.1.0-gpu).
+#   VLM=1       add the `vlm` extra (torch CPU, transformers and its `serve` engine) for
+#               the `vlm-cpu` compose profile and the cpu-vlm Kubernetes overlay (image
+#               breathvl-vlm:0.1.0): `breathvl vlm serve` on the shipped model.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS builder
+ARG VLM=0
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -31,20 +35,25 @@ COPY clients/python ./clients/python
 # without theirs (pyrender pins a PyOpenGL that breaks OSMesa; its other
 # dependencies are pinned in pyproject.toml, as `make setup` does). The client's
 # wheel names breathvl-wire==0.1.0, not this image's folder (clients/python/setup.py).
-RUN pip wheel --wheel-dir /wheels ./protos/python ".[services]" \
+# With VLM=1 also the vlm extra, torch from PyTorch's CPU index (PyPI's wheel bundles CUDA).
+RUN extras="services"; if [ "$VLM" = "1" ]; then extras="services,vlm"; fi \
+ && pip wheel --wheel-dir /wheels --extra-index-url https://download.pytorch.org/whl/cpu \
+        ./protos/python ".[$extras]" \
  && BREATHVL_WIRE_REQUIREMENT=breathvl-wire==0.1.0 \
     pip wheel --wheel-dir /wheels --no-deps ./clients/python "pyrender==0.1.45"
 
 
 FROM ${PYTHON_IMAGE} AS runtime
 ARG ONNX_GPU=0
+ARG VLM=0
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN apt-get update \
  && apt-get install -y --no-install-recommends \
         libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libgomp1 \
  && rm -rf /var/lib/apt/lists/*
 COPY --from=builder /wheels /tmp/wheels
-RUN pip install --no-index --find-links /tmp/wheels "breathvl[services]" breathvl-client \
+RUN extras="services"; if [ "$VLM" = "1" ]; then extras="services,vlm"; fi \
+ && pip install --no-index --find-links /tmp/wheels "breathvl[$extras]" breathvl-client \
  && pip install --no-index --no-deps --find-links /tmp/wheels pyrender \
  && if [ "$ONNX_GPU" = "1" ]; then \
         pip uninstall -y onnxruntime \
@@ -67,6 +76,6 @@ ENV PYOPENGL_PLATFORM=egl \
     BREATHVL_DATA_DIR=/data
 WORKDIR /home/breathvl
 USER 10001:10001
-EXPOSE 50051 8080 50052 50053 50054
+EXPOSE 50051 8080 50052 50053 50054 8000
 # health checks are per service, in docker-compose.yml
 CMD ["python", "-m", "services.gateway"]

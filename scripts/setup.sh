@@ -73,8 +73,10 @@ python_packages() {
   # the wire package (protos/python: the gRPC stubs and their conversions), which the
   # library, the services and the client depend on; it is on no index, so first
   .venv/bin/python -m pip install -q -e protos/python
-  # the train extra (torch, CPU) too: the tests train and export a tiny model
-  .venv/bin/python -m pip install -q -e ".[dev,train,services]"
+  # the train extra (torch, CPU) too: the tests train and export a tiny model; and
+  # the vlm extra (transformers, its `serve` engine): the tests train a tiny VLM and
+  # serve the shipped one
+  .venv/bin/python -m pip install -q -e ".[dev,train,services,vlm]"
   # pyrender pins PyOpenGL 3.1.0, which breaks OSMesa; its other dependencies are in
   # pyproject.toml, so install it alone.
   .venv/bin/python -m pip install -q --no-deps "pyrender==0.1.45"

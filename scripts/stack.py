@@ -33,6 +33,17 @@ sending SIGTERM to its process group, then SIGKILL after ``--grace`` s (default
 15), and removes the pid files. A pid file whose process is gone (or whose pid now
 belongs to another program) is removed without signalling anything.
 
+**The served VLM** (``BREATHVL_STACK_VLM=served``; default ``atlas``, the embedded
+backend): ``up`` first starts one more process, ``vlm-engine``: ``python -m
+breathvl.cli vlm serve`` (``transformers serve`` on CPU; the ``vlm`` extra, which
+``make setup`` installs) on ``127.0.0.1:$BREATHVL_STACK_VLM_ENGINE_PORT`` (default
+8000) with the shipped model, or the model folder ``$BREATHVL_STACK_VLM_MODEL_DIR``;
+it waits for the engine's line ``serving MODEL_ID at URL`` in its log, and starts
+the vlm service with the ``openai`` backend pointed at it
+(``BREATHVL_SEMANTIC_BACKEND=openai``, ``BREATHVL_VLM_BASE_URL=URL``,
+``BREATHVL_VLM_MODEL=MODEL_ID``). ``down`` stops it with the rest; ``status`` lists it.
+``BREATHVL_STACK_VLM_THREADS`` sets the engine's CPU threads.
+
 Ports (the services' own variables, defaults as theirs): ``BREATHVL_GRPC_PORT``
 50051 and ``BREATHVL_REST_PORT`` 8080 (gateway), ``BREATHVL_PERCEPTION_PORT``
 50052, ``BREATHVL_REGISTRATION_PORT`` 50053, ``BREATHVL_VLM_PORT`` 50054;
@@ -46,6 +57,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import secrets
 import signal
 import socket
@@ -62,6 +74,12 @@ if str(REPO) not in sys.path:  # services.common.healthcheck, for the readiness 
     sys.path.insert(0, str(REPO))
 SERVICES = ("perception", "registration", "vlm", "gateway", "worker")
 ALL = ("redis", *SERVICES)
+ENGINE = "vlm-engine"
+"""The optional process of ``BREATHVL_STACK_VLM=served`` (see the module docstring)."""
+KNOWN = (*ALL, ENGINE)
+"""Every process a stack may have (pid files)."""
+VLM_MODES = ("atlas", "served")
+_SERVING = re.compile(r"^serving (\S+) at (http://\S+/v1)$", re.MULTILINE)
 NOT_RUNNING = 3
 """``status``'s exit code when nothing of the stack runs (see the module docstring)."""
 PORT_DEFAULTS = {"BREATHVL_GRPC_PORT": 50051, "BREATHVL_REST_PORT": 8080,
@@ -93,7 +111,27 @@ class Layout:
                 ports[var] = int(raw)
             except ValueError:
                 raise StackError(f"{var}={raw!r} is not a port number") from None
+        vlm = env.get("BREATHVL_STACK_VLM", "") or "atlas"
+        if vlm not in VLM_MODES:
+            raise StackError(f"BREATHVL_STACK_VLM={vlm!r}: choose atlas (the embedded "
+                             "backend, the default) or served (the shipped VLM behind "
+                             "`breathvl vlm serve`)")
+        raw = env.get("BREATHVL_STACK_VLM_ENGINE_PORT", "") or "8000"
+        try:
+            ports["BREATHVL_STACK_VLM_ENGINE_PORT"] = int(raw)
+        except ValueError:
+            raise StackError(f"BREATHVL_STACK_VLM_ENGINE_PORT={raw!r} is not a port "
+                             "number") from None
         return Layout(out, ports, env.get("BREATHVL_BIND") or "127.0.0.1", env)
+
+    @property
+    def served_vlm(self) -> bool:
+        """Whether ``up`` starts the VLM engine (``BREATHVL_STACK_VLM=served``)."""
+        return (self.env_in.get("BREATHVL_STACK_VLM", "") or "atlas") == "served"
+
+    def expected(self) -> tuple[str, ...]:
+        """The processes ``up`` starts, in order."""
+        return ("redis", ENGINE, *SERVICES) if self.served_vlm else ALL
 
     @property
     def run(self) -> Path:
@@ -138,9 +176,23 @@ class Layout:
                "gateway": "BREATHVL_GRPC_PORT"}[name]
         return f"{self.host}:{self.port(var)}"
 
+    def engine_argv(self, python: str) -> list[str]:
+        """``breathvl vlm serve`` as the ``vlm-engine`` process runs it."""
+        argv = [python, "-m", "breathvl.cli", "vlm", "serve", "--host", "127.0.0.1",
+                "--port", str(self.port("BREATHVL_STACK_VLM_ENGINE_PORT"))]
+        if self.env_in.get("BREATHVL_STACK_VLM_MODEL_DIR"):
+            argv += ["--model", self.env_in["BREATHVL_STACK_VLM_MODEL_DIR"]]
+        if self.env_in.get("BREATHVL_STACK_VLM_THREADS"):
+            argv += ["--threads", self.env_in["BREATHVL_STACK_VLM_THREADS"]]
+        return argv
+
     def where(self, name: str) -> str:
         if name == "redis":
             return self.redis_url
+        if name == ENGINE:
+            served = engine_serving(self)
+            return (f"{served[1]} (model {served[0]})" if served is not None else
+                    f"http://127.0.0.1:{self.port('BREATHVL_STACK_VLM_ENGINE_PORT')}/v1")
         if name == "gateway":
             return f"gRPC {self.grpc_target('gateway')}, REST {self.rest_url} (/docs)"
         if name == "worker":
@@ -177,7 +229,9 @@ class Layout:
 
     def listening_ports(self) -> dict[str, int]:
         """What must be free before ``up``: name -> port."""
-        return {"redis": self.port("BREATHVL_STACK_REDIS_PORT"),
+        engine = ({"vlm engine": self.port("BREATHVL_STACK_VLM_ENGINE_PORT")}
+                  if self.served_vlm else {})
+        return {**engine, "redis": self.port("BREATHVL_STACK_REDIS_PORT"),
                 "perception": self.port("BREATHVL_PERCEPTION_PORT"),
                 "registration": self.port("BREATHVL_REGISTRATION_PORT"),
                 "vlm": self.port("BREATHVL_VLM_PORT"),
@@ -253,7 +307,20 @@ def command_matches(name: str, cmdline: list[str]) -> bool:
     """Whether ``cmdline`` is the process ``up`` started as ``name``."""
     if name == "redis":
         return bool(cmdline) and "redis-server" in cmdline[0]
+    if name == ENGINE:
+        return cmdline[1:6] == ["-m", "breathvl.cli", "vlm", "serve", "--host"]
     return f"services.{name}" in cmdline
+
+
+def engine_serving(layout: Layout) -> tuple[str, str] | None:
+    """(model id, base URL) from the ``serving MODEL_ID at URL`` line that the
+    engine wrote into its log since the last ``up``; None before it is ready."""
+    try:
+        text = (layout.logs / f"{ENGINE}.log").read_text(errors="replace")
+    except OSError:
+        return None
+    found = _SERVING.findall(text.rsplit("--- stack up ", 1)[-1])
+    return (str(found[-1][0]), str(found[-1][1])) if found else None
 
 
 @dataclass(frozen=True)
@@ -292,7 +359,7 @@ class PidFile:
 
 def pid_files(layout: Layout) -> dict[str, PidFile | None]:
     """Every name -> its pid file (None when absent or unreadable)."""
-    return {n: PidFile.read(n, layout.pids / f"{n}.pid") for n in ALL}
+    return {n: PidFile.read(n, layout.pids / f"{n}.pid") for n in KNOWN}
 
 
 def signal_group(pid: int, sig: int) -> None:
@@ -406,6 +473,8 @@ def check(name: str, layout: Layout) -> str:
     if name == "gateway":
         status, body = readyz(layout)
         return "ok" if status == 200 else f"/readyz: {status or ''} {body}".strip()
+    if name == ENGINE:
+        return "ok" if engine_serving(layout) is not None else "not serving yet"
     return grpc_serving(layout.grpc_target(name), layout)
 
 
@@ -413,13 +482,16 @@ def check(name: str, layout: Layout) -> str:
 def cmd_up(layout: Layout, timeout: float, say: Callable[[str], None]) -> int:
     files = pid_files(layout)
     running = [n for n, f in files.items() if f is not None and f.owned()]
-    if running and len(running) == len(ALL):
+    expected = layout.expected()
+    if running and set(running) == set(expected):
         say(f"already up ({layout.run}); nothing done")
         return cmd_status(layout, say)
     if running:
-        missing = [n for n in ALL if n not in running]
-        raise StackError(f"partly up: {', '.join(running)} running, {', '.join(missing)} "
-                         "not; run `make down` (scripts/stack.py down) first")
+        missing = [n for n in expected if n not in running]
+        raise StackError(f"partly up: {', '.join(running)} running, "
+                         f"{', '.join(missing) or 'nothing else'} not"
+                         f"{'' if missing else ' expected'}; run `make down` "
+                         "(scripts/stack.py down) first")
     for f in files.values():  # stale pid files of a stack that died
         if f is not None:
             f.path.unlink(missing_ok=True)
@@ -453,9 +525,18 @@ def cmd_up(layout: Layout, timeout: float, say: Callable[[str], None]) -> int:
         wait_ready(["redis"], procs, layout, time.monotonic() + 15)
         python = service_python()
         env = layout.service_env()
+        vlm_env: dict[str, str] = {}
+        if layout.served_vlm:
+            launch(ENGINE, layout.engine_argv(python), dict(env))
+            wait_ready([ENGINE], procs, layout, time.monotonic() + timeout)
+            served = engine_serving(layout)
+            assert served is not None  # wait_ready saw it
+            vlm_env = {"BREATHVL_SEMANTIC_BACKEND": "openai",
+                       "BREATHVL_VLM_MODEL": served[0], "BREATHVL_VLM_BASE_URL": served[1]}
         for name in SERVICES:
             launch(name, [python, "-m", f"services.{name}"],
-                   dict(env, BREATHVL_METRICS_PORT=layout.metrics_port(name)))
+                   dict(env, BREATHVL_METRICS_PORT=layout.metrics_port(name),
+                        **(vlm_env if name == "vlm" else {})))
         wait_ready(list(SERVICES), procs, layout, time.monotonic() + timeout)
     except BaseException:
         stop_processes(started, 5.0, lambda m: None)
@@ -499,9 +580,9 @@ def wait_ready(names: list[str], procs: Mapping[str, subprocess.Popen[bytes]], l
 
 
 def cmd_down(layout: Layout, grace: float, say: Callable[[str], None]) -> int:
-    files = [f for n in reversed(ALL) if (f := pid_files(layout)[n]) is not None]
+    files = [f for n in reversed(KNOWN) if (f := pid_files(layout)[n]) is not None]
     for stray in layout.pids.glob("*.pid") if layout.pids.is_dir() else []:
-        if stray.stem not in ALL:
+        if stray.stem not in KNOWN:
             stray.unlink()
     if not files:
         say(f"not running ({layout.run})")
@@ -519,7 +600,8 @@ def cmd_status(layout: Layout, say: Callable[[str], None]) -> int:
                if stale else ""))
         return NOT_RUNNING
     healthy = True
-    for name in ALL:
+    shown = (*ALL[:1], ENGINE, *ALL[1:]) if files[ENGINE] is not None else ALL
+    for name in shown:
         f = files[name]
         if f is None:
             state, healthy = "not running", False
@@ -582,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             files = pid_files(layout)
             processes = {n: (f.pid if f is not None and f.owned() else None)
-                         for n, f in files.items()}
+                         for n, f in files.items() if n != ENGINE or f is not None}
             status = readyz(layout)[0] if any(processes.values()) else None
             print(json.dumps({"processes": processes, "readyz": status}, indent=2))
             if not any(processes.values()):

@@ -36,8 +36,14 @@ import numpy as np
 from breathvl import __version__
 from breathvl.errors import BreathVLError
 from breathvl.semantic.answer import Answer
+from breathvl.vlm.architecture import (
+    SMALL,
+    ModelSpec,
+    build_model,
+    build_processor,
+    parameter_count,
+)
 from breathvl.vlm.data import Encoded, collate, encode, photometric_jitter, pick, prompt_text
-from breathvl.vlm.architecture import SMALL, ModelSpec, build_model, build_processor, parameter_count
 from breathvl.vlm.records import VqaSample, read_export, without_context
 from breathvl.vlm.tokenizer import DEFAULT_VOCAB_SIZE, train_tokenizer, wrap_tokenizer
 

@@ -90,6 +90,30 @@ def check_ready(settings: GatewaySettings, timeout: float = READY_TIMEOUT_S,
         return {name: f.result() for name, f in futures.items()}
 
 
+def describe_semantic(target: str, timeout: float = READY_TIMEOUT_S, tls: bool = False,
+                      ca: Path | None = None) -> dict[str, str]:
+    """Which semantic backend the vlm service at ``target`` runs: ``{"backend"}``, and
+    for ``openai`` also ``model``, ``base_url``, ``prompt`` and ``model_server`` (``ok``
+    or why the model server does not answer for the model); ``{"error": why}`` when
+    the vlm service does not answer. Reported beside the checks, never gating."""
+    from breathvl_wire.v1 import semantic_pb2, semantic_pb2_grpc
+
+    try:
+        with channel(target, tls=tls, ca=ca) as ch:
+            d = semantic_pb2_grpc.SemanticStub(ch).Describe(semantic_pb2.DescribeRequest(),
+                                                            timeout=timeout)
+    except grpc.RpcError as e:
+        code = e.code() if hasattr(e, "code") else None
+        return {"error": f"no answer ({code.name if code is not None else 'error'})"}
+    except (OSError, ValueError) as e:
+        return {"error": f"cannot check: {e}"}
+    out = {"backend": d.backend}
+    if d.backend == "openai":
+        out.update(model=d.model, base_url=d.base_url, prompt=d.prompt,
+                   model_server=d.model_server)
+    return out
+
+
 def is_ready(checks: dict[str, str]) -> bool:
     """Every check but ``jobs`` is ``ok``."""
     return all(v == OK for k, v in checks.items() if k != "jobs")

@@ -37,6 +37,7 @@ from breathvl.semantic.backend import (
     backend_names,
     make_backend,
 )
+from breathvl.semantic.openai.config import redact_url
 from breathvl.tracking.methods import scope_backend_options, semantic_backend_options
 from breathvl_wire.v1 import common_pb2, semantic_pb2, semantic_pb2_grpc
 from services.common import wire
@@ -53,6 +54,9 @@ if TYPE_CHECKING:
     from breathvl.semantic.openai.client import OpenAIClient
 
 SERVICE = "vlm"
+DESCRIBE_TIMEOUT_S = 0.8
+"""How long Describe waits for the model server's model list (the gateway's
+readiness check waits 1 s in all)."""
 log = logging.getLogger("breathvl.vlm")
 
 
@@ -177,6 +181,22 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
         return semantic_pb2.PrepareResponse(
             backend=self.settings.semantic_backend,
             build_ms=(time.perf_counter() - t0) * 1000.0 if built else 0.0)
+
+    def Describe(self, request: semantic_pb2.DescribeRequest,  # noqa: N802
+                 context: grpc.ServicerContext) -> semantic_pb2.DescribeResponse:
+        """Which backend answers; for ``openai`` the model, its server (without
+        credentials), the prompt and whether the server lists the model now."""
+        name = self.settings.semantic_backend
+        if name != "openai":
+            return semantic_pb2.DescribeResponse(backend=name)
+        try:
+            client = self.openai_client()
+        except BreathVLError as e:  # unusable settings: said, not raised
+            return semantic_pb2.DescribeResponse(backend=name, model_server=str(e)[:300])
+        return semantic_pb2.DescribeResponse(
+            backend=name, model=client.config.model,
+            base_url=redact_url(client.config.base_url), prompt=client.prompt.version,
+            model_server=client.check_server(DESCRIBE_TIMEOUT_S))
 
     def Propose(self, request: semantic_pb2.ProposeRequest,  # noqa: N802
                 context: grpc.ServicerContext) -> common_pb2.SemanticProposal:

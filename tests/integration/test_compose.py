@@ -1,9 +1,10 @@
 """docker-compose.yml and deploy/Dockerfile: the compose file validates with
 Debian's docker-compose (v1, offline: `config -q`) and has the structure the stack
 needs (health checks, depends_on conditions, the internal network, one image with a
-command per service, a gpu profile, a vlm-gpu profile serving the VLM with vLLM, Redis
-behind a password from a secret that every service sends); the Dockerfile is
-multi-stage and runs as a non-root user. No Docker engine is needed."""
+command per service, a gpu profile, a vlm-gpu profile serving the VLM with vLLM, a
+vlm-cpu profile serving the shipped VLM with `breathvl vlm serve`, Redis behind a
+password from a secret that every service sends); the Dockerfile is multi-stage and
+runs as a non-root user. No Docker engine is needed."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def compose(*args: str) -> subprocess.CompletedProcess[str]:
 @pytest.fixture(scope="module")
 def config() -> dict[str, Any]:
     yaml = pytest.importorskip("yaml")
-    res = compose("--profile", "gpu", "--profile", "demo", "--profile", "vlm-gpu", "config")
+    res = compose("--profile", "gpu", "--profile", "demo", "--profile", "vlm-gpu",
+                  "--profile", "vlm-cpu", "config")
     assert res.returncode == 0, res.stderr
     return dict(yaml.safe_load(res.stdout))
 
@@ -146,10 +148,12 @@ def test_dockerfile_is_multi_stage_and_runs_as_non_root() -> None:
     assert users and users[-1].split(":")[0] not in ("root", "0")
     for pkg in ("libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libosmesa6"):
         assert pkg in text
-    # the last stage installs the library, the services (its `services` extra) and
-    # the client
+    # the last stage installs the library, the services (its `services` extra, and
+    # with VLM=1 the `vlm` extra) and the client
     runtime = text.split("AS runtime", 1)[1]
-    assert '"breathvl[services]" breathvl-client' in runtime
+    assert 'extras="services"; if [ "$VLM" = "1" ]; then extras="services,vlm"; fi' in runtime
+    assert '"breathvl[$extras]" breathvl-client' in runtime
+    assert re.search(r"^ARG VLM=0$", runtime, flags=re.M)
 
 
 def test_build_context_leaves_out_the_venv_and_outputs() -> None:
@@ -295,3 +299,29 @@ def test_the_gateway_is_pointed_at_the_openai_vlm_by_one_variable() -> None:
     assert _option(cmd, "--served-model-name") == "internvl-brea"
     assert svc["vlm-openai"]["environment"]["BREATHVL_VLM_MODEL"] == "internvl-brea"
     assert ("/srv/models/brea-vl-2025", "/models/brea-vl", True) in _mounts(svc["vllm"])
+
+
+def test_vlm_cpu_profile_serves_the_shipped_model_with_breathvl_vlm_serve(
+        config: dict[str, Any]) -> None:
+    from breathvl.vlm.card import NAME, VERSION
+
+    engine = config["services"]["vlm-engine"]
+    assert engine["profiles"] == ["vlm-cpu"]
+    assert engine["image"] == "breathvl-vlm:0.1.0" and engine["build"]["args"]["VLM"] == "1"
+    cmd = [str(c) for c in engine["command"]]
+    assert cmd[:3] == ["breathvl", "vlm", "serve"]
+    assert _option(cmd, "--port") == "8000" and _option(cmd, "--host") == "0.0.0.0"
+    assert "deploy" not in engine  # CPU: no device reservation
+    assert engine["environment"]["HF_HUB_OFFLINE"] == "1"
+    assert "/health" in " ".join(engine["healthcheck"]["test"])
+    assert set(engine["networks"]) == {"internal"} and "ports" not in engine
+    served = config["services"]["vlm-served"]
+    assert served["profiles"] == ["vlm-cpu"]
+    assert served["image"] == config["services"]["vlm"]["image"]  # the vlm service needs no torch
+    assert served["command"] == ["python", "-m", "services.vlm"]
+    env = served["environment"]
+    assert env["BREATHVL_SEMANTIC_BACKEND"] == "openai"
+    assert env["BREATHVL_VLM_BASE_URL"] == "http://vlm-engine:8000/v1"
+    assert env["BREATHVL_VLM_MODEL"] == f"{NAME}-{VERSION}"  # serve's model id of the card
+    assert served["depends_on"]["vlm-engine"]["condition"] == "service_healthy"
+    assert set(served["networks"]) == {"internal"} and "ports" not in served

@@ -103,6 +103,8 @@ class FakeOpenAI:
         self.port = int(self.sock.getsockname()[1])
         self.app = FastAPI()
         self.app.post("/v1/chat/completions")(self._chat)
+        self.app.get("/v1/models")(self._models)
+        self.models = [MODEL]
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
 
@@ -131,7 +133,11 @@ class FakeOpenAI:
             self._thread.join(timeout=10)
         self.sock.close()
 
-    # -- the endpoint -------------------------------------------------------------------
+    # -- the endpoints ------------------------------------------------------------------
+    async def _models(self) -> JSONResponse:
+        return JSONResponse({"object": "list", "data": [
+            {"id": m, "object": "model", "owned_by": "test"} for m in self.models]})
+
     async def _chat(self, request: Request) -> JSONResponse:
         try:
             req = _ChatRequest.model_validate(await request.json())
@@ -385,6 +391,60 @@ def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
     finally:
         server.stop()
         ch.close()
+
+
+def _describe(settings: VlmSettings, store: MapStore) -> tuple[Any, dict[str, str]]:
+    """The vlm service's Describe answer and what the gateway's /readyz makes of it."""
+    from services.gateway.readiness import describe_semantic
+
+    servicer = SemanticServicer(settings, store)
+    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
+        servicer, s), ["breathvl.v1.Semantic"])
+    target = f"127.0.0.1:{server.port}"
+    ch = channel(target)
+    try:
+        res = semantic_pb2_grpc.SemanticStub(ch).Describe(semantic_pb2.DescribeRequest(),
+                                                          timeout=10)
+        return res, describe_semantic(target, timeout=5.0)
+    finally:
+        server.stop()
+        ch.close()
+
+
+def test_describe_says_which_backend_and_model_answer_and_whether_the_server_lists_them(
+        fake: FakeOpenAI, redis_url: str) -> None:
+    store = MapStore(redis.Redis.from_url(redis_url))
+    settings = VlmSettings(semantic_backend="openai",
+                           vlm_base_url=fake.base_url.replace("://", "://user:pw@"),
+                           vlm_model=MODEL)
+    res, ready = _describe(settings, store)
+    assert (res.backend, res.model, res.prompt, res.model_server) == (
+        "openai", MODEL, "brea-vl-v1", "ok")
+    assert res.base_url == fake.base_url.replace("://", "://***@")  # no credentials
+    assert ready == {"backend": "openai", "model": MODEL, "base_url": res.base_url,
+                     "prompt": "brea-vl-v1", "model_server": "ok"}
+    fake.models = ["other-model"]
+    res, _ = _describe(settings, store)
+    assert res.model_server == (f"the server does not list model {MODEL!r} (it lists "
+                                "other-model)")
+    dead = VlmSettings(semantic_backend="openai", vlm_base_url="http://127.0.0.1:9/v1",
+                       vlm_model=MODEL)
+    assert _describe(dead, store)[0].model_server.startswith("unreachable: ")
+    res, ready = _describe(VlmSettings(semantic_backend="openai"), store)
+    assert "BREATHVL_VLM_BASE_URL" in res.model_server and res.model == ""
+    res, ready = _describe(VlmSettings(semantic_backend="atlas"), store)
+    assert ready == {"backend": "atlas"} and res.model_server == ""
+
+
+def test_the_gateway_says_when_the_vlm_service_does_not_answer() -> None:
+    from services.gateway.readiness import describe_semantic
+
+    sock = _bound_socket()  # bound, never listening: nothing answers there
+    try:
+        got = describe_semantic(f"127.0.0.1:{sock.getsockname()[1]}", timeout=0.5)
+    finally:
+        sock.close()
+    assert got == {"error": "no answer (UNAVAILABLE)"}
 
 
 # ---- breathvl track --backend openai ------------------------------------------------------

@@ -29,7 +29,7 @@ yaml = pytest.importorskip("yaml")
 
 REPO = Path(__file__).resolve().parents[2]
 K8S = REPO / "deploy" / "k8s"
-OVERLAYS = ("cpu", "gpu-vllm")
+OVERLAYS = ("cpu", "cpu-vlm", "gpu-vllm")
 KUBERNETES_VERSION = "1.30"
 """The schemas every object is validated against: the oldest minor version still
 supported by the major distributions when this was written (grpc probes are GA since
@@ -113,7 +113,7 @@ def compose_default(value: str) -> str:
 
 # -- rendering and schemas ----------------------------------------------------------
 
-def test_the_overlays_are_cpu_and_gpu_vllm() -> None:
+def test_the_overlays_are_cpu_cpu_vlm_and_gpu_vllm() -> None:
     assert sorted(p.name for p in (K8S / "overlays").iterdir() if p.is_dir()) == sorted(OVERLAYS)
 
 
@@ -385,7 +385,7 @@ def test_network_policies_deny_all_but_the_stack_s_own_paths(
         assert deny == {"podSelector": {}, "policyTypes": ["Ingress", "Egress"]}
         expected = {("gateway", "perception", 50052), ("gateway", "registration", 50053),
                     ("gateway", "vlm", 50054), *((c, "redis", 6379) for c in REDIS_CLIENTS)}
-        if overlay == "gpu-vllm":
+        if overlay in ("gpu-vllm", "cpu-vlm"):
             expected.add(("vlm", "model-server", 8000))
         ingress, egress, anywhere, outside = _edges(objs)
         assert ingress == expected, overlay
@@ -519,6 +519,32 @@ def test_the_gpu_overlay_serves_brea_vl_with_compose_s_vllm_on_a_gpu(
     assert config["BREATHVL_VLM_MODEL"] == c["args"][c["args"].index("--served-model-name") + 1]
     assert config_of(rendered["cpu"])["BREATHVL_SEMANTIC_BACKEND"] == "atlas"
     assert "model-server" not in of_kind(rendered["cpu"], "Deployment")
+
+
+def test_the_cpu_vlm_overlay_serves_the_shipped_vlm_with_compose_s_engine_on_cpu(
+        rendered: dict[str, list[Obj]]) -> None:
+    objs = rendered["cpu-vlm"]
+    engine = compose()["services"]["vlm-engine"]
+    server = of_kind(objs, "Deployment")["model-server"]
+    c = container(server)
+    assert c["image"] == engine["image"] == "breathvl-vlm:0.1.0"  # one pin, as compose
+    cmd = [compose_default(str(a)) for a in engine["command"]]
+    assert c["command"] + c["args"] == cmd  # breathvl vlm serve --host 0.0.0.0 --port 8000
+    assert env_of(c)["HF_HUB_OFFLINE"] == "1"
+    assert "nvidia.com/gpu" not in c["resources"]["limits"]
+    pod = server["spec"]["template"]["spec"]
+    assert "nodeSelector" not in pod and "tolerations" not in pod
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        assert c[probe]["httpGet"] == {"path": "/health", "port": "http"}, probe
+    mounts = {m["mountPath"]: m["name"] for m in c["volumeMounts"]}
+    assert "emptyDir" in {v["name"]: v for v in pod["volumes"]}[mounts["/tmp"]]
+    config = config_of(objs)
+    assert config["BREATHVL_SEMANTIC_BACKEND"] == "openai"
+    port = of_kind(objs, "Service")["model-server"]["spec"]["ports"][0]["port"]
+    assert config["BREATHVL_VLM_BASE_URL"] == \
+        f"http://model-server.{NAMESPACE}.svc.cluster.local:{port}/v1"
+    served = compose()["services"]["vlm-served"]["environment"]["BREATHVL_VLM_MODEL"]
+    assert config["BREATHVL_VLM_MODEL"] == compose_default(served)
 
 
 def test_compose_file_still_validates() -> None:

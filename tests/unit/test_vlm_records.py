@@ -12,6 +12,7 @@ import pytest
 from breathvl.semantic.answer import Answer, AnswerLandmark, parse_answer
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.prompts import context_sentence, load_prompt
+from breathvl.training.cases import CaseSpec
 from breathvl.vlm.plan import (
     RESERVED_SEEDS,
     InvalidPlan,
@@ -28,7 +29,6 @@ from breathvl.vlm.records import (
     read_export,
     without_context,
 )
-from breathvl.training.cases import CaseSpec
 
 NAMES = ("Trachea", "RMB", "LMB", "RUL", "RIB", "LB1+2.a.1")
 

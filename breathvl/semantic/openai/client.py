@@ -269,6 +269,32 @@ class OpenAIClient:
         with self._lock:
             self.breaker.probing = False
 
+    # -- the server's state -----------------------------------------------------------
+    def check_server(self, timeout_s: float = 1.0) -> str:
+        """``ok`` when ``GET {base_url}/models`` answers within ``timeout_s`` and lists
+        the configured model, else why not (one line): what the vlm service reports
+        as its model server's state. Not counted, not seen by the breaker."""
+        url = f"{self.config.base_url}/models"
+        try:
+            r = self._http.get(url, timeout=httpx.Timeout(timeout_s))
+        except (httpx.ConnectError, httpx.ConnectTimeout) as e:
+            return f"unreachable: {type(e).__name__}"
+        except httpx.HTTPError as e:
+            return f"no answer: {type(e).__name__}"
+        if r.status_code != 200:
+            return f"GET /models: HTTP {r.status_code}"
+        try:
+            data = r.json().get("data")
+            ids = [str(m.get("id")) for m in data] if isinstance(data, list) else None
+        except (ValueError, AttributeError):
+            ids = None
+        if ids is None:
+            return "GET /models: not an OpenAI model list"
+        if self.config.model not in ids:
+            shown = ", ".join(ids[:5]) or "none"
+            return f"the server does not list model {self.config.model!r} (it lists {shown})"
+        return "ok"
+
     # -- one request ----------------------------------------------------------------
     def complete(self, body: dict[str, Any]) -> ChatResult:
         """POST ``body`` to ``{base_url}/chat/completions`` with the retries and the

@@ -8,7 +8,7 @@ kind: Kustomization
 namespace: breathvl
 
 resources:
-  - ../overlays/cpu          # or ../overlays/gpu-vllm
+  - ../overlays/cpu          # or ../overlays/cpu-vlm, ../overlays/gpu-vllm
 
 # the real secrets, replacing the base's empty placeholders
 secretGenerator:
@@ -26,6 +26,10 @@ images:
   - name: breathvl
     newName: registry.hospital.example/breathvl
     newTag: 0.1.0
+  # with overlays/cpu-vlm: the engine's image too (deploy/Dockerfile with VLM=1)
+  # - name: breathvl-vlm
+  #   newName: registry.hospital.example/breathvl-vlm
+  #   newTag: 0.1.0
 
 # patches:
 #   # the storage class of the shared job volume (it must offer ReadWriteMany)

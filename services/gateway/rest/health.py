@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import redis
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
@@ -9,7 +11,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, Gauge, generate_latest
 from pydantic import BaseModel, Field
 from rq.registry import StartedJobRegistry
 
-from services.gateway.readiness import check_ready, is_ready
+from services.gateway.readiness import check_ready, describe_semantic, is_ready
 from services.gateway.rest.deps import SERVICE, State
 
 router = APIRouter(tags=["health"])
@@ -30,6 +32,12 @@ class Ready(BaseModel):
     jobs: str = Field(description="ok when a live worker can run QA jobs, else "
                       "'unavailable: <why>' (jobs are accepted and wait); does not "
                       "change status")
+    semantic: dict[str, str] = Field(
+        default_factory=dict,
+        description="which semantic backend answers: backend (atlas, openai) and for "
+                    "openai model, base_url, prompt and model_server (ok, or why the "
+                    "model server does not answer for the model); error when the vlm "
+                    "service does not answer; does not change status")
 
 
 @router.get("/healthz", response_model=Alive, summary="The process answers")
@@ -41,10 +49,15 @@ async def healthz() -> Alive:
             summary="Redis and every internal service answer; whether QA jobs can run",
             responses={503: {"model": Ready, "description": "a dependency does not answer"}})
 def readyz(state: State) -> JSONResponse:
-    checks = check_ready(state.settings, jobs=True)
+    settings = state.settings
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        semantic = pool.submit(describe_semantic, settings.vlm_target,
+                               tls=settings.internal_tls, ca=settings.tls_ca)
+        checks = check_ready(settings, jobs=True)
     jobs = checks.pop("jobs")
     ready = is_ready(checks)
-    body = Ready(status="ready" if ready else "not ready", checks=checks, jobs=jobs)
+    body = Ready(status="ready" if ready else "not ready", checks=checks, jobs=jobs,
+                 semantic=semantic.result())
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 

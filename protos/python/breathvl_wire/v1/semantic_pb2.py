@@ -25,19 +25,23 @@ _sym_db = _symbol_database.Default()
 from . import common_pb2 as breathvl_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x62reathvl/v1/semantic.proto\x12\x0b\x62reathvl.v1\x1a\x18\x62reathvl/v1/common.proto\"\xce\x01\n\x0ePrepareRequest\x12 \n\x03map\x18\x01 \x01(\x0b\x32\x13.breathvl.v1.MapRef\x12-\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12\x14\n\x0cself_context\x18\x03 \x01(\x08\x12(\n\x06optics\x18\x04 \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\x12\x14\n\x0coptics_width\x18\x05 \x01(\r\x12\x15\n\roptics_height\x18\x06 \x01(\r\"4\n\x0fPrepareResponse\x12\x0f\n\x07\x62\x61\x63kend\x18\x01 \x01(\t\x12\x10\n\x08\x62uild_ms\x18\x02 \x01(\x01\"\xc2\x02\n\x0eProposeRequest\x12 \n\x03map\x18\x01 \x01(\x0b\x32\x13.breathvl.v1.MapRef\x12-\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12!\n\x05image\x18\x03 \x01(\x0b\x32\x12.breathvl.v1.Image\x12\r\n\x05\x66rame\x18\x04 \x01(\x03\x12+\n\x07\x63ontext\x18\x05 \x01(\x0b\x32\x1a.breathvl.v1.MotionContext\x12\x13\n\x0bhas_context\x18\x06 \x01(\x08\x12\x14\n\x0cself_context\x18\x07 \x01(\x08\x12(\n\x06optics\x18\x08 \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\x12\x14\n\x0coptics_width\x18\t \x01(\r\x12\x15\n\roptics_height\x18\n \x01(\r2\x97\x01\n\x08Semantic\x12\x45\n\x07Propose\x12\x1b.breathvl.v1.ProposeRequest\x1a\x1d.breathvl.v1.SemanticProposal\x12\x44\n\x07Prepare\x12\x1b.breathvl.v1.PrepareRequest\x1a\x1c.breathvl.v1.PrepareResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x62reathvl/v1/semantic.proto\x12\x0b\x62reathvl.v1\x1a\x18\x62reathvl/v1/common.proto\"\x11\n\x0f\x44\x65scribeRequest\"j\n\x10\x44\x65scribeResponse\x12\x0f\n\x07\x62\x61\x63kend\x18\x01 \x01(\t\x12\r\n\x05model\x18\x02 \x01(\t\x12\x10\n\x08\x62\x61se_url\x18\x03 \x01(\t\x12\x0e\n\x06prompt\x18\x04 \x01(\t\x12\x14\n\x0cmodel_server\x18\x05 \x01(\t\"\xce\x01\n\x0ePrepareRequest\x12 \n\x03map\x18\x01 \x01(\x0b\x32\x13.breathvl.v1.MapRef\x12-\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12\x14\n\x0cself_context\x18\x03 \x01(\x08\x12(\n\x06optics\x18\x04 \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\x12\x14\n\x0coptics_width\x18\x05 \x01(\r\x12\x15\n\roptics_height\x18\x06 \x01(\r\"4\n\x0fPrepareResponse\x12\x0f\n\x07\x62\x61\x63kend\x18\x01 \x01(\t\x12\x10\n\x08\x62uild_ms\x18\x02 \x01(\x01\"\xc2\x02\n\x0eProposeRequest\x12 \n\x03map\x18\x01 \x01(\x0b\x32\x13.breathvl.v1.MapRef\x12-\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1d.breathvl.v1.CameraIntrinsics\x12!\n\x05image\x18\x03 \x01(\x0b\x32\x12.breathvl.v1.Image\x12\r\n\x05\x66rame\x18\x04 \x01(\x03\x12+\n\x07\x63ontext\x18\x05 \x01(\x0b\x32\x1a.breathvl.v1.MotionContext\x12\x13\n\x0bhas_context\x18\x06 \x01(\x08\x12\x14\n\x0cself_context\x18\x07 \x01(\x08\x12(\n\x06optics\x18\x08 \x01(\x0b\x32\x18.breathvl.v1.ScopeOptics\x12\x14\n\x0coptics_width\x18\t \x01(\r\x12\x15\n\roptics_height\x18\n \x01(\r2\xe0\x01\n\x08Semantic\x12\x45\n\x07Propose\x12\x1b.breathvl.v1.ProposeRequest\x1a\x1d.breathvl.v1.SemanticProposal\x12\x44\n\x07Prepare\x12\x1b.breathvl.v1.PrepareRequest\x1a\x1c.breathvl.v1.PrepareResponse\x12G\n\x08\x44\x65scribe\x12\x1c.breathvl.v1.DescribeRequest\x1a\x1d.breathvl.v1.DescribeResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'breathvl_wire.v1.semantic_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PREPAREREQUEST']._serialized_start=70
-  _globals['_PREPAREREQUEST']._serialized_end=276
-  _globals['_PREPARERESPONSE']._serialized_start=278
-  _globals['_PREPARERESPONSE']._serialized_end=330
-  _globals['_PROPOSEREQUEST']._serialized_start=333
-  _globals['_PROPOSEREQUEST']._serialized_end=655
-  _globals['_SEMANTIC']._serialized_start=658
-  _globals['_SEMANTIC']._serialized_end=809
+  _globals['_DESCRIBEREQUEST']._serialized_start=69
+  _globals['_DESCRIBEREQUEST']._serialized_end=86
+  _globals['_DESCRIBERESPONSE']._serialized_start=88
+  _globals['_DESCRIBERESPONSE']._serialized_end=194
+  _globals['_PREPAREREQUEST']._serialized_start=197
+  _globals['_PREPAREREQUEST']._serialized_end=403
+  _globals['_PREPARERESPONSE']._serialized_start=405
+  _globals['_PREPARERESPONSE']._serialized_end=457
+  _globals['_PROPOSEREQUEST']._serialized_start=460
+  _globals['_PROPOSEREQUEST']._serialized_end=782
+  _globals['_SEMANTIC']._serialized_start=785
+  _globals['_SEMANTIC']._serialized_end=1009
 # @@protoc_insertion_point(module_scope)

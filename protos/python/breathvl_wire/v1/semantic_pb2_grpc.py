@@ -45,6 +45,11 @@ class SemanticStub:
                 request_serializer=breathvl_dot_v1_dot_semantic__pb2.PrepareRequest.SerializeToString,
                 response_deserializer=breathvl_dot_v1_dot_semantic__pb2.PrepareResponse.FromString,
                 _registered_method=True)
+        self.Describe = channel.unary_unary(
+                '/breathvl.v1.Semantic/Describe',
+                request_serializer=breathvl_dot_v1_dot_semantic__pb2.DescribeRequest.SerializeToString,
+                response_deserializer=breathvl_dot_v1_dot_semantic__pb2.DescribeResponse.FromString,
+                _registered_method=True)
 
 
 class SemanticServicer:
@@ -66,6 +71,14 @@ class SemanticServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Describe(self, request, context):
+        """Which backend answers, and for `openai` which model and whether its server
+        answers now (the gateway's /readyz shows it). Never fails.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_SemanticServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -78,6 +91,11 @@ def add_SemanticServicer_to_server(servicer, server):
                     servicer.Prepare,
                     request_deserializer=breathvl_dot_v1_dot_semantic__pb2.PrepareRequest.FromString,
                     response_serializer=breathvl_dot_v1_dot_semantic__pb2.PrepareResponse.SerializeToString,
+            ),
+            'Describe': grpc.unary_unary_rpc_method_handler(
+                    servicer.Describe,
+                    request_deserializer=breathvl_dot_v1_dot_semantic__pb2.DescribeRequest.FromString,
+                    response_serializer=breathvl_dot_v1_dot_semantic__pb2.DescribeResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -134,6 +152,33 @@ class Semantic:
             '/breathvl.v1.Semantic/Prepare',
             breathvl_dot_v1_dot_semantic__pb2.PrepareRequest.SerializeToString,
             breathvl_dot_v1_dot_semantic__pb2.PrepareResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Describe(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/breathvl.v1.Semantic/Describe',
+            breathvl_dot_v1_dot_semantic__pb2.DescribeRequest.SerializeToString,
+            breathvl_dot_v1_dot_semantic__pb2.DescribeResponse.FromString,
             options,
             channel_credentials,
             insecure,
