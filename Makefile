@@ -92,9 +92,11 @@ bench: setup
 models: setup
 	$(BIN)/breathvl models train --out $(OUT)/models --ship breathvl/perception/models
 
-# two torch threads: the machine's two cores (docs/vlm-model-card.md)
+# one torch thread for the training and the engine: on a 2-core machine that is also
+# busy, two threads spin against each other and run up to 9 times slower
+# (docs/vlm-model-card.md)
 vlm: setup
-	$(BIN)/breathvl vlm build --out $(OUT)/vlm --ship breathvl/vlm/model --threads 2
+	$(BIN)/breathvl vlm build --out $(OUT)/vlm --ship breathvl/vlm/model --threads 1
 
 clean:
 	rm -rf $(OUT) dist .pytest_cache .mypy_cache .ruff_cache

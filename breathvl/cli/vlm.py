@@ -29,7 +29,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     tr.add_argument("--base", type=Path, default=None,
                     help="a checkpoint to fine-tune with LoRA (peft) instead of training "
                          "from scratch")
-    tr.add_argument("--steps", type=int, default=None, help="optimizer steps (default 2000)")
+    tr.add_argument("--steps", type=int, default=None, help="optimizer steps (default 1500)")
     tr.add_argument("--batch-size", type=int, default=None, help="samples per step (16)")
     tr.add_argument("--lr", type=float, default=None,
                     help="peak learning rate (default 1e-3; 2e-4 with --base)")

@@ -43,7 +43,7 @@ class ModelSpec:
     vision_heads: int = 4
     vision_mlp: int = 768
     text_hidden: int = 256
-    text_layers: int = 6
+    text_layers: int = 4
     text_heads: int = 4
     text_mlp: int = 768
     max_positions: int = 1024
@@ -62,7 +62,7 @@ class ModelSpec:
 
 
 SMALL = ModelSpec()
-"""The shipped model's size (about 8 M parameters)."""
+"""The shipped model's size (about 6 M parameters)."""
 TINY = ModelSpec(image_size=32, patch_size=8, vision_hidden=32, vision_layers=1,
                  vision_heads=2, vision_mlp=64, text_hidden=32, text_layers=1, text_heads=2,
                  text_mlp=64, max_positions=1024)
@@ -106,7 +106,7 @@ def build_model(tokenizer: Any, spec: ModelSpec, seed: int = 0) -> Any:
         max_position_embeddings=spec.max_positions, tie_word_embeddings=True, **ids)
     config = LlavaConfig(
         vision_config=vision, text_config=text,
-        image_token_id=tokenizer.convert_tokens_to_ids(tokenizer.image_token),
+        image_token_index=tokenizer.convert_tokens_to_ids(tokenizer.image_token),
         vision_feature_select_strategy="full", vision_feature_layer=-1,
         projector_hidden_act="gelu", tie_word_embeddings=True)
     torch.manual_seed(seed)

@@ -91,8 +91,10 @@ def encode(processor: Any, sample: VqaSample) -> Encoded:
 
 
 def collate(items: Sequence[tuple[Any, Any, dict[str, Any]]], pad_id: int) -> dict[str, Any]:
-    """A batch: ids and labels right-padded (``pad_id``, IGNORE), the attention mask,
-    and the image tensors concatenated along their first axis (float32)."""
+    """A batch: ids and labels left-padded (``pad_id``, IGNORE: every answer ends at
+    the last position, so the logits of the answers are the batch's last few,
+    :func:`answer_loss`), the attention mask, and the image tensors concatenated
+    along their first axis (float32)."""
     import torch
 
     width = max(int(ids.shape[0]) for ids, _, _ in items)
@@ -102,7 +104,7 @@ def collate(items: Sequence[tuple[Any, Any, dict[str, Any]]], pad_id: int) -> di
     mask = torch.zeros((n, width), dtype=torch.int64)
     for i, (ids, lab, _) in enumerate(items):
         k = int(ids.shape[0])
-        input_ids[i, :k], labels[i, :k], mask[i, :k] = ids, lab, 1
+        input_ids[i, width - k:], labels[i, width - k:], mask[i, width - k:] = ids, lab, 1
     batch: dict[str, Any] = {"input_ids": input_ids, "labels": labels, "attention_mask": mask}
     for key in items[0][2]:
         parts = [img[key] for _, _, img in items]
@@ -139,3 +141,19 @@ def photometric_jitter(pixel_values: Any, rng: np.random.Generator, mean: Sequen
     f = torch.tensor(g * c, dtype=pixel_values.dtype).view(n, 3, 1, 1)
     rgb = (pixel_values * s + m) * f
     return (rgb.clamp(0.0, 1.0) - m) / s
+
+
+def answer_loss(model: Any, batch: dict[str, Any]) -> Any:
+    """The mean cross-entropy of the answer tokens of a :func:`collate` batch, with
+    the language model's head applied to the last positions only (``logits_to_keep``:
+    one more than the longest answer), not to the whole prompt."""
+    import torch.nn.functional as F
+
+    labels = batch["labels"]
+    learned = labels != IGNORE
+    keep = int(learned.sum(dim=1).max()) + 1
+    inputs = {k: v for k, v in batch.items() if k != "labels"}
+    logits = model(**inputs, logits_to_keep=keep).logits  # (B, keep, V): positions L-keep..
+    target = labels[:, labels.shape[1] - keep + 1:]
+    return F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
+                           target.reshape(-1), ignore_index=IGNORE)

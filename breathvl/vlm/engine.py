@@ -212,6 +212,6 @@ def serve(model: str | Path | None = None, host: str = DEFAULT_HOST, port: int =
         rc = proc.wait()
         return 0 if stopping and rc in (0, -signal.SIGTERM, -signal.SIGINT) else int(rc)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)  # type: ignore[arg-type]
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)  # type: ignore[arg-type]
         shutil.rmtree(workdir, ignore_errors=True)

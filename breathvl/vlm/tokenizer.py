@@ -4,14 +4,25 @@ Byte-level BPE (any text can be encoded, and decoding gives the text back exactl
 with a pre-tokenizer that splits the text into pieces BPE never merges across:
 
 - *names*: a capital letter and what may follow in a SPEC.md branch name
-  (``RB10``, ``LB1+2.a.1``, ``Trachea``), with the separator before it when that is
-  ``", "``, ``" → "`` or a space (the branch list, the motion context);
-- *numbers*: ``0.25``, ``448`` (the answer's depth and coordinates);
-- everything between: the prompt's fixed wording and the answer's JSON punctuation.
+  (``RB10``, ``LB1+2.a.1``, ``Trachea``) where a name is answered or told: after a
+  quote (the answer's ``"branch":"RMB"``), after ``" → "`` (the motion context's
+  ``Trachea → RMB``, separator included) or after a space that follows neither a
+  comma nor a colon (the context's first name, and the few capitalized words of the
+  fixed wording);
+- *numbers*: ``0.25``, ``448`` (the answer's depth and coordinates), not the digits
+  of a name;
+- everything between: the prompt's fixed wording and the answer's JSON punctuation,
+  and the patient's branch list (names after ``", "`` or ``": "`` are not pieces of
+  their own).
 
-Trained on the training prompts, BPE then turns every branch name, number and
-stretch of fixed wording into one token: a prompt of about 3,700 characters (120
-branch names) becomes about 250 tokens, an answer about 15 to 40. That keeps a
+Trained on the distinct texts of the training samples (each prompt, answer and
+system text once) with a pair merged only when it occurs :data:`DEFAULT_MIN_FREQUENCY`
+times or more, BPE turns every answered name, number and stretch of fixed wording
+into one token, and the branch list into chunks of names that many trees share (a
+subtree's names in tree order), never into a token of one patient's list (which
+would tell the model which case a frame comes from, and be missing on a new tree):
+a prompt of about 3,700 characters (120 branch names) becomes about 40 tokens, on
+the training trees and on unseen ones alike, an answer about 10 to 40. That keeps a
 small model fast on 2 cores, and the branch it answers is one token, the one the
 motion context spells (without its separator). A new prompt file needs a new
 tokenizer, as it needs a new model.
@@ -30,7 +41,8 @@ PAD, BOS, EOS, IMAGE = "<pad>", "<s>", "</s>", "<image>"
 SYSTEM, USER, ASSISTANT = "<|system|>", "<|user|>", "<|assistant|>"
 SPECIAL_TOKENS = (PAD, BOS, EOS, IMAGE, SYSTEM, USER, ASSISTANT)
 
-PIECE_PATTERN = r"(?:, | → | )?[A-Z][A-Za-z0-9+]*(?:\.[A-Za-z0-9+]+)*|\d+(?:\.\d+)?"
+PIECE_PATTERN = (r'(?: → |(?<![,:]) |(?<="))[A-Z][A-Za-z0-9+]*(?:\.[A-Za-z0-9+]+)*'
+                 r"|(?<![A-Za-z0-9+.])\d+(?:\.\d+)?")
 """The pieces of the module docstring (names, numbers); the text between two is a
 piece of its own."""
 
@@ -50,10 +62,14 @@ its role marker and its text (an image part as ``<image>``), an assistant turn
 closed by ``</s>``; the generation prompt is the assistant marker."""
 
 DEFAULT_VOCAB_SIZE = 4096
+DEFAULT_MIN_FREQUENCY = 50
+"""A pair is merged when it occurs this often in the distinct training texts."""
 
 
-def train_tokenizer(texts: Iterable[str], vocab_size: int = DEFAULT_VOCAB_SIZE) -> Any:
-    """A ``tokenizers.Tokenizer`` (module docstring) trained on ``texts``."""
+def train_tokenizer(texts: Iterable[str], vocab_size: int = DEFAULT_VOCAB_SIZE,
+                    min_frequency: int = DEFAULT_MIN_FREQUENCY) -> Any:
+    """A ``tokenizers.Tokenizer`` (module docstring) trained on ``texts`` (give each
+    distinct text once: :func:`breathvl.vlm.train.tokenizer_texts`)."""
     from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers, trainers
 
     tok = Tokenizer(models.BPE())
@@ -62,7 +78,8 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = DEFAULT_VOCAB_SIZE) 
         pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
     ])
     tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS),
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, min_frequency=min_frequency,
+                                  special_tokens=list(SPECIAL_TOKENS),
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
                                   show_progress=False)
     tok.train_from_iterator(texts, trainer)

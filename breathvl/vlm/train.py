@@ -11,7 +11,8 @@ any engine serves.
 
 Either way the samples are those of :mod:`breathvl.vlm.data` (the backend's
 messages through the model's processor; with and without the motion context), the
-loss the cross-entropy of the answer's tokens, AdamW with a linear warm-up and a
+loss the cross-entropy of the answer's tokens (:func:`~breathvl.vlm.data.answer_loss`),
+AdamW with a linear warm-up and a
 cosine decay to a tenth, gradients clipped at 1. The result, in ``out``: the
 checkpoint (``config.json``, ``model.safetensors``, the processor's and tokenizer's
 files, ``chat_template.jinja``, ``generation_config.json``; weights stored as
@@ -43,9 +44,22 @@ from breathvl.vlm.architecture import (
     build_processor,
     parameter_count,
 )
-from breathvl.vlm.data import Encoded, collate, encode, photometric_jitter, pick, prompt_text
+from breathvl.vlm.data import (
+    Encoded,
+    answer_loss,
+    collate,
+    encode,
+    photometric_jitter,
+    pick,
+    prompt_text,
+)
 from breathvl.vlm.records import VqaSample, read_export, without_context
-from breathvl.vlm.tokenizer import DEFAULT_VOCAB_SIZE, train_tokenizer, wrap_tokenizer
+from breathvl.vlm.tokenizer import (
+    DEFAULT_MIN_FREQUENCY,
+    DEFAULT_VOCAB_SIZE,
+    train_tokenizer,
+    wrap_tokenizer,
+)
 
 TRAINING_FILE = "training.json"
 MAX_NEW_TOKENS = 160
@@ -70,7 +84,8 @@ class VlmTrainSettings:
             context.
         jitter: random brightness and colour balance on the images.
         seed: of the initialization, the batches and the jitter.
-        vocab_size: of the tokenizer trained from scratch.
+        vocab_size, tokenizer_min_frequency: of the tokenizer trained from scratch
+            (:func:`~breathvl.vlm.tokenizer.train_tokenizer`).
         spec: the model's sizes (from scratch).
         lora_r, lora_alpha, lora_dropout: the adapters of a ``base`` run.
         threads: torch's CPU threads (None: torch's default).
@@ -79,7 +94,7 @@ class VlmTrainSettings:
         log_every: steps per line of the loss log.
     """
 
-    steps: int = 2000
+    steps: int = 1500
     batch_size: int = 16
     lr: float = 1e-3
     warmup: int = 100
@@ -88,6 +103,7 @@ class VlmTrainSettings:
     jitter: bool = True
     seed: int = 0
     vocab_size: int = DEFAULT_VOCAB_SIZE
+    tokenizer_min_frequency: int = DEFAULT_MIN_FREQUENCY
     spec: ModelSpec = field(default_factory=lambda: SMALL)
     lora_r: int = 16
     lora_alpha: int = 32
@@ -119,12 +135,15 @@ def learning_rate(step: int, settings: VlmTrainSettings) -> float:
 
 
 def tokenizer_texts(samples: Sequence[VqaSample]) -> list[str]:
-    """What the tokenizer is trained on: the system text, the user text with and
-    without the context, and the answer of every sample."""
-    out: list[str] = []
+    """What the tokenizer is trained on: every distinct prompt (the user text with and
+    without the context) and every distinct answer once, and the system text once
+    per distinct prompt (each prompt has it); in order of first appearance."""
+    users: dict[str, str] = {}
     for s in samples:
-        out += [s.system, s.user, without_context(s).user, s.answer]
-    return out
+        for u in (s.user, without_context(s).user):
+            users.setdefault(u, s.system)
+    answers = dict.fromkeys(s.answer for s in samples)
+    return [*users, *answers, *(system for system in users.values() if system)]
 
 
 def _has_split(export: str | Path, split: str) -> bool:
@@ -160,7 +179,8 @@ def _from_base(base: Path, settings: VlmTrainSettings) -> tuple[Any, Any]:
 
 
 def _scratch(samples: Sequence[VqaSample], settings: VlmTrainSettings) -> tuple[Any, Any]:
-    tok = wrap_tokenizer(train_tokenizer(tokenizer_texts(samples), settings.vocab_size))
+    tok = wrap_tokenizer(train_tokenizer(tokenizer_texts(samples), settings.vocab_size,
+                                         settings.tokenizer_min_frequency))
     return build_processor(tok, settings.spec), build_model(tok, settings.spec, settings.seed)
 
 
@@ -284,7 +304,7 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         batch = {k: v.to(device) for k, v in batch.items()}
         for g in opt.param_groups:
             g["lr"] = learning_rate(step, cfg)
-        loss = model(**batch).loss
+        loss = answer_loss(model, batch)
         if not torch.isfinite(loss):
             raise TrainingFailed(f"the loss is {loss.item()} at step {step}; lower --lr")
         opt.zero_grad(set_to_none=True)

@@ -50,7 +50,7 @@ def export(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _settings(**over: object) -> VlmTrainSettings:
     base = {"steps": 4, "batch_size": 4, "spec": TINY, "log_every": 2, "validate": 2,
-            "threads": 1, "warmup": 2}
+            "threads": 1, "warmup": 2, "tokenizer_min_frequency": 2}
     base.update(over)
     return VlmTrainSettings(**base)  # type: ignore[arg-type]
 
@@ -86,7 +86,8 @@ def test_base_fine_tunes_a_checkpoint_of_the_family_with_lora_and_merges_it(
     from safetensors.torch import load_file
 
     samples = read_export(export, "train")
-    tok = wrap_tokenizer(train_tokenizer(tokenizer_texts(samples), vocab_size=600))
+    tok = wrap_tokenizer(train_tokenizer(tokenizer_texts(samples), vocab_size=600,
+                                         min_frequency=2))
     base = tmp_path / "base"
     build_model(tok, TINY, seed=3).save_pretrained(base)  # randomly initialized
     build_processor(tok, TINY).save_pretrained(base)

@@ -46,7 +46,8 @@ def _samples() -> list[VqaSample]:
 
 @pytest.fixture(scope="module")
 def tok():  # type: ignore[no-untyped-def]
-    return wrap_tokenizer(train_tokenizer(tokenizer_texts(_samples()) * 30, vocab_size=2000))
+    return wrap_tokenizer(train_tokenizer(tokenizer_texts(_samples()) * 30, vocab_size=2000,
+                                          min_frequency=2))
 
 
 def test_decoding_gives_the_text_back_exactly(tok) -> None:  # type: ignore[no-untyped-def]
@@ -58,9 +59,11 @@ def test_branch_names_and_answer_numbers_are_single_tokens(tok) -> None:  # type
     pieces = tok.tokenize(ANSWERS[0])
     assert "RMB" in pieces and "RUL" in pieces and "0.45" in pieces and "336" in pieces
     assert "LB1+2.a.1" in tok.tokenize(ANSWERS[2])
-    # the motion context and the branch list carry their separator with the name
+    # the motion context's names carry their separator; the branch list is not split
+    # into names (its pieces are chunks of names)
     user = tok.tokenize(_samples()[1].user)
-    assert "ĠâĨĴĠRUL" in user and ",ĠRB10" in user
+    assert "ĠâĨĴĠRUL" in user and "ĠâĨĴĠRB1" in user and "ĠRMB" in user
+    assert ",ĠRB10" not in user and sum(",Ġ" in t for t in user) < len(NAMES) - 1
 
 
 def test_the_prompt_is_short(tok) -> None:  # type: ignore[no-untyped-def]
@@ -88,3 +91,21 @@ def test_chat_template_lays_out_system_image_text_and_generation_prompt(tok) -> 
               {"role": "user", "content": [{"type": "image", "url": "data:,"},
                                            {"type": "text", "text": s.user}]}]
     assert proc.apply_chat_template(served, add_generation_prompt=True, tokenize=False) == text
+
+
+def test_a_pair_seen_less_than_min_frequency_times_is_not_merged() -> None:
+    rare = ["Trachea, RMB, QQQ"] + ["Trachea, RMB, LMB"] * 5
+    tok = wrap_tokenizer(train_tokenizer(rare, vocab_size=500, min_frequency=3))
+    assert len(tok.tokenize("Trachea, RMB, LMB")) == 1  # 5 times: one token
+    assert len(tok.tokenize("Trachea, RMB, QQQ")) > 1  # QQQ once: not merged with the rest
+
+
+def test_tokenizer_texts_hold_each_prompt_and_answer_once_and_the_system_text_per_prompt(
+        ) -> None:
+    samples = _samples()
+    texts = tokenizer_texts(samples * 3)
+    users = {t for s in samples for t in (s.user, without_context(s).user)}
+    assert len(users) == 3  # two contexts and the unknown one (the third sample has none)
+    assert sorted(t for t in texts if t in users) == sorted(users)
+    assert sorted(t for t in texts if t in ANSWERS) == sorted(ANSWERS)
+    assert texts.count(samples[0].system) == len(users)
