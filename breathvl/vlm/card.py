@@ -33,7 +33,7 @@ LIMITS = (
     "With the motion context it relies on it: most of its with-context accuracy is the "
     "context's last branch (context_echo); in the tracker, where the context comes "
     "from its own estimates, an error in the context is repeated.",
-    "Insertion depth to 0.05 and landmark positions to 8 px of the 448-px model image, "
+    "Insertion depth to 0.1 and landmark positions to 16 px of the 448-px model image, "
     "by construction of its answers; the description names the degradations only.",
     "transformers serve ignores response_format and logprobs: the JSON is the model's "
     "own, and the backend's confidence is its assumed 0.75.",
@@ -98,7 +98,7 @@ def write_card(model_dir: Path, training: dict[str, Any], vlm: dict[str, Any],
                      "(breathvl vlm serve); weights stored as float16",
         "prompt": "brea-vl-v1 (breathvl/semantic/prompts), motion context as text",
         "answer": "the openai backend's JSON, keys branch, insertion_depth, landmarks, "
-                  "description; depth to 0.05, landmarks to 8 px, description = the "
+                  "description; depth to 0.1, landmarks to 16 px, description = the "
                   "degradations (breathvl.vlm.records.compact_answer)",
         "training": {
             "from_scratch": training.get("base") is None,

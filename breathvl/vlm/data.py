@@ -16,6 +16,7 @@ rest).
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,12 +38,16 @@ class Encoded:
         images: the processor's image tensors of the sample (``pixel_values`` and
             whatever else the processor returns for images), float16 where float.
         prompt_length: tokens before the answer, with the context.
+        branch_tokens: which of the answer's tokens (and the end token after it)
+            spell the ``branch`` value, a 1-D bool tensor (all False when the
+            tokenizer's pieces do not line up with the answer's characters).
     """
 
     with_context: tuple[Any, Any]
     without_context: tuple[Any, Any]
     images: dict[str, Any]
     prompt_length: int
+    branch_tokens: Any = None
 
 
 def prompt_text(processor: Any, sample: VqaSample) -> str:
@@ -78,6 +83,30 @@ def _ids(processor: Any, sample: VqaSample, image: Any) -> tuple[Any, Any, dict[
     return ids, labels, images, n
 
 
+_BRANCH_VALUE = re.compile(r'"branch"\s*:\s*"([^"]*)"')
+
+
+def branch_tokens(tokenizer: Any, answer: str, answer_ids: Any) -> Any:
+    """(len(answer_ids),) bool: the tokens of ``answer_ids`` (the answer's tokens as
+    they follow the prompt, then the end token) that overlap the characters of the
+    ``branch`` value in ``answer``; all False when the answer tokenized alone is not
+    those tokens (then there are no offsets to trust)."""
+    import torch
+
+    out = torch.zeros(int(answer_ids.shape[0]), dtype=torch.bool)
+    m = _BRANCH_VALUE.search(answer)
+    if m is None:
+        return out
+    enc = tokenizer(answer, add_special_tokens=False, return_offsets_mapping=True)
+    ids, offsets = list(enc["input_ids"]), list(enc["offset_mapping"])
+    if ids != [int(i) for i in answer_ids[:len(ids)].tolist()]:
+        return out
+    start, end = m.span(1)
+    for i, (a, b) in enumerate(offsets):
+        out[i] = a < end and b > start
+    return out
+
+
 def encode(processor: Any, sample: VqaSample) -> Encoded:
     """:class:`Encoded` of ``sample`` (both context modes)."""
     import torch
@@ -87,33 +116,45 @@ def encode(processor: Any, sample: VqaSample) -> Encoded:
     ids0, labels0, _, _ = _ids(processor, without_context(sample), image)
     images = {k: (v.to(torch.float16) if v.is_floating_point() else v)
               for k, v in images.items()}
-    return Encoded((ids, labels), (ids0, labels0), images, n)
+    return Encoded((ids, labels), (ids0, labels0), images, n,
+                   branch_tokens(processor.tokenizer, sample.answer, ids[n:]))
 
 
-def collate(items: Sequence[tuple[Any, Any, dict[str, Any]]], pad_id: int) -> dict[str, Any]:
+Item = tuple[Any, Any, dict[str, Any], Any]
+"""A batch item: input ids, labels, image tensors, branch-token mask (or None)."""
+
+
+def collate(items: Sequence[Item], pad_id: int, branch_weight: float = 1.0
+            ) -> dict[str, Any]:
     """A batch: ids and labels left-padded (``pad_id``, IGNORE: every answer ends at
     the last position, so the logits of the answers are the batch's last few,
-    :func:`answer_loss`), the attention mask, and the image tensors concatenated
-    along their first axis (float32)."""
+    :func:`answer_loss`), the attention mask, the weight of every label (1;
+    ``branch_weight`` on the tokens of the ``branch`` value) and the image tensors
+    concatenated along their first axis (float32)."""
     import torch
 
-    width = max(int(ids.shape[0]) for ids, _, _ in items)
+    width = max(int(ids.shape[0]) for ids, _, _, _ in items)
     n = len(items)
     input_ids = torch.full((n, width), pad_id, dtype=torch.int64)
     labels = torch.full((n, width), IGNORE, dtype=torch.int64)
     mask = torch.zeros((n, width), dtype=torch.int64)
-    for i, (ids, lab, _) in enumerate(items):
+    weights = torch.ones((n, width), dtype=torch.float32)
+    for i, (ids, lab, _, branch) in enumerate(items):
         k = int(ids.shape[0])
         input_ids[i, width - k:], labels[i, width - k:], mask[i, width - k:] = ids, lab, 1
-    batch: dict[str, Any] = {"input_ids": input_ids, "labels": labels, "attention_mask": mask}
+        if branch is not None and branch_weight != 1.0:
+            row = weights[i, width - int(branch.shape[0]):]
+            row[branch] = branch_weight
+    batch: dict[str, Any] = {"input_ids": input_ids, "labels": labels, "attention_mask": mask,
+                             "label_weights": weights}
     for key in items[0][2]:
-        parts = [img[key] for _, _, img in items]
+        parts = [img[key] for _, _, img, _ in items]
         batch[key] = torch.cat([p.float() if p.is_floating_point() else p for p in parts])
     return batch
 
 
 def pick(data: Sequence[Encoded], index: Sequence[int], rng: np.random.Generator,
-         no_context_fraction: float) -> list[tuple[Any, Any, dict[str, Any]]]:
+         no_context_fraction: float) -> list[Item]:
     """The batch items of samples ``index``: each without its context with
     probability ``no_context_fraction``."""
     if not 0.0 <= no_context_fraction <= 1.0:
@@ -122,7 +163,7 @@ def pick(data: Sequence[Encoded], index: Sequence[int], rng: np.random.Generator
     out = []
     for i, d in zip(index, drop, strict=True):
         ids, lab = data[i].without_context if d else data[i].with_context
-        out.append((ids, lab, data[i].images))
+        out.append((ids, lab, data[i].images, data[i].branch_tokens))
     return out
 
 
@@ -144,16 +185,20 @@ def photometric_jitter(pixel_values: Any, rng: np.random.Generator, mean: Sequen
 
 
 def answer_loss(model: Any, batch: dict[str, Any]) -> Any:
-    """The mean cross-entropy of the answer tokens of a :func:`collate` batch, with
-    the language model's head applied to the last positions only (``logits_to_keep``:
-    one more than the longest answer), not to the whole prompt."""
+    """The cross-entropy of the answer tokens of a :func:`collate` batch, averaged
+    with the batch's ``label_weights``, with the language model's head applied to the
+    last positions only (``logits_to_keep``: one more than the longest answer), not
+    to the whole prompt."""
     import torch.nn.functional as F
 
     labels = batch["labels"]
     learned = labels != IGNORE
     keep = int(learned.sum(dim=1).max()) + 1
-    inputs = {k: v for k, v in batch.items() if k != "labels"}
+    inputs = {k: v for k, v in batch.items() if k not in ("labels", "label_weights")}
     logits = model(**inputs, logits_to_keep=keep).logits  # (B, keep, V): positions L-keep..
-    target = labels[:, labels.shape[1] - keep + 1:]
-    return F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
-                           target.reshape(-1), ignore_index=IGNORE)
+    tail = labels.shape[1] - keep + 1
+    target = labels[:, tail:]
+    ce = F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
+                         target.reshape(-1), ignore_index=IGNORE, reduction="none")
+    w = batch["label_weights"][:, tail:].reshape(-1) * (target.reshape(-1) != IGNORE)
+    return (ce * w).sum() / w.sum()

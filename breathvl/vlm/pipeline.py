@@ -171,6 +171,7 @@ def _evaluate(model_dir: Path, eval_dirs: list[Path], out: Path, threads: int | 
 
     digest = file_digest(model_dir / "model.safetensors")
     cases = [str(d) for d in eval_dirs]
+    out.mkdir(parents=True, exist_ok=True)
     reports: dict[str, Any] = {}
     for name in ("vlm", "atlas"):
         d = out / name

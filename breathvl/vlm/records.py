@@ -16,9 +16,11 @@ modes of ``breathvl vqa eval``.
 - the keys in the order ``branch``, ``insertion_depth``, ``landmarks``,
   ``description``: the branch is decided first, from the image and the context, not
   after the landmarks the model has just written;
-- no spaces; the insertion depth to :data:`DEPTH_STEP` (two decimals); landmark
-  coordinates to :data:`COORD_STEP` px of the 448-px model image, as integers (a
-  landmark hit is within 0.1·min(H, W) of the frame, 45 px of the model image);
+- no spaces; the insertion depth to :data:`DEPTH_STEP` (one decimal: 11 values, a
+  depth error of at most 0.05 against a typical error of 0.1 to 0.2); landmark
+  coordinates to :data:`COORD_STEP` px of the 448-px model image, as integers (29
+  values; a landmark hit is within 0.1·min(H, W) of the frame, 45 px of the model
+  image, and the rounding moves a point by at most 8 px);
 - the description names only what the other fields do not: the frame's
   degradations (``"motion blur, bubbles"``) or :data:`CLEAR_VIEW`.
 
@@ -40,9 +42,9 @@ from breathvl.semantic.answer import MODEL_IMAGE_SIZE, Answer
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.prompts import context_sentence
 
-DEPTH_STEP = 0.05
+DEPTH_STEP = 0.1
 """The insertion depth of a training answer is rounded to this step."""
-COORD_STEP = 8
+COORD_STEP = 16
 """Landmark coordinates of a training answer are rounded to this many px (of the
 448-px model image)."""
 CLEAR_VIEW = "clear view"
@@ -114,7 +116,7 @@ def compact_answer(answer: Answer, degradations: Sequence[str] | None = None) ->
         for lm in answer.landmarks)
     description = (describe_degradations(degradations) if degradations is not None
                    else answer.description)
-    return (f'{{"branch":{json.dumps(answer.branch)},"insertion_depth":{depth:.2f},'
+    return (f'{{"branch":{json.dumps(answer.branch)},"insertion_depth":{depth:.1f},'
             f'"landmarks":[{landmarks}],"description":{json.dumps(description)}}}')
 
 

@@ -82,6 +82,12 @@ class VlmTrainSettings:
         weight_decay: AdamW's.
         no_context_fraction: share of a batch's samples shown without their motion
             context.
+        branch_weight: weight of the tokens of the answer's ``branch`` value in the
+            loss (the others weigh 1): the branch is what the tracker needs most, and
+            one token among many coordinates would get little of the gradient.
+        vision_lr_scale: the vision tower's and projector's learning rate is the
+            language model's times this (from scratch; the image path learns slower
+            than the text's shortcuts).
         jitter: random brightness and colour balance on the images.
         seed: of the initialization, the batches and the jitter.
         vocab_size, tokenizer_min_frequency: of the tokenizer trained from scratch
@@ -100,6 +106,8 @@ class VlmTrainSettings:
     warmup: int = 100
     weight_decay: float = 0.01
     no_context_fraction: float = 0.3
+    branch_weight: float = 5.0
+    vision_lr_scale: float = 3.0
     jitter: bool = True
     seed: int = 0
     vocab_size: int = DEFAULT_VOCAB_SIZE
@@ -182,6 +190,22 @@ def _scratch(samples: Sequence[VqaSample], settings: VlmTrainSettings) -> tuple[
     tok = wrap_tokenizer(train_tokenizer(tokenizer_texts(samples), settings.vocab_size,
                                          settings.tokenizer_min_frequency))
     return build_processor(tok, settings.spec), build_model(tok, settings.spec, settings.seed)
+
+
+def _param_groups(model: Any, vision_scale: float) -> list[dict[str, Any]]:
+    """The trainable parameters in two groups: the vision tower and projector (their
+    learning rate times ``vision_scale``) and the rest."""
+    vision: list[Any] = []
+    rest: list[Any] = []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (vision if ("vision_tower" in name or "multi_modal_projector" in name)
+         else rest).append(p)
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if vision:
+        groups.append({"params": vision, "lr_scale": vision_scale})
+    return groups
 
 
 def _normalization(processor: Any) -> tuple[list[float], list[float]] | None:
@@ -283,7 +307,8 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
     model.to(device)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    groups = _param_groups(model, cfg.vision_lr_scale if base is None else 1.0)
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     norm = _normalization(processor) if cfg.jitter else None
     pad = processor.tokenizer.pad_token_id
@@ -297,13 +322,14 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         if len(order) < cfg.batch_size:
             order += [int(i) for i in rng.permutation(len(data))]
         index, order = order[:cfg.batch_size], order[cfg.batch_size:]
-        batch = collate(pick(data, index, rng, cfg.no_context_fraction), int(pad))
+        batch = collate(pick(data, index, rng, cfg.no_context_fraction), int(pad),
+                        cfg.branch_weight)
         if norm is not None and batch.get("pixel_values") is not None \
                 and batch["pixel_values"].dim() == 4:
             batch["pixel_values"] = photometric_jitter(batch["pixel_values"], rng, *norm)
         batch = {k: v.to(device) for k, v in batch.items()}
         for g in opt.param_groups:
-            g["lr"] = learning_rate(step, cfg)
+            g["lr"] = learning_rate(step, cfg) * g["lr_scale"]
         loss = answer_loss(model, batch)
         if not torch.isfinite(loss):
             raise TrainingFailed(f"the loss is {loss.item()} at step {step}; lower --lr")

@@ -100,6 +100,42 @@ def test_token_command_writes_the_compose_secret_readable_in_a_private_folder(
     assert stat.S_IMODE(secret.parent.stat().st_mode) == 0o700
 
 
+def test_the_served_vlm_switch_adds_the_engine_before_the_services(tmp_path: Path) -> None:
+    atlas = stack.Layout.from_env(tmp_path, {})
+    assert not atlas.served_vlm and atlas.expected() == stack.ALL
+    assert "vlm engine" not in atlas.listening_ports()
+    served = stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "served",
+                                              "BREATHVL_STACK_VLM_ENGINE_PORT": "8123",
+                                              "BREATHVL_STACK_VLM_MODEL_DIR": "/m",
+                                              "BREATHVL_STACK_VLM_THREADS": "1"})
+    assert served.expected() == ("redis", "vlm-engine", *stack.SERVICES)
+    assert served.listening_ports()["vlm engine"] == 8123
+    argv = served.engine_argv("py")
+    assert argv == ["py", "-m", "breathvl.cli", "vlm", "serve", "--host", "127.0.0.1",
+                    "--port", "8123", "--model", "/m", "--threads", "1"]
+    assert stack.command_matches("vlm-engine", argv)
+    assert not stack.command_matches("vlm-engine", ["py", "-m", "services.vlm"])
+    with pytest.raises(stack.StackError, match="BREATHVL_STACK_VLM='gpu'"):
+        stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "gpu"})
+
+
+def test_the_engine_is_ready_once_its_log_has_the_serving_line_of_this_start(
+        tmp_path: Path) -> None:
+    layout = stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "served"})
+    log = layout.logs / "vlm-engine.log"
+    assert stack.engine_serving(layout) is None and stack.check("vlm-engine", layout) != "ok"
+    log.parent.mkdir(parents=True)
+    log.write_text("--- stack up 2025-01-01 00:00:00 ---\nserving old-1 at "
+                   "http://127.0.0.1:8000/v1\n--- stack up 2025-01-02 00:00:00 ---\n"
+                   "INFO: loading\n")
+    assert stack.engine_serving(layout) is None  # the line of an earlier start is not this one
+    with log.open("a") as f:
+        f.write("serving breathvl-vlm-1.0.0 at http://127.0.0.1:8000/v1\nINFO: 200 OK\n")
+    assert stack.engine_serving(layout) == ("breathvl-vlm-1.0.0", "http://127.0.0.1:8000/v1")
+    assert stack.check("vlm-engine", layout) == "ok"
+    assert layout.where("vlm-engine") == "http://127.0.0.1:8000/v1 (model breathvl-vlm-1.0.0)"
+
+
 def test_down_stops_the_process_it_started_and_removes_the_pid_file(
         tmp_path: Path, stack_env: dict[str, str],
         stand_ins: list[subprocess.Popen[bytes]]) -> None:
@@ -229,3 +265,39 @@ def test_up_readyz_status_down_leaves_no_process(tmp_path: Path,
     assert not [n for n, pid in pids.items() if alive(pid)]
     assert not list((tmp_path / "stack" / "pids").glob("*.pid"))
     assert run(stack_env, "status", "--out", str(tmp_path)).returncode == stack.NOT_RUNNING
+
+
+@pytest.mark.slow
+def test_up_with_the_served_vlm_points_the_vlm_service_at_the_engine(
+        tmp_path: Path, stack_env: dict[str, str]) -> None:
+    """BREATHVL_STACK_VLM=served: the engine runs the shipped model, /readyz says the
+    openai backend answers with it, and down stops the engine too."""
+    pytest.importorskip("transformers", reason="the vlm extra is not installed: "
+                                               "pip install -e '.[vlm]'")
+    stack_env.update(BREATHVL_STACK_VLM="served",
+                     BREATHVL_STACK_VLM_ENGINE_PORT=str(free_port()),
+                     BREATHVL_STACK_VLM_THREADS="1")
+    pids: dict[str, int] = {}
+    try:
+        res = run(stack_env, "up", "--out", str(tmp_path), "--timeout", "240")
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert "vlm-engine" in res.stdout and "(model breathvl-vlm-1.0.0)" in res.stdout
+        pids = {p.stem: int(p.read_text().split()[0])
+                for p in (tmp_path / "stack" / "pids").glob("*.pid")}
+        assert sorted(pids) == sorted((*stack.ALL, "vlm-engine"))
+        r = httpx.get(f"http://127.0.0.1:{stack_env['BREATHVL_REST_PORT']}/readyz", timeout=10)
+        assert r.status_code == 200, r.text
+        port = stack_env["BREATHVL_STACK_VLM_ENGINE_PORT"]
+        assert r.json()["semantic"] == {
+            "backend": "openai", "model": "breathvl-vlm-1.0.0",
+            "base_url": f"http://127.0.0.1:{port}/v1", "prompt": "brea-vl-v1",
+            "model_server": "ok"}
+        st = run(stack_env, "status", "--out", str(tmp_path))
+        assert st.returncode == 0 and "vlm-engine" in st.stdout, st.stdout
+    finally:
+        down = run(stack_env, "down", "--out", str(tmp_path))
+    assert down.returncode == 0, down.stderr
+    deadline = time.monotonic() + 15
+    while any(alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [n for n, pid in pids.items() if alive(pid)]
