@@ -4,11 +4,12 @@ Byte-level BPE (any text can be encoded, and decoding gives the text back exactl
 with a pre-tokenizer that splits the text into pieces BPE never merges across:
 
 - *names*: a capital letter and what may follow in a SPEC.md branch name
-  (``RB10``, ``LB1+2.a.1``, ``Trachea``) where a name is answered or told: after a
-  quote (the answer's ``"branch":"RMB"``), after ``" → "`` (the motion context's
-  ``Trachea → RMB``, separator included) or after a space that follows neither a
-  comma nor a colon (the context's first name, and the few capitalized words of the
-  fixed wording);
+  (``RB10``, ``LB1+2.a.1``, ``Trachea``) where a name is answered or told, without
+  what precedes it: after a quote (the answer's ``"branch":"RMB"``) or after a space
+  that follows neither a comma nor a colon (the motion context's ``Trachea → RMB``,
+  and the few capitalized words of the fixed wording). A branch is then the same
+  token in the motion context and in the answer, so answering the context's last
+  branch is copying a token;
 - *numbers*: ``0.25``, ``448`` (the answer's depth and coordinates), not the digits
   of a name;
 - everything between: the prompt's fixed wording and the answer's JSON punctuation,
@@ -24,7 +25,7 @@ would tell the model which case a frame comes from, and be missing on a new tree
 a prompt of about 3,700 characters (120 branch names) becomes about 40 tokens, on
 the training trees and on unseen ones alike, an answer about 10 to 40. That keeps a
 small model fast on 2 cores, and the branch it answers is one token, the one the
-motion context spells (without its separator). A new prompt file needs a new
+motion context spells. A new prompt file needs a new
 tokenizer, as it needs a new model.
 
 The special tokens (:data:`SPECIAL_TOKENS`): padding, the start and end of a
@@ -41,7 +42,7 @@ PAD, BOS, EOS, IMAGE = "<pad>", "<s>", "</s>", "<image>"
 SYSTEM, USER, ASSISTANT = "<|system|>", "<|user|>", "<|assistant|>"
 SPECIAL_TOKENS = (PAD, BOS, EOS, IMAGE, SYSTEM, USER, ASSISTANT)
 
-PIECE_PATTERN = (r'(?: → |(?<![,:]) |(?<="))[A-Z][A-Za-z0-9+]*(?:\.[A-Za-z0-9+]+)*'
+PIECE_PATTERN = (r'(?:(?<=[^,:] )|(?<="))[A-Z][A-Za-z0-9+]*(?:\.[A-Za-z0-9+]+)*'
                  r"|(?<![A-Za-z0-9+.])\d+(?:\.\d+)?")
 """The pieces of the module docstring (names, numbers); the text between two is a
 piece of its own."""

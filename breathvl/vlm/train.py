@@ -86,8 +86,7 @@ class VlmTrainSettings:
             loss (the others weigh 1): the branch is what the tracker needs most, and
             one token among many coordinates would get little of the gradient.
         vision_lr_scale: the vision tower's and projector's learning rate is the
-            language model's times this (from scratch; the image path learns slower
-            than the text's shortcuts).
+            language model's times this (from scratch).
         jitter: random brightness and colour balance on the images.
         seed: of the initialization, the batches and the jitter.
         vocab_size, tokenizer_min_frequency: of the tokenizer trained from scratch
@@ -106,8 +105,8 @@ class VlmTrainSettings:
     warmup: int = 100
     weight_decay: float = 0.01
     no_context_fraction: float = 0.3
-    branch_weight: float = 5.0
-    vision_lr_scale: float = 3.0
+    branch_weight: float = 2.0
+    vision_lr_scale: float = 1.0
     jitter: bool = True
     seed: int = 0
     vocab_size: int = DEFAULT_VOCAB_SIZE

@@ -38,9 +38,9 @@ def test_compact_answer_orders_keys_rounds_and_describes_degradations() -> None:
                                AnswerLandmark(name="LB1+2.a.1", x=447.0, y=212.0)],
                     branch="RMB", insertion_depth=0.4249, description="long text")
     text = compact_answer(answer, ["motion_blur", "bubbles"])
-    # 123.4 -> 120 (8-px steps), 3.9 -> 0, 447 -> 448, 212 -> 208 (212/8 = 26.5 rounds to 26)
-    assert text == ('{"branch":"RMB","insertion_depth":0.40,"landmarks":['
-                    '{"name":"RUL","x":120,"y":0},{"name":"LB1+2.a.1","x":448,"y":208}],'
+    # 16-px steps: 123.4 -> 128, 3.9 -> 0, 447 -> 448, 212 -> 208; depth 0.4249 -> 0.4
+    assert text == ('{"branch":"RMB","insertion_depth":0.4,"landmarks":['
+                    '{"name":"RUL","x":128,"y":0},{"name":"LB1+2.a.1","x":448,"y":208}],'
                     '"description":"motion blur, bubbles"}')
     assert list(json.loads(text)) == ["branch", "insertion_depth", "landmarks", "description"]
 
@@ -51,9 +51,9 @@ def test_compact_answer_is_what_the_backend_parses() -> None:
     parsed = parse_answer(compact_answer(answer, []), frozenset(NAMES), 200, 200)
     assert not hasattr(parsed, "reason"), parsed
     assert parsed.branch == "RMB"
-    assert parsed.insertion_depth == 1.0  # 0.98 to the 0.05 step
-    # 224 px of the 448-px image is 100 px of a 200-px frame; y 101 -> 104 -> 46.43
-    assert [(lm.name, lm.x, round(lm.y, 2)) for lm in parsed.landmarks] == [("RIB", 100.0, 46.43)]
+    assert parsed.insertion_depth == 1.0  # 0.98 to the 0.1 step
+    # 224 px of the 448-px image is 100 px of a 200-px frame; y 101 -> 96 -> 42.86
+    assert [(lm.name, lm.x, round(lm.y, 2)) for lm in parsed.landmarks] == [("RIB", 100.0, 42.86)]
     assert parsed.description == CLEAR_VIEW
 
 
@@ -123,7 +123,7 @@ def _record(**over: object) -> dict:
 
 def test_read_export_gives_compact_answers_and_the_user_text(tmp_path: Path) -> None:
     (s,) = read_export(_export(tmp_path, [_record()]))
-    assert s.answer == ('{"branch":"RMB","insertion_depth":0.50,"landmarks":[],'
+    assert s.answer == ('{"branch":"RMB","insertion_depth":0.5,"landmarks":[],'
                         '"description":"fluid"}')
     assert s.user.startswith("This is a 448x448") and s.context == ("Trachea",)
     assert s.image == tmp_path / "images" / "a.jpg" and s.frame == 3

@@ -27,10 +27,10 @@ from breathvl.vlm.tokenizer import (  # noqa: E402
 from breathvl.vlm.train import tokenizer_texts  # noqa: E402
 
 NAMES = ("Trachea", "RMB", "LMB", "RUL", "RB1", "RB10", "RIB", "LB1+2", "LB1+2.a.1")
-ANSWERS = ['{"branch":"RMB","insertion_depth":0.45,"landmarks":[{"name":"RUL","x":120,'
+ANSWERS = ['{"branch":"RMB","insertion_depth":0.4,"landmarks":[{"name":"RUL","x":128,'
            '"y":336}],"description":"clear view"}',
-           '{"branch":"RB10","insertion_depth":1.00,"landmarks":[],"description":"bubbles"}',
-           '{"branch":"LB1+2.a.1","insertion_depth":0.05,"landmarks":[{"name":"RB1","x":8,'
+           '{"branch":"RB10","insertion_depth":1.0,"landmarks":[],"description":"bubbles"}',
+           '{"branch":"LB1+2.a.1","insertion_depth":0.1,"landmarks":[{"name":"RB1","x":16,'
            '"y":448}],"description":"motion blur, fluid"}']
 
 
@@ -57,12 +57,12 @@ def test_decoding_gives_the_text_back_exactly(tok) -> None:  # type: ignore[no-u
 
 def test_branch_names_and_answer_numbers_are_single_tokens(tok) -> None:  # type: ignore[no-untyped-def]
     pieces = tok.tokenize(ANSWERS[0])
-    assert "RMB" in pieces and "RUL" in pieces and "0.45" in pieces and "336" in pieces
+    assert "RMB" in pieces and "RUL" in pieces and "0.4" in pieces and "336" in pieces
     assert "LB1+2.a.1" in tok.tokenize(ANSWERS[2])
-    # the motion context's names carry their separator; the branch list is not split
-    # into names (its pieces are chunks of names)
+    # a name of the motion context is the token the answer spells; the branch list is
+    # not split into names (its pieces are chunks of names)
     user = tok.tokenize(_samples()[1].user)
-    assert "ĠâĨĴĠRUL" in user and "ĠâĨĴĠRB1" in user and "ĠRMB" in user
+    assert ["RMB", "ĠâĨĴĠ", "RUL", "ĠâĨĴĠ", "RB1"] == user[user.index("RMB"):][:5]
     assert ",ĠRB10" not in user and sum(",Ġ" in t for t in user) < len(NAMES) - 1
 
 
@@ -109,3 +109,20 @@ def test_tokenizer_texts_hold_each_prompt_and_answer_once_and_the_system_text_pe
     assert sorted(t for t in texts if t in users) == sorted(users)
     assert sorted(t for t in texts if t in ANSWERS) == sorted(ANSWERS)
     assert texts.count(samples[0].system) == len(users)
+
+
+def test_branch_tokens_mark_the_branch_value_and_weigh_it_in_the_loss(tok) -> None:  # type: ignore[no-untyped-def]
+    import torch
+
+    from breathvl.vlm.data import branch_tokens, collate
+
+    answer = ANSWERS[2]
+    ids = torch.tensor(tok.encode(answer, add_special_tokens=False) + [tok.eos_token_id])
+    marked = branch_tokens(tok, answer, ids)
+    assert tok.decode(ids[marked]) == "LB1+2.a.1"
+    # an answer whose tokens are not the ones given: nothing is marked
+    assert not branch_tokens(tok, answer, ids.flip(0)).any()
+    labels = ids.clone()
+    batch = collate([(ids, labels, {}, marked)], tok.pad_token_id, branch_weight=5.0)
+    w = batch["label_weights"][0]
+    assert w[marked].tolist() == [5.0] * int(marked.sum()) and set(w[~marked].tolist()) == {1.0}
