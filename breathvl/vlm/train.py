@@ -2,7 +2,8 @@
 
 From scratch (no ``base``): a tokenizer trained on the records' prompts and answers
 (:mod:`breathvl.vlm.tokenizer`), a model of :class:`~breathvl.vlm.architecture.ModelSpec`
-built from configurations (:mod:`breathvl.vlm.architecture`), all of it trained. With a
+built from configurations (:mod:`breathvl.vlm.architecture`), its vision tower
+pretrained on the frames (:mod:`breathvl.vlm.vision`), then all of it trained. With a
 ``base`` checkpoint (a folder ``transformers`` loads with ``AutoProcessor`` and
 ``AutoModelForImageTextToText``, such as a hospital's own): its processor and chat
 template as they are, LoRA adapters (``peft``) on its linear layers trained, then
@@ -60,6 +61,7 @@ from breathvl.vlm.tokenizer import (
     train_tokenizer,
     wrap_tokenizer,
 )
+from breathvl.vlm.vision import pretrain_vision
 
 TRAINING_FILE = "training.json"
 MAX_NEW_TOKENS = 160
@@ -87,6 +89,9 @@ class VlmTrainSettings:
             one token among many coordinates would get little of the gradient.
         vision_lr_scale: the vision tower's and projector's learning rate is the
             language model's times this (from scratch).
+        vision_steps, vision_batch_size, vision_lr: the vision tower's pretraining
+            before the whole model is trained (from scratch only; 0 steps: none):
+            :mod:`breathvl.vlm.vision`.
         jitter: random brightness and colour balance on the images.
         seed: of the initialization, the batches and the jitter.
         vocab_size, tokenizer_min_frequency: of the tokenizer trained from scratch
@@ -107,6 +112,9 @@ class VlmTrainSettings:
     no_context_fraction: float = 0.3
     branch_weight: float = 2.0
     vision_lr_scale: float = 1.0
+    vision_steps: int = 400
+    vision_batch_size: int = 64
+    vision_lr: float = 1e-3
     jitter: bool = True
     seed: int = 0
     vocab_size: int = DEFAULT_VOCAB_SIZE
@@ -304,6 +312,14 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         f"tokens, answers {min(answer_lengths)}-{max(answer_lengths)}")
 
     model.to(device)
+    vision_log: list[dict[str, float]] = []
+    t = time.perf_counter()
+    if base is None and cfg.vision_steps > 0:
+        vision_log = pretrain_vision(
+            model, data, train, cfg.spec.image_size // cfg.spec.patch_size, cfg.vision_steps,
+            cfg.vision_batch_size, cfg.vision_lr, cfg.seed,
+            _normalization(processor) if cfg.jitter else None, say, cfg.log_every)
+    t_vision = time.perf_counter() - t
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     groups = _param_groups(model, cfg.vision_lr_scale if base is None else 1.0)
@@ -374,8 +390,9 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
                             "mean": float(np.mean(lengths))},
         "answer_tokens": {"min": min(answer_lengths), "max": max(answer_lengths),
                           "mean": float(np.mean(answer_lengths))},
-        "losses": losses, "validation": check,
-        "timing_s": {"encode": round(t_encode, 1), "train": round(t_train, 1),
+        "losses": losses, "vision_losses": vision_log, "validation": check,
+        "timing_s": {"encode": round(t_encode, 1), "vision": round(t_vision, 1),
+                     "train": round(t_train, 1),
                      "validate": round(t_val, 1),
                      "total": round(time.perf_counter() - t_start, 1)},
         "machine": {"python": platform.python_version(), "torch": torch.__version__,

@@ -50,7 +50,8 @@ def export(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _settings(**over: object) -> VlmTrainSettings:
     base = {"steps": 4, "batch_size": 4, "spec": TINY, "log_every": 2, "validate": 2,
-            "threads": 1, "warmup": 2, "tokenizer_min_frequency": 2}
+            "threads": 1, "warmup": 2, "tokenizer_min_frequency": 2, "vision_steps": 4,
+            "vision_batch_size": 4}
     base.update(over)
     return VlmTrainSettings(**base)  # type: ignore[arg-type]
 
@@ -66,6 +67,7 @@ def test_from_scratch_writes_a_checkpoint_transformers_loads_and_answers_with(
     assert doc["samples"] == summary["samples"] == len(read_export(export, "train")) > 0
     assert doc["test_samples"] == len(read_export(export, "test"))
     assert [row["step"] for row in doc["losses"]] == [2, 4]
+    assert [row["step"] for row in doc["vision_losses"]] == [2, 4]  # the tower's pretraining
     assert doc["base"] is None and doc["settings"]["spec"]["text_layers"] == TINY.text_layers
     for mode in ("with_motion_context", "without_motion_context"):
         assert 0.0 <= doc["validation"][mode]["parse_rate"] <= 1.0
@@ -93,7 +95,7 @@ def test_base_fine_tunes_a_checkpoint_of_the_family_with_lora_and_merges_it(
     build_processor(tok, TINY).save_pretrained(base)
     out = tmp_path / "tuned"
     summary = train_vlm([export], out, _settings(lr=1e-2, validate=0), base=base)
-    assert summary["base"] == str(base)
+    assert summary["base"] == str(base) and summary["vision_losses"] == []  # LoRA only
     names = {p.name for p in out.iterdir()}
     assert FILES <= names and "adapter_config.json" not in names  # merged: a plain checkpoint
     before, after = load_file(base / "model.safetensors"), load_file(out / "model.safetensors")
