@@ -5,9 +5,11 @@ Each sample is encoded the way ``transformers serve`` encodes the backend's requ
 the processor's chat template over :meth:`~breathvl.vlm.records.VqaSample.messages`
 with the generation prompt, the image through the processor, then the answer and the
 end-of-sequence token. Only the answer and that token are learned (the prompt's
-labels are -100). Every sample is encoded twice, with its motion context and
-without (:func:`~breathvl.vlm.records.without_context`); a batch takes the second
-for a ``no_context_fraction`` of its samples, so one model answers both ways.
+labels are -100). Every sample is encoded with its motion context, without it
+(:func:`~breathvl.vlm.records.without_context`) and, for training, with a shorter
+branch list (:func:`~breathvl.vlm.records.with_fewer_branches`); a batch takes the
+second for a ``no_context_fraction`` of its samples, so one model answers both ways,
+and the third for a ``fewer_branches_fraction`` of the others.
 
 :func:`photometric_jitter` changes brightness and colour balance of a batch's
 images on the fly (the case-level scope looks of :mod:`breathvl.vlm.plan` do the
@@ -41,6 +43,8 @@ class Encoded:
         branch_tokens: which of the answer's tokens (and the end token after it)
             spell the ``branch`` value, a 1-D bool tensor (all False when the
             tokenizer's pieces do not line up with the answer's characters).
+        fewer_branches: (input_ids, labels) with the context and a shorter branch
+            list (:func:`~breathvl.vlm.records.with_fewer_branches`), or None.
     """
 
     with_context: tuple[Any, Any]
@@ -48,6 +52,7 @@ class Encoded:
     images: dict[str, Any]
     prompt_length: int
     branch_tokens: Any = None
+    fewer_branches: tuple[Any, Any] | None = None
 
 
 def prompt_text(processor: Any, sample: VqaSample) -> str:
@@ -107,17 +112,22 @@ def branch_tokens(tokenizer: Any, answer: str, answer_ids: Any) -> Any:
     return out
 
 
-def encode(processor: Any, sample: VqaSample) -> Encoded:
-    """:class:`Encoded` of ``sample`` (both context modes)."""
+def encode(processor: Any, sample: VqaSample, fewer: VqaSample | None = None) -> Encoded:
+    """:class:`Encoded` of ``sample`` (both context modes, and ``fewer``: the sample
+    with a shorter branch list, when given)."""
     import torch
 
     image = load_image(sample)
     ids, labels, images, n = _ids(processor, sample, image)
     ids0, labels0, _, _ = _ids(processor, without_context(sample), image)
+    short = None
+    if fewer is not None:
+        ids1, labels1, _, _ = _ids(processor, fewer, image)
+        short = (ids1, labels1)
     images = {k: (v.to(torch.float16) if v.is_floating_point() else v)
               for k, v in images.items()}
     return Encoded((ids, labels), (ids0, labels0), images, n,
-                   branch_tokens(processor.tokenizer, sample.answer, ids[n:]))
+                   branch_tokens(processor.tokenizer, sample.answer, ids[n:]), short)
 
 
 Item = tuple[Any, Any, dict[str, Any], Any]
@@ -154,16 +164,26 @@ def collate(items: Sequence[Item], pad_id: int, branch_weight: float = 1.0
 
 
 def pick(data: Sequence[Encoded], index: Sequence[int], rng: np.random.Generator,
-         no_context_fraction: float) -> list[Item]:
+         no_context_fraction: float, fewer_branches_fraction: float = 0.0) -> list[Item]:
     """The batch items of samples ``index``: each without its context with
-    probability ``no_context_fraction``."""
-    if not 0.0 <= no_context_fraction <= 1.0:
-        raise ValueError(f"no_context_fraction must be in [0, 1], got {no_context_fraction}")
+    probability ``no_context_fraction``, else with its shorter branch list (when it
+    has one) with probability ``fewer_branches_fraction``."""
+    for name, v in (("no_context_fraction", no_context_fraction),
+                    ("fewer_branches_fraction", fewer_branches_fraction)):
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {v}")
     drop = rng.random(len(index)) < no_context_fraction
+    short = rng.random(len(index)) < fewer_branches_fraction
     out = []
-    for i, d in zip(index, drop, strict=True):
-        ids, lab = data[i].without_context if d else data[i].with_context
-        out.append((ids, lab, data[i].images, data[i].branch_tokens))
+    for i, d, f in zip(index, drop, short, strict=True):
+        e = data[i]
+        if d:
+            ids, lab = e.without_context
+        elif f and e.fewer_branches is not None:
+            ids, lab = e.fewer_branches
+        else:
+            ids, lab = e.with_context
+        out.append((ids, lab, e.images, e.branch_tokens))
     return out
 
 

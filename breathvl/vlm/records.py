@@ -40,7 +40,7 @@ from typing import Any
 from breathvl.errors import BreathVLError
 from breathvl.semantic.answer import MODEL_IMAGE_SIZE, Answer
 from breathvl.semantic.context import MotionContext
-from breathvl.semantic.prompts import context_sentence
+from breathvl.semantic.prompts import PromptTemplate, context_sentence
 
 DEPTH_STEP = 0.1
 """The insertion depth of a training answer is rounded to this step."""
@@ -134,6 +134,47 @@ def without_context(sample: VqaSample) -> VqaSample:
         raise InvalidRecords(f"record {sample.id}: its user text does not hold its motion "
                              f"context sentence {have!r} once")
     return replace(sample, user=sample.user.replace(have, context_sentence(None)), context=())
+
+
+_SENTINEL = "\x00"
+
+
+def branch_list(sample: VqaSample, prompt: PromptTemplate) -> list[str] | None:
+    """The patient's branch names as ``sample``'s user text lists them, read with the
+    prompt file the text was written from; None when the text is not that prompt's
+    (then it cannot be re-rendered)."""
+    template = prompt.user_text(MotionContext(sample.context), [_SENTINEL])
+    head, _, tail = template.partition(_SENTINEL)
+    if not (sample.user.startswith(head) and sample.user.endswith(tail)):
+        return None
+    listed = sample.user[len(head):len(sample.user) - len(tail)]
+    names = listed.split(", ")
+    if prompt.user_text(MotionContext(sample.context), names) != sample.user:
+        return None
+    return names
+
+
+def with_fewer_branches(sample: VqaSample, prompt: PromptTemplate, rng: Any,
+                        keep: tuple[float, float] = (0.5, 0.9)) -> VqaSample | None:
+    """``sample`` asked with a shorter branch list: a random share in ``keep`` of the
+    names, in their order, always with the motion context's and the answer's names.
+    The answer does not change. None when the list cannot be read
+    (:func:`branch_list`).
+
+    Why: the list comes between the motion context and the answer, so its length
+    sets how far back the context is; a model trained on few lists learns to copy the
+    context's last branch from a distance, not from the arrow before it, and picks
+    another of the context's branches on a tree whose list is longer or shorter
+    (measured: on one unseen phantom the first instead of the last, every frame)."""
+    names = branch_list(sample, prompt)
+    if names is None:
+        return None
+    answer = json.loads(sample.answer)
+    needed = {*sample.context, str(answer.get("branch")),
+              *(str(lm.get("name")) for lm in answer.get("landmarks", []))}
+    share = float(rng.uniform(*keep))
+    kept = [n for n in names if n in needed or rng.random() < share]
+    return replace(sample, user=prompt.user_text(MotionContext(sample.context), kept))
 
 
 def _turns(rec: dict[str, Any], where: str) -> tuple[str, str, str]:

@@ -38,6 +38,7 @@ import numpy as np
 from breathvl import __version__
 from breathvl.errors import BreathVLError
 from breathvl.semantic.answer import Answer
+from breathvl.semantic.prompts import load_prompt
 from breathvl.vlm.architecture import (
     SMALL,
     ModelSpec,
@@ -54,7 +55,7 @@ from breathvl.vlm.data import (
     pick,
     prompt_text,
 )
-from breathvl.vlm.records import VqaSample, read_export, without_context
+from breathvl.vlm.records import VqaSample, read_export, with_fewer_branches, without_context
 from breathvl.vlm.tokenizer import (
     DEFAULT_MIN_FREQUENCY,
     DEFAULT_VOCAB_SIZE,
@@ -84,6 +85,8 @@ class VlmTrainSettings:
         weight_decay: AdamW's.
         no_context_fraction: share of a batch's samples shown without their motion
             context.
+        fewer_branches_fraction: share of the other samples shown with a shorter
+            branch list (:func:`~breathvl.vlm.records.with_fewer_branches`).
         branch_weight: weight of the tokens of the answer's ``branch`` value in the
             loss (the others weigh 1): the branch is what the tracker needs most, and
             one token among many coordinates would get little of the gradient.
@@ -110,6 +113,7 @@ class VlmTrainSettings:
     warmup: int = 100
     weight_decay: float = 0.01
     no_context_fraction: float = 0.3
+    fewer_branches_fraction: float = 0.5
     branch_weight: float = 2.0
     vision_lr_scale: float = 1.0
     vision_steps: int = 400
@@ -304,7 +308,11 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         + f", {device}")
 
     t = time.perf_counter()
-    data: list[Encoded] = [encode(processor, s) for s in train]
+    prompt = load_prompt()
+    list_rng = np.random.default_rng(cfg.seed + 3)
+    data: list[Encoded] = [
+        encode(processor, s, with_fewer_branches(s, prompt, list_rng)
+               if cfg.fewer_branches_fraction > 0 else None) for s in train]
     t_encode = time.perf_counter() - t
     lengths = [int(d.with_context[0].shape[0]) for d in data]
     answer_lengths = [int(d.with_context[0].shape[0]) - d.prompt_length for d in data]
@@ -337,8 +345,8 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         if len(order) < cfg.batch_size:
             order += [int(i) for i in rng.permutation(len(data))]
         index, order = order[:cfg.batch_size], order[cfg.batch_size:]
-        batch = collate(pick(data, index, rng, cfg.no_context_fraction), int(pad),
-                        cfg.branch_weight)
+        batch = collate(pick(data, index, rng, cfg.no_context_fraction,
+                             cfg.fewer_branches_fraction), int(pad), cfg.branch_weight)
         if norm is not None and batch.get("pixel_values") is not None \
                 and batch["pixel_values"].dim() == 4:
             batch["pixel_values"] = photometric_jitter(batch["pixel_values"], rng, *norm)

@@ -173,3 +173,30 @@ def test_check_plan_refuses_bench_seeds_and_shared_seeds() -> None:
     other = CaseSpec("q", 3001, 10, 5.0, "default")
     with pytest.raises(InvalidPlan, match="both training and evaluation"):
         check_plan(VlmPlan((other,), (other,)))
+
+
+def test_branch_list_is_read_back_and_a_shorter_one_keeps_what_the_answer_needs() -> None:
+    import numpy as np
+
+    from breathvl.vlm.records import branch_list, with_fewer_branches
+
+    prompt = load_prompt()
+    names = ("Trachea", "RMB", "LMB", "RUL", "RIB", "LB1+2.a.1", "RB1", "RB2", "RB3", "RB4")
+    ctx = ("Trachea", "RMB")
+    answer = ('{"branch":"RIB","insertion_depth":0.4,"landmarks":[{"name":"RB4","x":16,'
+              '"y":32}],"description":"clear view"}')
+    s = VqaSample("c/1", Path("x.jpg"), prompt.system,
+                  prompt.user_text(MotionContext(ctx), names), answer, ctx, "c", 1)
+    assert branch_list(s, prompt) == list(names)
+    rng = np.random.default_rng(0)
+    lengths = set()
+    for _ in range(20):
+        short = with_fewer_branches(s, prompt, rng, keep=(0.0, 0.5))
+        assert short is not None and short.answer == s.answer and short.context == ctx
+        kept = branch_list(short, prompt)
+        assert kept is not None and {"Trachea", "RMB", "RIB", "RB4"} <= set(kept)
+        assert kept == [n for n in names if n in kept]  # in the tree's order
+        lengths.add(len(kept))
+    assert len(lengths) > 2 and max(lengths) < len(names)
+    other = VqaSample("c/1", Path("x.jpg"), "", "another prompt's text", answer, ctx, "c", 1)
+    assert branch_list(other, prompt) is None and with_fewer_branches(other, prompt, rng) is None
