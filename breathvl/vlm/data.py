@@ -7,9 +7,11 @@ with the generation prompt, the image through the processor, then the answer and
 end-of-sequence token. Only the answer and that token are learned (the prompt's
 labels are -100). Every sample is encoded with its motion context, without it
 (:func:`~breathvl.vlm.records.without_context`) and, for training, with a shorter
-branch list (:func:`~breathvl.vlm.records.with_fewer_branches`); a batch takes the
-second for a ``no_context_fraction`` of its samples, so one model answers both ways,
-and the third for a ``fewer_branches_fraction`` of the others.
+branch list (:func:`~breathvl.vlm.records.with_fewer_branches`) and with a
+misleading context (:func:`~breathvl.vlm.records.misleading_contexts`); a batch
+takes the second for a ``no_context_fraction`` of its samples, so one model answers
+both ways, the fourth for a ``wrong_context_fraction`` of the others, and the third
+for a ``fewer_branches_fraction`` of the rest.
 
 :func:`photometric_jitter` changes brightness and colour balance of a batch's
 images on the fly (the case-level scope looks of :mod:`breathvl.vlm.plan` do the
@@ -45,6 +47,9 @@ class Encoded:
             tokenizer's pieces do not line up with the answer's characters).
         fewer_branches: (input_ids, labels) with the context and a shorter branch
             list (:func:`~breathvl.vlm.records.with_fewer_branches`), or None.
+        wrong_context: (input_ids, labels) with a misleading context
+            (:func:`~breathvl.vlm.records.misleading_contexts`) and the true answer,
+            or None.
     """
 
     with_context: tuple[Any, Any]
@@ -53,6 +58,7 @@ class Encoded:
     prompt_length: int
     branch_tokens: Any = None
     fewer_branches: tuple[Any, Any] | None = None
+    wrong_context: tuple[Any, Any] | None = None
 
 
 def prompt_text(processor: Any, sample: VqaSample) -> str:
@@ -112,9 +118,11 @@ def branch_tokens(tokenizer: Any, answer: str, answer_ids: Any) -> Any:
     return out
 
 
-def encode(processor: Any, sample: VqaSample, fewer: VqaSample | None = None) -> Encoded:
-    """:class:`Encoded` of ``sample`` (both context modes, and ``fewer``: the sample
-    with a shorter branch list, when given)."""
+def encode(processor: Any, sample: VqaSample, fewer: VqaSample | None = None,
+           wrong: VqaSample | None = None) -> Encoded:
+    """:class:`Encoded` of ``sample`` (both context modes; ``fewer``: the sample with a
+    shorter branch list, ``wrong``: the sample with a misleading context, when
+    given)."""
     import torch
 
     image = load_image(sample)
@@ -124,10 +132,14 @@ def encode(processor: Any, sample: VqaSample, fewer: VqaSample | None = None) ->
     if fewer is not None:
         ids1, labels1, _, _ = _ids(processor, fewer, image)
         short = (ids1, labels1)
+    misled = None
+    if wrong is not None:
+        ids2, labels2, _, _ = _ids(processor, wrong, image)
+        misled = (ids2, labels2)
     images = {k: (v.to(torch.float16) if v.is_floating_point() else v)
               for k, v in images.items()}
     return Encoded((ids, labels), (ids0, labels0), images, n,
-                   branch_tokens(processor.tokenizer, sample.answer, ids[n:]), short)
+                   branch_tokens(processor.tokenizer, sample.answer, ids[n:]), short, misled)
 
 
 Item = tuple[Any, Any, dict[str, Any], Any]
@@ -164,21 +176,29 @@ def collate(items: Sequence[Item], pad_id: int, branch_weight: float = 1.0
 
 
 def pick(data: Sequence[Encoded], index: Sequence[int], rng: np.random.Generator,
-         no_context_fraction: float, fewer_branches_fraction: float = 0.0) -> list[Item]:
+         no_context_fraction: float, fewer_branches_fraction: float = 0.0,
+         wrong_context_fraction: float = 0.0) -> list[Item]:
     """The batch items of samples ``index``: each without its context with
-    probability ``no_context_fraction``, else with its shorter branch list (when it
-    has one) with probability ``fewer_branches_fraction``."""
+    probability ``no_context_fraction``, else with its misleading context (when it
+    has one) with probability ``wrong_context_fraction``, else with its shorter
+    branch list (when it has one) with probability ``fewer_branches_fraction``."""
     for name, v in (("no_context_fraction", no_context_fraction),
-                    ("fewer_branches_fraction", fewer_branches_fraction)):
+                    ("fewer_branches_fraction", fewer_branches_fraction),
+                    ("wrong_context_fraction", wrong_context_fraction)):
         if not 0.0 <= v <= 1.0:
             raise ValueError(f"{name} must be in [0, 1], got {v}")
     drop = rng.random(len(index)) < no_context_fraction
     short = rng.random(len(index)) < fewer_branches_fraction
+    # drawn only when asked for, so that runs without it keep their batches
+    wrong = (rng.random(len(index)) < wrong_context_fraction if wrong_context_fraction > 0
+             else np.zeros(len(index), dtype=bool))
     out = []
-    for i, d, f in zip(index, drop, short, strict=True):
+    for i, d, f, w in zip(index, drop, short, wrong, strict=True):
         e = data[i]
         if d:
             ids, lab = e.without_context
+        elif w and e.wrong_context is not None:
+            ids, lab = e.wrong_context
         elif f and e.fewer_branches is not None:
             ids, lab = e.fewer_branches
         else:

@@ -177,6 +177,48 @@ def with_fewer_branches(sample: VqaSample, prompt: PromptTemplate, rng: Any,
     return replace(sample, user=prompt.user_text(MotionContext(sample.context), kept))
 
 
+def with_other_context(sample: VqaSample, context: Sequence[str],
+                       prompt: PromptTemplate) -> VqaSample | None:
+    """``sample`` asked with another motion ``context`` (oldest first), its branch
+    list and its answer unchanged; None when the list cannot be read
+    (:func:`branch_list`)."""
+    names = branch_list(sample, prompt)
+    if names is None:
+        return None
+    ctx = tuple(str(b) for b in context)
+    return replace(sample, user=prompt.user_text(MotionContext(ctx), names), context=ctx)
+
+
+def answer_branch(sample: VqaSample) -> str:
+    """The ``branch`` of ``sample``'s answer."""
+    return str(json.loads(sample.answer).get("branch"))
+
+
+def misleading_contexts(samples: Sequence[VqaSample], rng: Any) -> list[tuple[str, ...] | None]:
+    """For every sample, the motion context of another sample of the same case whose
+    last branch is neither the sample's answer nor its own context's last branch:
+    the context a tracker that is somewhere else in the same tree would send. None
+    for a sample without a context, or when its case has no such other context.
+
+    Why: an exported context is the ground truth's, so a model trained on those alone
+    learns that the context is always right and repeats it; in the tracker the
+    context is the tracker's own estimate, and a wrong one was then repeated for
+    hundreds of frames while the image showed another airway."""
+    by_case: dict[str, list[tuple[str, ...]]] = {}
+    for s in samples:
+        if s.context:
+            by_case.setdefault(s.case, []).append(s.context)
+    out: list[tuple[str, ...] | None] = []
+    for s in samples:
+        if not s.context:
+            out.append(None)
+            continue
+        truth = answer_branch(s)
+        others = [c for c in by_case.get(s.case, ()) if c[-1] not in (truth, s.context[-1])]
+        out.append(others[int(rng.integers(len(others)))] if others else None)
+    return out
+
+
 def _turns(rec: dict[str, Any], where: str) -> tuple[str, str, str]:
     turns = rec.get("conversations")
     if not isinstance(turns, list) or not turns:

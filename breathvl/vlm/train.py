@@ -55,7 +55,14 @@ from breathvl.vlm.data import (
     pick,
     prompt_text,
 )
-from breathvl.vlm.records import VqaSample, read_export, with_fewer_branches, without_context
+from breathvl.vlm.records import (
+    VqaSample,
+    misleading_contexts,
+    read_export,
+    with_fewer_branches,
+    with_other_context,
+    without_context,
+)
 from breathvl.vlm.tokenizer import (
     DEFAULT_MIN_FREQUENCY,
     DEFAULT_VOCAB_SIZE,
@@ -87,6 +94,10 @@ class VlmTrainSettings:
             context.
         fewer_branches_fraction: share of the other samples shown with a shorter
             branch list (:func:`~breathvl.vlm.records.with_fewer_branches`).
+        wrong_context_fraction: share of the samples with a context shown with a
+            misleading one, the answer still the truth
+            (:func:`~breathvl.vlm.records.misleading_contexts`): in the tracker the
+            context is the tracker's own estimate, and it can be wrong.
         branch_weight: weight of the tokens of the answer's ``branch`` value in the
             loss (the others weigh 1): the branch is what the tracker needs most, and
             one token among many coordinates would get little of the gradient.
@@ -114,6 +125,7 @@ class VlmTrainSettings:
     weight_decay: float = 0.01
     no_context_fraction: float = 0.3
     fewer_branches_fraction: float = 0.5
+    wrong_context_fraction: float = 0.2
     branch_weight: float = 2.0
     vision_lr_scale: float = 1.0
     vision_steps: int = 400
@@ -136,9 +148,11 @@ class VlmTrainSettings:
         if self.steps < 1 or self.batch_size < 1:
             raise TrainingFailed(f"steps and batch size must be at least 1, got {self.steps} "
                                  f"and {self.batch_size}")
-        if not 0.0 <= self.no_context_fraction <= 1.0:
-            raise TrainingFailed("the no-context fraction must be in [0, 1], got "
-                                 f"{self.no_context_fraction}")
+        for name in ("no_context_fraction", "fewer_branches_fraction",
+                     "wrong_context_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise TrainingFailed(f"{name.replace('_', ' ')} must be in [0, 1], got {v}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise TrainingFailed(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -244,25 +258,40 @@ def answer_greedily(model: Any, processor: Any, sample: VqaSample,
     return str(processor.decode(out[0, enc["input_ids"].shape[1]:], skip_special_tokens=True))
 
 
-def validate(model: Any, processor: Any, samples: Sequence[VqaSample]) -> dict[str, Any]:
-    """Greedy answers to ``samples`` with and without the context: the share that
-    parse as the backend's answer and the branch accuracy (an unparseable answer
-    counts as wrong)."""
+VALIDATION_MODES = ("with_motion_context", "without_motion_context", "with_wrong_context")
+"""How :func:`validate` asks: the true context, none, a misleading one
+(:func:`~breathvl.vlm.records.misleading_contexts`, among the samples asked)."""
+
+
+def validate(model: Any, processor: Any, samples: Sequence[VqaSample],
+             seed: int = 0) -> dict[str, Any]:
+    """Greedy answers to ``samples`` in every :data:`VALIDATION_MODES` mode: the share
+    that parse as the backend's answer and the branch accuracy (an unparseable answer
+    counts as wrong; ``with_wrong_context`` over the samples that have one)."""
     model.eval()
     result: dict[str, Any] = {"samples": len(samples)}
-    for mode in ("with_motion_context", "without_motion_context"):
+    prompt = load_prompt()
+    misled = misleading_contexts(samples, np.random.default_rng(seed))
+    asked = {
+        "with_motion_context": list(samples),
+        "without_motion_context": [without_context(s) for s in samples],
+        "with_wrong_context": [q for s, w in zip(samples, misled, strict=True)
+                               if w is not None
+                               and (q := with_other_context(s, w, prompt)) is not None],
+    }
+    for mode in VALIDATION_MODES:
         parsed = right = 0
-        for s in samples:
-            q = s if mode == "with_motion_context" else without_context(s)
+        for q in asked[mode]:
             text = answer_greedily(model, processor, q)
             try:
                 got = Answer.model_validate_json(text)
             except ValueError:
                 continue
             parsed += 1
-            right += got.branch == Answer.model_validate_json(s.answer).branch
-        n = max(1, len(samples))
-        result[mode] = {"parse_rate": parsed / n, "branch_acc": right / n}
+            right += got.branch == Answer.model_validate_json(q.answer).branch
+        n = max(1, len(asked[mode]))
+        result[mode] = {"samples": len(asked[mode]), "parse_rate": parsed / n,
+                        "branch_acc": right / n}
     return result
 
 
@@ -310,9 +339,13 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
     t = time.perf_counter()
     prompt = load_prompt()
     list_rng = np.random.default_rng(cfg.seed + 3)
+    wrong = (misleading_contexts(train, np.random.default_rng(cfg.seed + 5))
+             if cfg.wrong_context_fraction > 0 else [None] * len(train))
     data: list[Encoded] = [
         encode(processor, s, with_fewer_branches(s, prompt, list_rng)
-               if cfg.fewer_branches_fraction > 0 else None) for s in train]
+               if cfg.fewer_branches_fraction > 0 else None,
+               with_other_context(s, w, prompt) if w is not None else None)
+        for s, w in zip(train, wrong, strict=True)]
     t_encode = time.perf_counter() - t
     lengths = [int(d.with_context[0].shape[0]) for d in data]
     answer_lengths = [int(d.with_context[0].shape[0]) - d.prompt_length for d in data]
@@ -346,7 +379,8 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
             order += [int(i) for i in rng.permutation(len(data))]
         index, order = order[:cfg.batch_size], order[cfg.batch_size:]
         batch = collate(pick(data, index, rng, cfg.no_context_fraction,
-                             cfg.fewer_branches_fraction), int(pad), cfg.branch_weight)
+                             cfg.fewer_branches_fraction, cfg.wrong_context_fraction),
+                        int(pad), cfg.branch_weight)
         if norm is not None and batch.get("pixel_values") is not None \
                 and batch["pixel_values"].dim() == 4:
             batch["pixel_values"] = photometric_jitter(batch["pixel_values"], rng, *norm)
@@ -384,7 +418,7 @@ def train_vlm(exports: Sequence[str | Path], out: str | Path,
         check = validate(model, processor, [test[i] for i in chosen])
         say("vlm train: test split " + ", ".join(
             f"{m}: parse {check[m]['parse_rate']:.3f}, branch {check[m]['branch_acc']:.3f}"
-            for m in ("with_motion_context", "without_motion_context")))
+            for m in VALIDATION_MODES))
     t_val = time.perf_counter() - t
     summary = {
         "generator": f"breathvl {__version__}",

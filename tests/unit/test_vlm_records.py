@@ -200,3 +200,77 @@ def test_branch_list_is_read_back_and_a_shorter_one_keeps_what_the_answer_needs(
     assert len(lengths) > 2 and max(lengths) < len(names)
     other = VqaSample("c/1", Path("x.jpg"), "", "another prompt's text", answer, ctx, "c", 1)
     assert branch_list(other, prompt) is None and with_fewer_branches(other, prompt, rng) is None
+
+
+def _case_sample(case: str, frame: int, context: tuple[str, ...], branch: str) -> VqaSample:
+    prompt = load_prompt()
+    answer = f'{{"branch":"{branch}","insertion_depth":0.4,"landmarks":[],"description":"x"}}'
+    return VqaSample(f"{case}/{frame}", Path("x.jpg"), prompt.system,
+                     prompt.user_text(MotionContext(context), NAMES), answer, context, case,
+                     frame)
+
+
+def test_misleading_contexts_come_from_the_same_case_and_point_elsewhere() -> None:
+    import numpy as np
+
+    from breathvl.vlm.records import misleading_contexts
+
+    samples = [
+        _case_sample("a", 0, (), "Trachea"),
+        _case_sample("a", 1, ("Trachea",), "Trachea"),
+        _case_sample("a", 2, ("Trachea", "RMB"), "RMB"),
+        _case_sample("a", 3, ("Trachea", "RMB", "RUL"), "RUL"),
+        _case_sample("b", 0, ("Trachea",), "LMB"),  # the only one of its case
+    ]
+    rng = np.random.default_rng(0)
+    seen: dict[int, set[tuple[str, ...]]] = {i: set() for i in range(len(samples))}
+    for _ in range(30):
+        got = misleading_contexts(samples, rng)
+        assert got[0] is None and got[4] is None  # no context; no other of case b
+        for i in (1, 2, 3):
+            ctx = got[i]
+            assert ctx is not None and ctx in {s.context for s in samples[1:4]}
+            truth = json.loads(samples[i].answer)["branch"]
+            assert ctx[-1] != truth and ctx[-1] != samples[i].context[-1]
+            seen[i].add(ctx)
+    assert seen[1] == {("Trachea", "RMB"), ("Trachea", "RMB", "RUL")}  # drawn, not fixed
+
+
+def test_with_other_context_changes_the_context_sentence_only() -> None:
+    from breathvl.vlm.records import with_other_context
+
+    prompt = load_prompt()
+    s = _case_sample("a", 3, ("Trachea", "RMB", "RUL"), "RUL")
+    got = with_other_context(s, ("Trachea", "LMB"), prompt)
+    assert got is not None
+    assert got.context == ("Trachea", "LMB") and got.answer == s.answer
+    assert got.user == prompt.user_text(MotionContext(("Trachea", "LMB")), NAMES)
+    assert context_sentence(MotionContext(("Trachea", "LMB"))) in got.user
+    other = VqaSample("c/1", Path("x.jpg"), "", "another prompt's text", s.answer, s.context,
+                      "c", 1)
+    assert with_other_context(other, ("Trachea",), prompt) is None
+
+
+def test_pick_takes_the_misleading_context_for_its_share_of_the_samples() -> None:
+    import numpy as np
+
+    from breathvl.vlm.data import Encoded, pick
+
+    def enc(wrong: bool) -> Encoded:
+        return Encoded(("with", None), ("without", None), {}, 0, None, ("fewer", None),
+                       ("wrong", None) if wrong else None)
+
+    data = [enc(True), enc(False)]
+    rng = np.random.default_rng(0)
+    kinds = [item[0] for _ in range(500) for item in pick(data, [0, 1], rng, 0.2, 0.5, 0.25)]
+    first, second = kinds[0::2], kinds[1::2]
+    assert "wrong" not in second  # no misleading context: never taken
+    share = first.count("wrong") / len(first)
+    assert 0.15 < share < 0.25  # 0.25 of the 0.8 with a context
+    assert first.count("without") / len(first) == pytest.approx(0.2, abs=0.05)
+    with pytest.raises(ValueError, match="wrong_context_fraction"):
+        pick(data, [0], rng, 0.2, 0.5, 1.5)
+    # without the misleading share, the batches are those of before it existed
+    a = pick(data, [0, 1, 0, 1], np.random.default_rng(3), 0.3, 0.5)
+    b = pick(data, [0, 1, 0, 1], np.random.default_rng(3), 0.3, 0.5, 0.0)
+    assert [x[0] for x in a] == [x[0] for x in b]
