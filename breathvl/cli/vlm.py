@@ -35,6 +35,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                     help="peak learning rate (default 1e-3; 2e-4 with --base)")
     tr.add_argument("--no-context-fraction", type=float, default=None,
                     help="share of the samples shown without their motion context (0.3)")
+    tr.add_argument("--wrong-context-fraction", type=float, default=None,
+                    help="share of the samples with a context shown with a misleading one "
+                         "(another frame's of the same case) and the true answer (0)")
     tr.add_argument("--size", choices=("small", "tiny"), default="small",
                     help="the model's size from scratch: small (the shipped model) or tiny "
                          "(tests)")
@@ -89,7 +92,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except ImportError as err:
         raise BreathVLError(f"breathvl vlm train needs the vlm extra ({err}): {_EXTRA}") from None
     given = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
-             "no_context_fraction": args.no_context_fraction, "threads": args.threads,
+             "no_context_fraction": args.no_context_fraction,
+             "wrong_context_fraction": args.wrong_context_fraction, "threads": args.threads,
              "seed": args.seed, "validate": args.validate}
     options = {k: v for k, v in given.items() if v is not None}
     if args.base is not None and args.lr is None:

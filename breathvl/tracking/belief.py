@@ -57,6 +57,12 @@ class BeliefSettings:
             mass, so that no single proposal rules a branch out.
         depth_sigma_mm: how far along the answered branch its insertion depth is
             trusted, mm.
+        answer_power: exponent on the likelihood of a proposal without a posterior
+            (one answered branch and a confidence: the ``openai`` backend's). Such an
+            answer is read as if its errors were spread evenly over every other
+            branch, which makes one answer outweigh dozens of frames of registration
+            cost; and its context is the tracker's own, so its errors repeat the
+            tracker's. < 1 tempers it; 1 takes it as it is.
         position_sigma_mm: spread of a known position (a start), mm.
         cost_radius_mm: a costed pose is evidence for the places this close to it.
         cost_temperature: the registration cost as a likelihood,
@@ -69,6 +75,7 @@ class BeliefSettings:
     proposal_power: float = 1.0
     proposal_floor: float = 0.02
     depth_sigma_mm: float = 6.0
+    answer_power: float = 1.0
     position_sigma_mm: float = 4.0
     cost_radius_mm: float = 3.0
     cost_temperature: float = 0.1
@@ -247,7 +254,10 @@ class PlaceBelief:
             # not kept: a place the frame does not look like is less likely)
             along = 0.25 + np.exp(-0.5 * ((self.arclength[on] - s0) / s.depth_sigma_mm) ** 2)
             lik[on] = lik[on] * along
-        return np.asarray(lik / lik.max())
+        lik = lik / lik.max()
+        if not proposal.branch_posterior and s.answer_power != 1.0:
+            lik = lik ** s.answer_power
+        return np.asarray(lik)
 
     def observe_proposal(self, proposal: SemanticProposal) -> bool:
         """Re-weight the belief by a proposal; False (nothing changed) when it has no

@@ -97,7 +97,9 @@ class VlmTrainSettings:
         wrong_context_fraction: share of the samples with a context shown with a
             misleading one, the answer still the truth
             (:func:`~breathvl.vlm.records.misleading_contexts`): in the tracker the
-            context is the tracker's own estimate, and it can be wrong.
+            context is the tracker's own estimate, and it can be wrong. Off in the
+            shipped model: tried at 0.25, it answered a wrong context right more
+            often but the true one less (docs/vlm-model-card.md).
         branch_weight: weight of the tokens of the answer's ``branch`` value in the
             loss (the others weigh 1): the branch is what the tracker needs most, and
             one token among many coordinates would get little of the gradient.
@@ -125,7 +127,7 @@ class VlmTrainSettings:
     weight_decay: float = 0.01
     no_context_fraction: float = 0.3
     fewer_branches_fraction: float = 0.5
-    wrong_context_fraction: float = 0.2
+    wrong_context_fraction: float = 0.0
     branch_weight: float = 2.0
     vision_lr_scale: float = 1.0
     vision_steps: int = 400

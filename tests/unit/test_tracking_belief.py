@@ -351,3 +351,23 @@ def test_the_radius_holding_a_mass_is_hand_worked(small_tree: CenterlineTree) ->
     assert b.radius_holding(b.positions[trachea[9]], 0.2) == 1.0
     assert b.radius_holding(b.positions[trachea[9]], 0.5) == pytest.approx(6.0)
     assert b.radius_holding(b.positions[trachea[9]], 0.6) == pytest.approx(8.0)
+
+
+def test_answer_power_tempers_an_answer_without_a_posterior_only(
+        small_tree: CenterlineTree) -> None:
+    from dataclasses import replace
+
+    full = PlaceBelief(small_tree)
+    tempered = PlaceBelief(small_tree, replace(full.settings, answer_power=0.25))
+    answer = _proposal("RMB", 0.75)  # the openai backend's: a branch and a confidence
+    a, t = full.proposal_likelihood(answer), tempered.proposal_likelihood(answer)
+    assert a is not None and t is not None
+    np.testing.assert_allclose(t, a ** 0.25)
+    on, off = _on(full, small_tree, "RMB"), _on(full, small_tree, "LMB")
+    ratio = a[on].max() / a[off].max()  # 6.6 to 1 against the other bronchus, 3 branches
+    assert ratio > 5
+    assert t[on].max() / t[off].max() == pytest.approx(ratio ** 0.25)
+    # a backend's posterior is taken as it is
+    atlas = _proposal("RMB", 0.6, posterior={"RMB": 0.6, "LMB": 0.4})
+    np.testing.assert_array_equal(tempered.proposal_likelihood(atlas),
+                                  full.proposal_likelihood(atlas))
