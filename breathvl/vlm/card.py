@@ -30,9 +30,10 @@ LIMITS = (
     "tree, with other names or another branch count, is outside what it learned.",
     "Its tokenizer was trained on the brea-vl-v1 prompt: another prompt file needs a "
     "new tokenizer and model.",
-    "With the motion context it relies on it: most of its with-context accuracy is the "
-    "context's last branch (context_echo); in the tracker, where the context comes "
-    "from its own estimates, an error in the context is repeated.",
+    "With the motion context it relies on it: its with-context accuracy is the "
+    "context's last branch's (context_echo), and a misleading context is repeated; in "
+    "the tracker, where the context comes from its own estimates, its answers make the "
+    "track worse than none (docs/vlm-model-card.md).",
     "Insertion depth to 0.1 and landmark positions to 16 px of the 448-px model image, "
     "by construction of its answers; the description names the degradations only.",
     "transformers serve ignores response_format and logprobs: the JSON is the model's "

@@ -263,6 +263,21 @@ def test_a_map_without_orientation_is_refused_with_igtl(tracker_server: Any) -> 
     sender.close()
 
 
+def _newest(server: Any, device: str, is_last: Any, timeout: float = 10.0) -> Any:
+    """The newest message of ``device`` that pyigtl's server has received once
+    ``is_last`` holds for it, or the newest by ``timeout`` (its receiving thread can lag
+    behind the sender on a busy machine, and each read takes the message away)."""
+    deadline = time.monotonic() + timeout
+    newest = None
+    while time.monotonic() < deadline:
+        m = server.wait_for_message(device, timeout=0.1)
+        if m is not None:
+            newest = m
+            if is_last(m):
+                break
+    return newest
+
+
 def test_pyigtls_own_server_receives_the_scope_and_branch(tracker_server: Any) -> None:
     """Interoperability with pyigtl's OpenIGTLinkServer (it keeps the newest message
     per device): after the stream, the newest Scope transform is the last pose in RAS."""
@@ -274,9 +289,11 @@ def test_pyigtls_own_server_receives_the_scope_and_branch(tracker_server: Any) -
         sender = IgtlSender("127.0.0.1", port, warn=lambda m: None)
         assert sender.wait_connected(5.0)
         out = _track(tracker_server(EchoTracker(orientation="LPS")), 6, sender)
-        scope = server.wait_for_message("Scope", timeout=5)
-        camera_msg = server.wait_for_message("ScopeCamera", timeout=5)
-        branch = server.wait_for_message("Branch", timeout=5)
+        want = LPS_TO_RAS @ echo_pose(5).matrix
+        scope = _newest(server, "Scope", lambda m: np.allclose(m.matrix, want, atol=1e-5))
+        camera_msg = _newest(server, "ScopeCamera", lambda m: np.allclose(
+            m.matrix, scope_camera(want), atol=1e-5))
+        branch = _newest(server, "Branch", lambda m: m.string.endswith("frame=5"))
     finally:
         server.stop()
     assert out.error is None and scope is not None and branch is not None

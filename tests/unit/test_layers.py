@@ -40,6 +40,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("registration and semantic loop", ["breathvl.registration", "breathvl.semantic"]),
     ("tracking", ["breathvl.tracking"]),
     ("harnesses", ["breathvl.evaluation", "breathvl.vqa", "breathvl.training"]),
+    ("the VLM trained here", ["breathvl.vlm"]),
     ("command line", ["breathvl.cli"]),
     ("services' common code", ["services", "services.common"]),
     ("services", ["services.perception", "services.registration", "services.vlm",
