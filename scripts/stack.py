@@ -41,7 +41,9 @@ breathvl.cli vlm serve`` (``transformers serve`` on CPU; the ``vlm`` extra, whic
 it waits for the engine's line ``serving MODEL_ID at URL`` in its log, and starts
 the vlm service with the ``openai`` backend pointed at it
 (``BREATHVL_SEMANTIC_BACKEND=openai``, ``BREATHVL_VLM_BASE_URL=URL``,
-``BREATHVL_VLM_MODEL=MODEL_ID``). ``down`` stops it with the rest; ``status`` lists it.
+``BREATHVL_VLM_MODEL=MODEL_ID``). ``BREATHVL_STACK_VLM=served+atlas`` does the same
+with the ``atlas+openai`` backend: the engine's answers fused with the atlas's
+posterior. ``down`` stops it with the rest; ``status`` lists it.
 ``BREATHVL_STACK_VLM_THREADS`` sets the engine's CPU threads.
 
 Ports (the services' own variables, defaults as theirs): ``BREATHVL_GRPC_PORT``
@@ -78,7 +80,7 @@ ENGINE = "vlm-engine"
 """The optional process of ``BREATHVL_STACK_VLM=served`` (see the module docstring)."""
 KNOWN = (*ALL, ENGINE)
 """Every process a stack may have (pid files)."""
-VLM_MODES = ("atlas", "served")
+VLM_MODES = ("atlas", "served", "served+atlas")
 _SERVING = re.compile(r"^serving (\S+) at (http://\S+/v1)$", re.MULTILINE)
 NOT_RUNNING = 3
 """``status``'s exit code when nothing of the stack runs (see the module docstring)."""
@@ -114,8 +116,8 @@ class Layout:
         vlm = env.get("BREATHVL_STACK_VLM", "") or "atlas"
         if vlm not in VLM_MODES:
             raise StackError(f"BREATHVL_STACK_VLM={vlm!r}: choose atlas (the embedded "
-                             "backend, the default) or served (the shipped VLM behind "
-                             "`breathvl vlm serve`)")
+                             "backend, the default), served (the shipped VLM behind "
+                             "`breathvl vlm serve`) or served+atlas (both, fused)")
         raw = env.get("BREATHVL_STACK_VLM_ENGINE_PORT", "") or "8000"
         try:
             ports["BREATHVL_STACK_VLM_ENGINE_PORT"] = int(raw)
@@ -126,8 +128,20 @@ class Layout:
 
     @property
     def served_vlm(self) -> bool:
-        """Whether ``up`` starts the VLM engine (``BREATHVL_STACK_VLM=served``)."""
-        return (self.env_in.get("BREATHVL_STACK_VLM", "") or "atlas") == "served"
+        """Whether ``up`` starts the VLM engine (``BREATHVL_STACK_VLM=served`` or
+        ``served+atlas``)."""
+        return self.vlm_mode != "atlas"
+
+    @property
+    def vlm_mode(self) -> str:
+        """``BREATHVL_STACK_VLM``: one of :data:`VLM_MODES` (checked by ``from_env``)."""
+        return self.env_in.get("BREATHVL_STACK_VLM", "") or "atlas"
+
+    @property
+    def semantic_backend(self) -> str:
+        """The vlm service's backend: ``atlas``, ``openai`` (served) or ``atlas+openai``
+        (served+atlas)."""
+        return {"atlas": "atlas", "served": "openai"}.get(self.vlm_mode, "atlas+openai")
 
     def expected(self) -> tuple[str, ...]:
         """The processes ``up`` starts, in order."""
@@ -531,7 +545,7 @@ def cmd_up(layout: Layout, timeout: float, say: Callable[[str], None]) -> int:
             wait_ready([ENGINE], procs, layout, time.monotonic() + timeout)
             served = engine_serving(layout)
             assert served is not None  # wait_ready saw it
-            vlm_env = {"BREATHVL_SEMANTIC_BACKEND": "openai",
+            vlm_env = {"BREATHVL_SEMANTIC_BACKEND": layout.semantic_backend,
                        "BREATHVL_VLM_MODEL": served[0], "BREATHVL_VLM_BASE_URL": served[1]}
         for name in SERVICES:
             launch(name, [python, "-m", f"services.{name}"],

@@ -30,7 +30,8 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
                         "every frame)")
     p.add_argument("--delay", type=int, default=None,
                    help="replay: a proposal arrives N frames after its frame (default as --every)")
-    p.add_argument("--backend", default="atlas", help="semantic backend (default atlas)")
+    p.add_argument("--backend", default="atlas",
+                   help="semantic backend: atlas, openai or atlas+openai (default atlas)")
     p.add_argument("--no-motion-context", action="store_true",
                    help="do not give the semantic backend the motion context (ablation)")
     p.add_argument("--depth-backend", choices=["auto", "shading", "onnx"], default="auto",
@@ -60,12 +61,14 @@ def _add_track_options(p: argparse.ArgumentParser) -> None:
 
 def _track_options(args: argparse.Namespace, method: str) -> TrackOptions:
     from breathvl.perception.providers import parse_providers
+    from breathvl.semantic.backend import VLM_BACKENDS
     from breathvl.tracking.run import TrackOptions
 
     # --base-url / --model (track only): the openai backend's server, else BREATHVL_VLM_*
     vlm = {k: v for k in ("base_url", "model") if (v := getattr(args, k, None)) is not None}
-    if vlm and args.backend != "openai":
-        raise BreathVLError("--base-url and --model are options of --backend openai")
+    if vlm and args.backend not in VLM_BACKENDS:
+        raise BreathVLError("--base-url and --model are options of --backend "
+                            + " and ".join(VLM_BACKENDS))
     return TrackOptions(
         method=method, live=args.live, every=args.every, delay=args.delay,
         start=_start(args),
@@ -123,10 +126,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     tr.add_argument("--out", type=Path, required=True, help="result folder")
     _add_track_options(tr)
     tr.add_argument("--base-url", default=None,
-                    help="--backend openai: the model server's API root, e.g. "
+                    help="--backend openai or atlas+openai: the model server's API root, e.g. "
                          "http://127.0.0.1:8000/v1 (default BREATHVL_VLM_BASE_URL)")
     tr.add_argument("--model", default=None,
-                    help="--backend openai: the served model name (default BREATHVL_VLM_MODEL)")
+                    help="--backend openai or atlas+openai: the served model name (default "
+                         "BREATHVL_VLM_MODEL)")
     tr.add_argument("--start-branch", metavar="NAME", default=None,
                     help="where the scope is at the first frame, when known: a branch of "
                          "the map (default: the method finds it; the paper's methods start "

@@ -44,7 +44,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
                     "OUT/semantic.md (the table, also printed) and OUT/predictions.jsonl.")
     ev.add_argument("--cases", type=Path, nargs="+", required=True, help="case folders")
     ev.add_argument("--backend", default="atlas",
-                    help="semantic backend: atlas or openai (default atlas)")
+                    help="semantic backend: atlas, openai or atlas+openai (default atlas)")
     ev.add_argument("--base-url", default=None,
                     help="openai backend: the server's base URL (default BREATHVL_VLM_BASE_URL)")
     ev.add_argument("--model", default=None,
@@ -75,8 +75,11 @@ def _cmd_vqa_eval(args: argparse.Namespace) -> int:
 
     options = {k: v for k, v in (("base_url", args.base_url), ("model", args.model),
                                  ("prompt_file", args.prompt)) if v is not None}
-    if options and args.backend != "openai":
-        raise BreathVLError("--base-url, --model and --prompt are options of --backend openai")
+    from breathvl.semantic.backend import VLM_BACKENDS
+
+    if options and args.backend not in VLM_BACKENDS:
+        raise BreathVLError("--base-url, --model and --prompt are options of --backend "
+                            + " and ".join(VLM_BACKENDS))
     evaluate_backend(args.cases, args.backend, args.out, options, every=args.every,
                      frames=args.frames, progress=True)
     print((args.out / "semantic.md").read_text())

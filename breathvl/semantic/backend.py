@@ -82,7 +82,36 @@ def _openai(amap: AirwayMap, intrinsics: Intrinsics, client: OpenAIClient | None
     return OpenAIBackend(amap, intrinsics, client)
 
 
-_REGISTRY: dict[str, BackendFactory] = {"atlas": _atlas, "openai": _openai}
+def _atlas_openai(amap: AirwayMap, intrinsics: Intrinsics, client: OpenAIClient | None = None,
+                  vlm_weight: float | None = None, atlas: SemanticBackend | None = None,
+                  **options: Any) -> SemanticBackend:
+    """The atlas and a VLM together (:mod:`breathvl.semantic.fused`): the options the
+    ``openai`` backend takes (``base_url``, ``model``, ...; or ``client=``) go to it,
+    the others to the atlas (or ``atlas=`` an atlas already built);
+    ``vlm_weight`` the VLM's exponent.
+
+    Raises:
+        BackendUnavailable: as the ``openai`` backend's factory; a bad weight.
+    """
+    from breathvl.semantic.fused import DEFAULT_VLM_WEIGHT, FusedBackend
+    from breathvl.semantic.openai.config import OPTIONS
+
+    vlm_options = {k: v for k, v in options.items() if k in OPTIONS}
+    atlas_options = {k: v for k, v in options.items() if k not in OPTIONS}
+    if atlas is None:
+        atlas = _atlas(amap, intrinsics, **atlas_options)
+    vlm = _openai(amap, intrinsics, client=client, **vlm_options)
+    weight = DEFAULT_VLM_WEIGHT if vlm_weight is None else vlm_weight
+    return FusedBackend(atlas, vlm, tuple(amap.tree.names), weight)
+
+
+ATLAS_BACKENDS = ("atlas", "atlas+openai")
+"""The backends that hold the patient's atlas (and take its options)."""
+VLM_BACKENDS = ("openai", "atlas+openai")
+"""The backends that ask a model server (and take the ``openai`` backend's options)."""
+
+_REGISTRY: dict[str, BackendFactory] = {"atlas": _atlas, "openai": _openai,
+                                        "atlas+openai": _atlas_openai}
 
 
 def register_backend(name: str, factory: BackendFactory) -> None:

@@ -25,6 +25,7 @@ from breathvl.errors import BreathVLError
 from breathvl.geometry import Intrinsics
 from breathvl.io.optics import ScopeOptics
 from breathvl.registration.cost import CostWeights
+from breathvl.semantic.backend import ATLAS_BACKENDS
 from breathvl.tracking.navigator_method import NavigatorStrategy
 from breathvl.tracking.paper_methods import RegistrationStrategy, SemanticOnlyStrategy
 from breathvl.tracking.strategy import Method
@@ -63,9 +64,14 @@ def semantic_backend_options(backend: str, self_context: bool,
     """The constructor options of the semantic backend ``backend`` for a session:
     ``options`` as given; when the motion context is the backend's own answers
     (``self_context``, :attr:`Method.self_context`) and the backend is the ``atlas``
+    (or ``atlas+openai``, for its atlas)
     with no options given, ``AtlasSettings.for_self_context()`` (its milder prior).
     The one place of this rule: ``breathvl track`` and the vlm service use it."""
     out = dict(options or {})
+    if self_context and backend == "atlas+openai" and "settings" not in out:
+        from breathvl.semantic.atlas import AtlasSettings
+
+        out["settings"] = AtlasSettings.for_self_context()
     if self_context and backend == "atlas" and not out:
         from breathvl.semantic.atlas import AtlasSettings
 
@@ -77,13 +83,13 @@ def scope_backend_options(backend: str, options: Mapping[str, Any], optics: Scop
                           camera: Intrinsics, working: Intrinsics) -> dict[str, Any]:
     """``options`` (:func:`semantic_backend_options`) for a real scope's ``optics``,
     defined on frames of ``camera``'s size, when the backend runs on ``working`` (the
-    camera at its working resolution): the ``atlas`` samples views and frames only
+    camera at its working resolution): the ``atlas`` (also ``atlas+openai``'s) samples views and frames only
     inside the field of view (``AtlasSettings.max_radius_px``) and reads the frame's
     depth with the calibrated vignetting (unless ``options`` bring an estimator of
     their own). Other backends get ``options`` as they are: they see the cropped
     frame."""
     out = dict(options)
-    if backend != "atlas":
+    if backend not in ATLAS_BACKENDS:
         return out
     from breathvl.perception.depth import ShadingDepthEstimator
     from breathvl.semantic.atlas import AtlasSettings

@@ -108,7 +108,7 @@ def describe_semantic(target: str, timeout: float = READY_TIMEOUT_S, tls: bool =
     except (OSError, ValueError) as e:
         return {"error": f"cannot check: {e}"}
     out = {"backend": d.backend}
-    if d.backend == "openai":
+    if d.backend in ("openai", "atlas+openai"):
         out.update(model=d.model, base_url=d.base_url, prompt=d.prompt,
                    model_server=d.model_server)
     return out

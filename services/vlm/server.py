@@ -33,6 +33,7 @@ from breathvl.semantic.atlas_cache import (
     descriptors_to_bytes,
 )
 from breathvl.semantic.backend import (
+    VLM_BACKENDS,
     SemanticBackend,
     backend_names,
     make_backend,
@@ -118,10 +119,14 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
                     raise ValueError(f"optics: {e}") from None
             amap, _ = self.store.get(patient_id, version)
             cached = False
-            if name == "openai":
+            if name in VLM_BACKENDS:
                 options["client"] = self.openai_client()
             if name == "atlas":
                 backend, cached = self._atlas(patient_id, version, amap, k, options)
+            elif name == "atlas+openai":
+                client = options.pop("client")
+                atlas, cached = self._atlas(patient_id, version, amap, k, options)
+                backend = make_backend(name, amap, k, client=client, atlas=atlas)
             else:
                 backend = make_backend(name, amap, k, **options)
             log.info("backend built", extra={"backend": name, "patient": patient_tag(patient_id),
@@ -184,10 +189,11 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
 
     def Describe(self, request: semantic_pb2.DescribeRequest,  # noqa: N802
                  context: grpc.ServicerContext) -> semantic_pb2.DescribeResponse:
-        """Which backend answers; for ``openai`` the model, its server (without
-        credentials), the prompt and whether the server lists the model now."""
+        """Which backend answers; for ``openai`` and ``atlas+openai`` the model, its
+        server (without credentials), the prompt and whether the server lists the model
+        now."""
         name = self.settings.semantic_backend
-        if name != "openai":
+        if name not in VLM_BACKENDS:
             return semantic_pb2.DescribeResponse(backend=name)
         try:
             client = self.openai_client()
@@ -222,7 +228,7 @@ class SemanticServicer(semantic_pb2_grpc.SemanticServicer):
 def serve(settings: VlmSettings) -> Server:
     store = MapStore(redis.Redis.from_url(settings.redis_url, socket_timeout=5.0))
     servicer = SemanticServicer(settings, store)
-    if settings.semantic_backend == "openai":
+    if settings.semantic_backend in VLM_BACKENDS:
         servicer.openai_client()  # a missing BREATHVL_VLM_BASE_URL stops the start here
     return start_server(
         settings.bind, settings.vlm_port,

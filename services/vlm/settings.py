@@ -11,7 +11,8 @@ from services.common.settings import CommonSettings
 class VlmSettings(CommonSettings, OpenAISettings):
     """The common fields, the ``openai`` backend's ``vlm_*`` fields (inherited from
     :class:`breathvl.semantic.openai.config.OpenAISettings`, the one reader of the
-    ``BREATHVL_VLM_*`` variables, used only when ``semantic_backend`` is ``openai``),
+    ``BREATHVL_VLM_*`` variables, used only when ``semantic_backend`` is ``openai`` or
+    ``atlas+openai``),
     and:
 
     Attributes:

@@ -393,6 +393,49 @@ def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
         ch.close()
 
 
+def test_the_vlm_service_with_backend_atlas_openai_fuses_the_atlas_and_the_server(
+        fake: FakeOpenAI, redis_url: str, small_map: AirwayMap) -> None:
+    client = redis.Redis.from_url(redis_url)
+    client.flushdb()
+    store = MapStore(client)
+    store.put("P9", small_map, "blob")
+    settings = VlmSettings(semantic_backend="atlas+openai", vlm_base_url=fake.base_url,
+                           vlm_model=MODEL)
+    servicer = SemanticServicer(settings, store)
+    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
+        servicer, s), ["breathvl.v1.Semantic"])
+    ch = channel(f"127.0.0.1:{server.port}")
+    try:
+        stub = semantic_pb2_grpc.SemanticStub(ch)
+        req = semantic_pb2.ProposeRequest(
+            map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
+            image=wire.encode_image(FRAME), frame=21, has_context=True,
+            context=common_pb2.MotionContext(branches=["Trachea", "RMB"]))
+        # a flat frame: the atlas refuses it, the VLM's answer stands, saying so
+        res = stub.Propose(req, timeout=60)
+        assert (res.backend, res.frame, res.rejected) == ("atlas+openai", 21, "")
+        assert res.description == "lumen ahead [vlm only: atlas flat_frame]"
+        assert not res.has_branch_posterior
+        # a textured one: the atlas's posterior, fused, and the VLM's words
+        textured = np.random.default_rng(0).integers(0, 255, FRAME.shape, dtype=np.uint8)
+        req.image.CopyFrom(wire.encode_image(textured))
+        res = stub.Propose(req, timeout=60)
+        assert (res.backend, res.rejected) == ("atlas+openai", "")
+        assert fake.problems == [] and len(fake.requests) == 2
+        assert res.has_branch_posterior and res.branch in res.branch_posterior
+        assert res.description == "lumen ahead"
+        d = stub.Describe(semantic_pb2.DescribeRequest(), timeout=10)
+        assert (d.backend, d.model, d.model_server) == ("atlas+openai", MODEL, "ok")
+        # the server down: the atlas's answer, saying so
+        fake.mode = "unknown_branch"
+        res = stub.Propose(req, timeout=60)
+        assert res.rejected == "" and res.has_branch_posterior
+        assert "atlas only: vlm unknown_branch" in res.description
+    finally:
+        server.stop()
+        ch.close()
+
+
 def _describe(settings: VlmSettings, store: MapStore) -> tuple[Any, dict[str, str]]:
     """The vlm service's Describe answer and what the gateway's /readyz makes of it."""
     from services.gateway.readiness import describe_semantic

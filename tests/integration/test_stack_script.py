@@ -100,6 +100,17 @@ def test_token_command_writes_the_compose_secret_readable_in_a_private_folder(
     assert stat.S_IMODE(secret.parent.stat().st_mode) == 0o700
 
 
+def test_the_served_atlas_switch_fuses_the_engine_with_the_atlas(tmp_path: Path) -> None:
+    fused = stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "served+atlas"})
+    assert fused.served_vlm and fused.expected() == ("redis", "vlm-engine", *stack.SERVICES)
+    assert fused.semantic_backend == "atlas+openai"
+    assert stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "served"}
+                                 ).semantic_backend == "openai"
+    assert stack.Layout.from_env(tmp_path, {}).semantic_backend == "atlas"
+    with pytest.raises(stack.StackError, match="served\\+atlas"):
+        stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "fused"})
+
+
 def test_the_served_vlm_switch_adds_the_engine_before_the_services(tmp_path: Path) -> None:
     atlas = stack.Layout.from_env(tmp_path, {})
     assert not atlas.served_vlm and atlas.expected() == stack.ALL
