@@ -25,7 +25,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,8 +34,13 @@ from breathvl.errors import BackendUnavailable
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import POSTERIOR_FLOOR, SemanticProposal
 
-if TYPE_CHECKING:
-    from breathvl.semantic.backend import SemanticBackend
+
+class _Proposer(Protocol):
+    """What this backend asks: a :class:`~breathvl.semantic.backend.SemanticBackend`
+    (named here by its method, so that the registry can import this module)."""
+
+    def propose(self, frame: NDArray[np.uint8], frame_index: int,
+                context: MotionContext | None) -> SemanticProposal: ...
 
 NAME = "atlas+openai"
 DEFAULT_VLM_WEIGHT = 0.1
@@ -93,7 +98,7 @@ class FusedBackend:
 
     name = NAME
 
-    def __init__(self, atlas: SemanticBackend, vlm: SemanticBackend, names: tuple[str, ...],
+    def __init__(self, atlas: _Proposer, vlm: _Proposer, names: tuple[str, ...],
                  vlm_weight: float = DEFAULT_VLM_WEIGHT) -> None:
         if not 0.0 <= float(vlm_weight) <= 1.0:
             raise BackendUnavailable(f"vlm_weight must be in [0, 1], got {vlm_weight}")
