@@ -73,7 +73,7 @@ dist: setup
 lint: setup
 	$(BIN)/ruff check breathvl services clients/python protos/python scripts tests bench
 	$(BIN)/mypy breathvl services clients/python/breathvl_client protos/python/breathvl_wire \
-	  scripts/stack.py
+	  scripts/stack.py scripts/stack_processes.py
 
 test: lint
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)

@@ -27,6 +27,7 @@ SCRIPT = REPO / "scripts" / "stack.py"
 sys.path.insert(0, str(REPO / "scripts"))
 
 import stack  # noqa: E402  (scripts/stack.py)
+import stack_processes  # noqa: E402  (scripts/stack_processes.py)
 
 
 @pytest.fixture
@@ -45,7 +46,7 @@ def run(env: dict[str, str], *args: str, timeout: float = 240) -> subprocess.Com
 
 
 def alive(pid: int) -> bool:
-    return stack.proc_start_time(pid) is not None
+    return stack_processes.proc_start_time(pid) is not None
 
 
 @pytest.fixture
@@ -124,8 +125,8 @@ def test_the_served_vlm_switch_adds_the_engine_before_the_services(tmp_path: Pat
     argv = served.engine_argv("py")
     assert argv == ["py", "-m", "breathvl.cli", "vlm", "serve", "--host", "127.0.0.1",
                     "--port", "8123", "--model", "/m", "--threads", "1"]
-    assert stack.command_matches("vlm-engine", argv)
-    assert not stack.command_matches("vlm-engine", ["py", "-m", "services.vlm"])
+    assert stack_processes.command_matches("vlm-engine", argv)
+    assert not stack_processes.command_matches("vlm-engine", ["py", "-m", "services.vlm"])
     with pytest.raises(stack.StackError, match="BREATHVL_STACK_VLM='gpu'"):
         stack.Layout.from_env(tmp_path, {"BREATHVL_STACK_VLM": "gpu"})
 
