@@ -22,6 +22,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
@@ -343,23 +344,40 @@ def test_a_dead_server_costs_nothing_once_the_breaker_opens_and_is_used_again_af
 
 
 # ---- the vlm service, switched by configuration -------------------------------------------
+def _store_with(redis_url: str, amap: AirwayMap) -> MapStore:
+    """An emptied Redis holding ``amap`` as patient P9's map."""
+    client = redis.Redis.from_url(redis_url)
+    client.flushdb()
+    store = MapStore(client)
+    store.put("P9", amap, "blob")
+    return store
+
+
+@contextmanager
+def _service(settings: VlmSettings, store: MapStore) -> Iterator[tuple[Any, str]]:
+    """The vlm service with ``settings`` on a free loopback port: (a stub, its
+    target); stopped afterwards."""
+    servicer = SemanticServicer(settings, store)
+    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
+        servicer, s), ["breathvl.v1.Semantic"])
+    target = f"127.0.0.1:{server.port}"
+    ch = channel(target)
+    try:
+        yield semantic_pb2_grpc.SemanticStub(ch), target
+    finally:
+        server.stop()
+        ch.close()
+
+
 def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
         fake: FakeOpenAI, redis_url: str, small_map: AirwayMap) -> None:
     from prometheus_client import REGISTRY, generate_latest
 
-    client = redis.Redis.from_url(redis_url)
-    client.flushdb()
-    store = MapStore(client)
-    store.put("P9", small_map, "blob")
+    store = _store_with(redis_url, small_map)
     settings = VlmSettings(semantic_backend="openai", vlm_base_url=fake.base_url,
                            vlm_model=MODEL, vlm_api_key="sk-test-not-logged")
     assert "sk-test" not in repr(settings)
-    servicer = SemanticServicer(settings, store)
-    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
-        servicer, s), ["breathvl.v1.Semantic"])
-    ch = channel(f"127.0.0.1:{server.port}")
-    try:
-        stub = semantic_pb2_grpc.SemanticStub(ch)
+    with _service(settings, store) as (stub, _):
         req = semantic_pb2.ProposeRequest(
             map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
             image=wire.encode_image(FRAME), frame=21, has_context=True,
@@ -375,38 +393,20 @@ def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
         assert 'breathvl_vlm_rejects_total{reason="unknown_branch",service="vlm"}' in metrics
         assert 'breathvl_vlm_tokens_total{kind="prompt",service="vlm"}' in metrics
         assert 'breathvl_vlm_request_seconds_count{service="vlm"}' in metrics
-    finally:
-        server.stop()
-        ch.close()
     # without a server configured: a clear refusal naming the variables
-    servicer = SemanticServicer(VlmSettings(semantic_backend="openai"), store)
-    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
-        servicer, s), ["breathvl.v1.Semantic"])
-    ch = channel(f"127.0.0.1:{server.port}")
-    try:
+    with _service(VlmSettings(semantic_backend="openai"), store) as (stub, _):
         with pytest.raises(grpc.RpcError) as err:
-            semantic_pb2_grpc.SemanticStub(ch).Propose(req, timeout=10)
+            stub.Propose(req, timeout=10)
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
         assert "BREATHVL_VLM_BASE_URL" in (err.value.details() or "")
-    finally:
-        server.stop()
-        ch.close()
 
 
 def test_the_vlm_service_with_backend_atlas_openai_fuses_the_atlas_and_the_server(
         fake: FakeOpenAI, redis_url: str, small_map: AirwayMap) -> None:
-    client = redis.Redis.from_url(redis_url)
-    client.flushdb()
-    store = MapStore(client)
-    store.put("P9", small_map, "blob")
+    store = _store_with(redis_url, small_map)
     settings = VlmSettings(semantic_backend="atlas+openai", vlm_base_url=fake.base_url,
                            vlm_model=MODEL)
-    servicer = SemanticServicer(settings, store)
-    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
-        servicer, s), ["breathvl.v1.Semantic"])
-    ch = channel(f"127.0.0.1:{server.port}")
-    try:
-        stub = semantic_pb2_grpc.SemanticStub(ch)
+    with _service(settings, store) as (stub, _):
         req = semantic_pb2.ProposeRequest(
             map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
             image=wire.encode_image(FRAME), frame=21, has_context=True,
@@ -431,27 +431,15 @@ def test_the_vlm_service_with_backend_atlas_openai_fuses_the_atlas_and_the_serve
         res = stub.Propose(req, timeout=60)
         assert res.rejected == "" and res.has_branch_posterior
         assert "atlas only: vlm unknown_branch" in res.description
-    finally:
-        server.stop()
-        ch.close()
 
 
 def _describe(settings: VlmSettings, store: MapStore) -> tuple[Any, dict[str, str]]:
     """The vlm service's Describe answer and what the gateway's /readyz makes of it."""
     from services.gateway.readiness import describe_semantic
 
-    servicer = SemanticServicer(settings, store)
-    server = start_server("127.0.0.1", 0, lambda s: semantic_pb2_grpc.add_SemanticServicer_to_server(
-        servicer, s), ["breathvl.v1.Semantic"])
-    target = f"127.0.0.1:{server.port}"
-    ch = channel(target)
-    try:
-        res = semantic_pb2_grpc.SemanticStub(ch).Describe(semantic_pb2.DescribeRequest(),
-                                                          timeout=10)
+    with _service(settings, store) as (stub, target):
+        res = stub.Describe(semantic_pb2.DescribeRequest(), timeout=10)
         return res, describe_semantic(target, timeout=5.0)
-    finally:
-        server.stop()
-        ch.close()
 
 
 def test_describe_says_which_backend_and_model_answer_and_whether_the_server_lists_them(
