@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from breathvl.errors import BackendUnavailable
 from breathvl.semantic.context import MotionContext
-from breathvl.semantic.proposal import POSTERIOR_FLOOR, SemanticProposal
+from breathvl.semantic.proposal import POSTERIOR_FLOOR, SemanticProposal, answer_distribution
 
 
 class _Proposer(Protocol):
@@ -41,6 +41,7 @@ class _Proposer(Protocol):
 
     def propose(self, frame: NDArray[np.uint8], frame_index: int,
                 context: MotionContext | None) -> SemanticProposal: ...
+
 
 NAME = "atlas+openai"
 DEFAULT_VLM_WEIGHT = 0.1
@@ -54,12 +55,10 @@ def fuse(atlas: SemanticProposal, vlm: SemanticProposal, names: tuple[str, ...],
     ``names`` (module docstring); both must be answers (not rejected), ``atlas`` with a
     posterior."""
     post = atlas.branch_posterior or {}
-    b = len(names)
     prior = np.array([max(float(post.get(n, 0.0)), POSTERIOR_FLOOR) for n in names])
     conf = min(max(float(vlm.confidence), 1e-6), 1.0 - 1e-6)
-    lik = np.full(b, (1.0 - conf) / max(b - 1, 1))
-    if vlm.branch in names:
-        lik[names.index(vlm.branch)] = conf
+    lik = (answer_distribution(vlm.branch, conf, names) if vlm.branch in names
+           else np.full(len(names), (1.0 - conf) / max(len(names) - 1, 1)))
     fused = prior * lik ** float(vlm_weight)
     fused /= fused.sum()
     best = int(np.argmax(fused))
@@ -77,11 +76,7 @@ def fuse(atlas: SemanticProposal, vlm: SemanticProposal, names: tuple[str, ...],
 
 def _as_fused(p: SemanticProposal, note: str, latency_ms: float) -> SemanticProposal:
     text = f"{p.description} [{note}]" if p.description else f"[{note}]"
-    return SemanticProposal(
-        branch=p.branch, insertion_depth=p.insertion_depth, landmarks=p.landmarks,
-        description=text, confidence=p.confidence, frame=p.frame, latency_ms=latency_ms,
-        backend=NAME, rejected=p.rejected, branch_posterior=p.branch_posterior,
-        branch_insertion_depth=p.branch_insertion_depth)
+    return replace(p, description=text, latency_ms=latency_ms, backend=NAME)
 
 
 class FusedBackend:

@@ -7,11 +7,26 @@ Names are the same everywhere (dataclass, JSON, wire): ``branch``,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 POSTERIOR_FLOOR = 1e-4
 """Branches whose posterior is below this are left out of ``branch_posterior``."""
+
+
+def answer_distribution(branch: str, confidence: float, names: Sequence[str]) -> NDArray[np.float64]:
+    """(len(names),) what a posterior-less answer says over the branches ``names``:
+    ``confidence`` on ``branch`` (which must be one of them), the rest spread evenly
+    over the others. The tracker's belief and the ``atlas+openai`` backend read such
+    an answer this way."""
+    b = len(names)
+    out = np.full(b, (1.0 - float(confidence)) / max(b - 1, 1))
+    out[list(names).index(branch)] = float(confidence)
+    return out
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 
 from breathvl.airway.tree import CenterlineTree
-from breathvl.semantic.proposal import SemanticProposal
+from breathvl.semantic.proposal import SemanticProposal, answer_distribution
 
 FloatArray = NDArray[np.float64]
 
@@ -239,9 +239,7 @@ class PlaceBelief:
                 if name in tree:
                     post[tree.index(name)] = float(v)
         else:
-            conf = float(proposal.confidence)
-            post = np.full(b, (1.0 - conf) / max(b - 1, 1))
-            post[tree.index(proposal.branch)] = conf
+            post = answer_distribution(proposal.branch, proposal.confidence, tree.names)
         branch_lik = np.maximum(post, 0.0) ** s.proposal_power + s.proposal_floor
         lik = branch_lik[self.branch_index]
         for name, p in proposal.insertion_depths().items():
