@@ -1,5 +1,6 @@
-"""Airway segmentation from a CT without learned weights (breathvl.ct.segment) and the
-synthetic chest CTs it is measured on (breathvl.ct.synthetic).
+"""Airway segmentation from a CT without learned weights (breathvl.ct.segment; its seed
+search, breathvl.ct.trachea_seed) and the synthetic chest CTs it is measured on
+(breathvl.ct.synthetic).
 
 Synthetic: phantom seed 0 (one extra generation below the segmental bronchi,
 surface at 1 mm), a chest CT around it at 1.5 mm (the real CT's voxel size), built
@@ -21,12 +22,9 @@ from scipy import ndimage
 
 from breathvl.airway.real_sources import real_data_dir
 from breathvl.airway.tree import CenterlineTree
-from breathvl.ct.segment import (
-    SegmentationSettings,
-    find_trachea_seed,
-    segment_airway,
-)
+from breathvl.ct.segment import SegmentationSettings, segment_airway
 from breathvl.ct.synthetic import SyntheticCT, add_emphysema, synthetic_chest_ct
+from breathvl.ct.trachea_seed import find_trachea_seed
 from breathvl.ct.volume import CTVolume, InvalidCT
 from breathvl.sim.phantom import PhantomSettings, generate_phantom_tree
 from breathvl.sim.surface import surface_from_tree
@@ -102,6 +100,14 @@ def test_seed_lies_in_the_trachea_lumen_below_its_top(phantom, synthetic):
     assert 0.0 < top - world[2] < 25.0
     assert report["world_mm"] == pytest.approx(world.tolist(), abs=0.01)
     assert report["track"]["length_mm"] > 60.0  # the trachea down to the carina
+
+
+def test_the_seed_search_and_the_settings_are_importable_from_segment_too():
+    from breathvl.ct import segment, segment_settings, trachea_seed
+
+    assert segment.find_trachea_seed is trachea_seed.find_trachea_seed
+    assert segment.SeedSettings is trachea_seed.SeedSettings
+    assert segment.SegmentationSettings is segment_settings.SegmentationSettings
 
 
 def test_seed_follows_the_affine_when_the_voxel_axes_are_flipped(synthetic, segmented):

@@ -116,6 +116,13 @@ def test_a_frame_of_another_size_is_a_bad_frame() -> None:
         FrameMotionEstimator(K).update(np.zeros((200, 200, 3), dtype=np.float32))
 
 
+def test_the_public_types_are_importable_from_frame_motion_too() -> None:
+    from breathvl.perception import frame_motion, frame_motion_types
+
+    for name in ("FrameMotion", "FrameMotionSettings", "MODELS", "swing_twist"):
+        assert getattr(frame_motion, name) is getattr(frame_motion_types, name)
+
+
 def test_swing_twist_splits_a_rotation_as_documented() -> None:
     roll, pitch, yaw = 0.3, 0.1, -0.2
     swing = Rotation.from_rotvec([pitch, yaw, 0.0]).as_matrix()
