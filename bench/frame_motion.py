@@ -46,6 +46,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from breathvl.blas import limit_blas_threads
 from breathvl.geometry import rotation_angle
 from breathvl.io.case import read_case
 from breathvl.io.video import read_frames
@@ -232,6 +233,7 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 
 
 def main() -> int:
+    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", required=True, help="comma-separated case folders")
     ap.add_argument("--out", type=Path, default=Path("out/bench/frame-motion"))

@@ -19,6 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from breathvl.blas import limit_blas_threads
 from breathvl.evaluation.bench import run_bench
 from breathvl.tracking.run import TrackOptions
 
@@ -30,6 +31,7 @@ CONFIGS = ("learned-depth", "learned-all")
 
 
 def main() -> int:
+    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", type=Path, action="append", required=True,
                     help="a folder with depth.onnx and landmarks.onnx (repeat)")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from breathvl.airway.real_sources import real_data_dir
+from breathvl.blas import limit_blas_threads
 from breathvl.evaluation.bench import run_bench
 from breathvl.perception.shipped import SHIPPED, shipped_model
 from breathvl.tracking.run import TrackOptions
@@ -54,6 +55,7 @@ def _row(config: str, method: str, m: dict[str, Any]) -> str:
 
 
 def main() -> int:
+    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--seeds", default="101,102,103,104,105")

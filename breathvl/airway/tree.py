@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,13 +56,19 @@ class Branch:
     @property
     def arclength(self) -> FloatArray:
         """(N,) cumulative arclength of the points from the branch start, mm."""
-        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
-        return np.concatenate([[0.0], np.cumsum(seg)])
+        return np.concatenate([[0.0], np.cumsum(self._segment_lengths)])
 
-    @property
+    @cached_property
     def length(self) -> float:
-        """Total centerline length, mm."""
-        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+        """Total centerline length, mm (computed once: the tracker asks per frame)."""
+        return float(self._segment_lengths.sum())
+
+    @cached_property
+    def _segment_lengths(self) -> FloatArray:
+        """(N-1,) lengths of the centerline's segments, mm (read-only)."""
+        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        seg.setflags(write=False)
+        return seg
 
     @property
     def mean_radius(self) -> float:

@@ -19,6 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from breathvl import __version__
+from breathvl.blas import limit_blas_threads
 from breathvl.cli import (
     camera,
     evaluation,
@@ -102,6 +103,7 @@ def _main(argv: Sequence[str] | None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("breathvl").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     try:
+        limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1 (breathvl.blas)
         return int(args.func(args))
     except BreathVLError as e:
         print(f"breathvl: error: {one_line(str(e))}", file=sys.stderr)

@@ -228,6 +228,8 @@ class AtlasBackend:
         self._rotations = rot
         self._positions = pos
         self._branch = branch
+        # the entries of branch i, in entry order
+        self._entries_of = [np.flatnonzero(branch == i) for i in range(len(self.tree))]
         self._depth = depth
         self._desc = desc
         self._sq_norms = np.einsum("ij,ij->i", desc, desc, dtype=np.float64)
@@ -405,7 +407,7 @@ class AtlasBackend:
         depth: dict[str, float] = {}
         k = self.settings.top_k
         for i in kept:
-            mine = np.flatnonzero(self._branch == i)
+            mine = self._entries_of[i]
             best = mine[np.argsort(-m.likelihood[mine])[:k]]
             w = m.likelihood[best]
             depth[self.tree.names[i]] = float(np.sum(w * self._depth[best]) / w.sum()) \

@@ -60,6 +60,8 @@ class RollBelief:
         if s.bins < 2:
             raise ValueError(f"a roll belief needs at least 2 bins, got {s.bins}")
         self.probability: FloatArray = np.full(s.bins, 1.0 / s.bins)
+        # the rotations about the optical axis to bins 1, 2, ..., built once
+        self._turns = [Rotation.from_rotvec([0.0, 0.0, a]).as_matrix() for a in self.angles[1:]]
 
     @property
     def angles(self) -> FloatArray:
@@ -68,8 +70,7 @@ class RollBelief:
 
     def rolled(self, pose: Pose) -> list[Pose]:
         """``pose`` rolled about its optical axis to every bin but 0."""
-        return [Pose(pose.rotation @ Rotation.from_rotvec([0.0, 0.0, a]).as_matrix(),
-                     pose.position) for a in self.angles[1:]]
+        return [Pose(pose.rotation @ turn, pose.position) for turn in self._turns]
 
     def observe(self, costs: FloatArray) -> None:
         """Evidence from the costs (bins,) of the pose rolled to every bin (bin 0:
