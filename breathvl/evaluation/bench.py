@@ -66,6 +66,8 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "lumen-roll": lambda o: _navigator(o, lumen_roll=True),
     "no-frame-motion": lambda o: _navigator(o, frame_motion=False),
     "no-roll-belief": lambda o: _navigator(o, roll_belief=False, inject_rolls_found=8),
+    "late-replay": lambda o: _navigator(o, belief=replace(o.settings.navigator.belief,
+                                                          max_lag_frames=45)),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
                                             inject_rolls_found=8, spread_mass=0.0),
 }
@@ -77,8 +79,13 @@ belief's 12 strongest places costed every frame: the shipped settings keep one),
 ``lumen-roll`` (part 3, roll from the lumens, switched *on*: it is off in the
 shipped settings because it made the rotation worse), ``no-frame-motion`` (part 6:
 no motion read from the frames), ``no-roll-belief`` (part 7: the roll is the
-cheapest candidate's, re-injected places at 8 rolls), ``before-issue-26`` (both,
-and the spread of the hypotheses: the navigator as it was)."""
+cheapest candidate's, re-injected places at 8 rolls), ``late-replay`` (switched
+*on*: a proposal 3 to 45 frames late is applied at its own frame and the frames
+since replayed, ``belief.max_lag_frames`` 45; it matters with a slow semantic
+rate, ``navigator/semantic-1s+late-replay``; off in the shipped settings because
+the tuning set did not confirm it), ``before-issue-26`` (both,
+and the spread of the hypotheses: the navigator as it was). A variant may join
+parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""
 
 NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "before-issue-26", "no-belief",
                        "several-hypotheses", "lumen-roll", "paper-cost", "no-context")
@@ -126,8 +133,11 @@ def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str
     out = Path(out_dir)
     method, _, variant = run.partition("/")
     opts = replace(base, method=method)
-    if variant in ABLATIONS:
-        opts = ABLATIONS[variant](opts)
+    parts = variant.split("+") if variant else []
+    for part in parts:
+        if part in ABLATIONS:
+            opts = ABLATIONS[part](opts)
+    rate = next((part for part in parts if part in SEMANTIC_RATES), None)
     per_case: dict[str, Any] = {}
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
     pooled: list[FrameQuality] = []
@@ -136,9 +146,9 @@ def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str
         name = Path(case).name
         res_dir = out / "results" / run.replace("/", "_") / name
         case_opts = opts
-        if variant in SEMANTIC_RATES:
+        if rate is not None:
             _, fps = read_camera(Path(case) / "camera.json")
-            case_opts = semantic_rate_options(opts, variant, fps)
+            case_opts = semantic_rate_options(opts, rate, fps)
         summary = track_case(case, res_dir, case_opts, progress=progress)
         m = summary.metrics or {}
         per_case[name] = {k: m.get(k) for k in METRIC_KEYS}
@@ -205,12 +215,15 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
                        if f"navigator/{a}" not in runs]
     if semantic_rates and "navigator" in runs:
         at = runs.index("navigator") + 1
-        runs[at:at] = [f"navigator/{a}" for a in SEMANTIC_RATES
-                       if f"navigator/{a}" not in runs]
+        rates = [*SEMANTIC_RATES, "semantic-1s+late-replay"]
+        runs[at:at] = [f"navigator/{a}" for a in rates if f"navigator/{a}" not in runs]
     for run in runs:
         _, _, variant = run.partition("/")
-        if variant and variant not in ABLATIONS and variant not in SEMANTIC_RATES:
-            raise ValueError(f"unknown variant {variant!r} in {run!r}; known: "
+        parts = variant.split("+") if variant else []
+        unknown = [p for p in parts if p not in ABLATIONS and p not in SEMANTIC_RATES]
+        if unknown or sum(p in SEMANTIC_RATES for p in parts) > 1:
+            raise ValueError(f"unknown variant {variant!r} in {run!r} (parts joined by '+', "
+                             f"at most one rate); known: "
                              f"{', '.join([*ABLATIONS, *SEMANTIC_RATES])}")
     report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
                               "methods": {}}

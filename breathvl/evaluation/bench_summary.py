@@ -69,8 +69,13 @@ def _rate_table(reports: Mapping[str, Mapping[str, Any]]) -> list[str]:
     rows: list[str] = []
     base_runs = {run for rep in reports.values() for run in rep["methods"]
                  if "/" not in run}
+    runs_seen = [run for rep in reports.values() for run in rep["methods"]]
     for base in sorted(base_runs):
-        for variant in SEMANTIC_RATES:
+        # each rate, then the rate with parts switched off (``semantic-1s+no-late-replay``)
+        variants = [v for rate in SEMANTIC_RATES for v in dict.fromkeys(
+            [rate, *(r.partition("/")[2] for r in runs_seen
+                     if r.startswith(f"{base}/{rate}+"))])]
+        for variant in variants:
             run = f"{base}/{variant}"
             if not any(run in rep["methods"] for rep in reports.values()):
                 continue

@@ -25,7 +25,9 @@ prompt.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +69,17 @@ class BeliefSettings:
         cost_radius_mm: a costed pose is evidence for the places this close to it.
         cost_temperature: the registration cost as a likelihood,
             ``exp(-Δcost / cost_temperature)``.
+        max_lag_frames, min_lag_frames: a proposal made from a frame between
+            ``min_lag_frames`` and ``max_lag_frames`` frames back is evidence about
+            that frame (:meth:`PlaceBelief.observe_proposal`): applied where the
+            scope was then, and the frames since replayed on top. Any other
+            proposal is applied to the current frame; ``max_lag_frames`` 0 (the
+            shipped setting): all of them. With proposals once a second and a
+            second late, 45 gave 19.9 mm against 28.5 on the held-out set but 19.9
+            against 18.9 on the tuning set, so it stays off (docs/navigator.md).
+            One or two frames late the scope has moved less than the places'
+            spacing; replaying those made 5 of 7 tuning cases worse at the
+            navigator's own rate, hence ``min_lag_frames``.
     """
 
     spacing: float = 2.0
@@ -79,6 +92,18 @@ class BeliefSettings:
     position_sigma_mm: float = 4.0
     cost_radius_mm: float = 3.0
     cost_temperature: float = 0.1
+    max_lag_frames: int = 0
+    min_lag_frames: int = 3
+
+
+@dataclass
+class _FrameRecord:
+    """What the belief did during one frame, for a late proposal to be replayed
+    under: the belief at the frame's start and the steps applied, in order."""
+
+    index: int
+    start: FloatArray
+    steps: list[tuple[str, Any]] = field(default_factory=list)
 
 
 class PlaceBelief:
@@ -101,6 +126,9 @@ class PlaceBelief:
             branch.append(np.full(n, bi))
             arclength.append(np.linspace(0.0, length, n))
         self.branch_index: NDArray[np.int64] = np.concatenate(branch).astype(np.int64)
+        # the places of branch bi are the contiguous run self._places[bi]
+        ends = np.cumsum([len(b) for b in branch])
+        self._places = [slice(int(e) - len(b), int(e)) for b, e in zip(branch, ends, strict=True)]
         self.arclength: FloatArray = np.concatenate(arclength)
         lengths = tree.lengths
         self.depth: FloatArray = self.arclength / np.maximum(lengths[self.branch_index], 1e-9)
@@ -110,6 +138,7 @@ class PlaceBelief:
         self._transition = self._build_transition()
         self._signed = self._build_signed_distances()
         self.probability: FloatArray = np.zeros(len(self.branch_index))
+        self._frames: deque[_FrameRecord] = deque(maxlen=max(0, s.max_lag_frames) + 1)
         self.reset()
 
     @property
@@ -183,26 +212,68 @@ class PlaceBelief:
             s0 = float(insertion_depth) * self.tree[name].length
             p = p * np.exp(-0.5 * ((self.arclength - s0) / self.settings.depth_sigma_mm) ** 2)
         self.probability = p / p.sum()
+        self.forget_frames()
 
     def concentrate(self, position: FloatArray) -> None:
         """Put the belief on the places within a few spacings of ``position`` (mm)."""
         d = np.linalg.norm(self.positions - np.asarray(position, dtype=np.float64)[None], axis=1)
         p = np.exp(-0.5 * (d / max(self.settings.position_sigma_mm, 1e-6)) ** 2) + 1e-12
         self.probability = p / p.sum()
+        self.forget_frames()
 
+    # -- the frames' record (late proposals) ------------------------------------------
+    def begin_frame(self, index: int) -> None:
+        """Frame ``index`` starts (indices increase; gaps are dropped frames): what
+        the belief does until the next call is recorded for late proposals
+        (``max_lag_frames`` > 0; nothing is kept otherwise)."""
+        if self._frames.maxlen == 1:
+            return
+        if self._frames and index <= self._frames[-1].index:
+            self._frames.clear()  # a new stream of frames: nothing to replay under
+        self._frames.append(_FrameRecord(int(index), self.probability.copy()))
+
+    def forget_frames(self) -> None:
+        """Drop the frames' record (the belief was set from outside: a start, a
+        restored checkpoint); a late proposal then applies to the current frame."""
+        self._frames.clear()
+
+    def _step(self, step: tuple[str, Any]) -> None:
+        """Apply one step to the belief and record it in the current frame's record."""
+        self.probability = self._applied(self.probability, step)
+        if self._frames:
+            self._frames[-1].steps.append(step)
+
+    def _applied(self, p: FloatArray, step: tuple[str, Any]) -> FloatArray:
+        kind, arg = step
+        if kind == "predict":
+            return self._predicted(p, arg)
+        if kind == "advance":
+            return self._advanced(p, *arg)
+        if kind == "flatten":
+            return (1.0 - arg) * p + arg / self.size
+        q = p * arg  # "likelihood"
+        total = float(q.sum())
+        return q / total if total > 0 else np.full(self.size, 1.0 / self.size)
+
+    # -- motion ----------------------------------------------------------------------
     def predict(self, frames: int = 1) -> None:
         """Advance the belief by ``frames`` frame intervals of motion."""
-        p = self.probability
+        self._step(("predict", max(0, int(frames))))
+
+    def _predicted(self, p: FloatArray, frames: int) -> FloatArray:
         floor = self.settings.relocalize
-        for _ in range(max(0, frames)):
+        for _ in range(frames):
             p = (1.0 - floor) * (self._transition.T @ p) + floor / self.size
-        self.probability = p / p.sum()
+        return p / p.sum()
 
     def predict_advance(self, advance_mm: float, sigma_mm: float) -> None:
         """Advance the belief by one frame whose motion along the tree was measured:
         every place moves ``advance_mm`` (mm, + distal, into every child alike, -
         toward the root) with a Gaussian error of ``sigma_mm``, plus the uniform
         floor. The advance is clipped to ``±(SHIFT_REACH_MM - 2 sigma)``."""
+        self._step(("advance", (float(advance_mm), float(sigma_mm))))
+
+    def _advanced(self, p: FloatArray, advance_mm: float, sigma_mm: float) -> FloatArray:
         s = self.settings
         sigma = max(float(sigma_mm), 0.5 * s.spacing)
         a = float(np.clip(advance_mm, -(SHIFT_REACH_MM - 2 * sigma), SHIFT_REACH_MM - 2 * sigma))
@@ -211,18 +282,15 @@ class PlaceBelief:
         norm = np.asarray(m.sum(axis=1)).ravel()
         m = sparse.diags(1.0 / np.maximum(norm, 1e-300)) @ m
         floor = s.relocalize
-        p = (1.0 - floor) * (m.T @ self.probability) + floor / self.size
-        self.probability = p / p.sum()
+        p = (1.0 - floor) * (m.T @ p) + floor / self.size
+        return p / p.sum()
 
     def flatten(self, fraction: float) -> None:
         """Mix ``fraction`` of uniform belief in (a lost tracker's: any place again)."""
-        f = min(1.0, max(0.0, float(fraction)))
-        self.probability = (1.0 - f) * self.probability + f / self.size
+        self._step(("flatten", min(1.0, max(0.0, float(fraction)))))
 
     def _update(self, likelihood: FloatArray) -> None:
-        p = self.probability * likelihood
-        total = float(p.sum())
-        self.probability = p / total if total > 0 else np.full(self.size, 1.0 / self.size)
+        self._step(("likelihood", likelihood))
 
     # -- evidence ------------------------------------------------------------------
     def proposal_likelihood(self, proposal: SemanticProposal) -> FloatArray | None:
@@ -245,7 +313,7 @@ class PlaceBelief:
         for name, p in proposal.insertion_depths().items():
             if name not in tree:
                 continue
-            on = self.branch_index == tree.index(name)
+            on = self._places[tree.index(name)]
             s0 = float(p) * tree[name].length
             # the evidence is about places: full at the depth the branch matched
             # best, a quarter of it elsewhere along the branch (the branch's mass is
@@ -259,11 +327,31 @@ class PlaceBelief:
 
     def observe_proposal(self, proposal: SemanticProposal) -> bool:
         """Re-weight the belief by a proposal; False (nothing changed) when it has no
-        usable branch."""
+        usable branch.
+
+        A proposal is evidence about the frame it was made from
+        (``proposal.frame``). When that frame is in the record
+        (:meth:`begin_frame`, at most ``max_lag_frames`` back), the evidence is
+        applied at that frame's end and the steps of the frames since are replayed
+        on top: a late answer says where the scope *was*, and the motion since
+        carries it to where it is. Otherwise it applies to the current frame."""
         lik = self.proposal_likelihood(proposal)
         if lik is None:
             return False
-        self._update(lik)
+        frames = self._frames
+        lag_from = max(1, self.settings.min_lag_frames)
+        at = next((i for i in range(len(frames) - 2, -1, -1)
+                   if frames[i].index == proposal.frame), None)
+        if at is None or frames[-1].index - frames[at].index < lag_from:
+            self._update(lik)
+            return True
+        frames[at].steps.append(("likelihood", lik))
+        p = self._applied(frames[at + 1].start, ("likelihood", lik))
+        for record in list(frames)[at + 1:]:
+            record.start = p
+            for step in record.steps:
+                p = self._applied(p, step)
+        self.probability = p
         return True
 
     def cost_likelihood(self, positions: FloatArray, costs: FloatArray) -> FloatArray:

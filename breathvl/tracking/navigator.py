@@ -5,8 +5,7 @@ through time.
 Per frame:
 
 1. the place belief (:class:`~breathvl.tracking.belief.PlaceBelief`) is advanced by
-   one frame of motion; a semantic proposal, when one arrived, re-weights it (it
-   never moves the pose by itself);
+   one frame of motion; a semantic proposal re-weights it (never the pose itself);
 2. candidates: every hypothesis where it was and where its velocity takes it; on a
    frame with a proposal, or while lost, hypotheses *re-injected* at the belief's
    strongest places that no hypothesis covers (on the centerline, looking along
@@ -16,9 +15,8 @@ Per frame:
    ``refine`` are refined by the lockstep compass search;
 4. the refined poses become the new hypotheses; the reported pose is the one of
    lowest cost + belief cost; the belief is re-weighted by their positions;
-5. the tracking state and confidence (:mod:`breathvl.tracking.quality`) come from
-   the belief mass around the reported pose and the hypotheses' spread, with
-   hysteresis between ``lost`` and recovered.
+5. the tracking state and confidence (:mod:`breathvl.tracking.quality`): the belief
+   mass around the pose and the hypotheses' spread, with hysteresis on ``lost``.
 
 Each part has an ablation switch in :class:`NavigatorSettings`.
 """
@@ -329,6 +327,11 @@ class Navigator:
             return Pose(rotation, pose.position + velocity)
         return Pose(rotation, pose.position + pose.rotation @ motion.translation_mm)
 
+    def begin_frame(self, index: int) -> None:
+        """Frame ``index`` starts: the belief records it for late proposals."""
+        if self.settings.use_belief:
+            self.belief.begin_frame(index)
+
     def step(self, registrar: Registrar, depth: NDArray[np.floating], response: DepthResponse,
              landmarks: Sequence[LandmarkDetection], proposal: SemanticProposal | None,
              lumens: Sequence[Lumen] = (), motion: MotionEstimate | None = None) -> NavigatorStep:
@@ -578,6 +581,7 @@ class Navigator:
                 roll.restore(state["roll"])
             self.roll = roll
             self.belief.probability = p
+            self.belief.forget_frames()
             self.hypotheses = hyps
             self.lost = bool(state["lost"])
             self.frames = int(state["frames"])

@@ -154,6 +154,7 @@ class NavigatorStrategy:
         timing = frame.timing
         t0 = time.perf_counter()
         used = proposal if proposal is not None and proposal.branch is not None else None
+        nav.begin_frame(frame.index)
         status = OK
         try:
             percept = ctx.perception.perceive(frame.image)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
+from breathvl.evaluation.bench import run_bench
 from breathvl.evaluation.bench_summary import (
     divergence_ratios,
     format_summary,
@@ -52,6 +55,16 @@ def test_the_summary_puts_the_held_out_set_first_and_shows_rates() -> None:
     assert "| navigator | 5.00 ± 0.00 | 6.00 (seed-2) |" in text
 
 
+def test_a_rate_with_a_part_switched_off_follows_its_rate() -> None:
+    base = _row({"seed-1": 4.0})
+    reports = {"held-out": {"methods": {
+        "navigator": base, "navigator/semantic-1s+late-replay": _row({"seed-1": 10.0}),
+        "navigator/semantic-1s": _row({"seed-1": 6.0})}}}
+    text = format_summary(reports, KINDS)
+    plain = text.index("| navigator/semantic-1s | 6.00 | 1.50 |")
+    assert text.index("| navigator/semantic-1s+late-replay | 10.00 | 2.50 |") > plain
+
+
 @pytest.mark.parametrize("coverage", [0.9])
 def test_the_calibration_table_reads_the_pooled_states(coverage: float) -> None:
     row = _row({"seed-1": 4.0})
@@ -66,3 +79,11 @@ def test_the_calibration_table_reads_the_pooled_states(coverage: float) -> None:
     text = format_summary({"held-out": {"methods": {"navigator": row}}}, KINDS)
     assert "| navigator | 60.0 % | 1.50 | 5.0 | 0.0 % | 4.00 | 12.00 | 90.0 % | 3.00 |" in text
     assert "| 0.9–1.0 | 1 | 1.00 | 2.0 |" in text
+
+
+@pytest.mark.parametrize("run", ["navigator/semantic-1s+semantic-240ms",
+                                 "navigator/semantic-1s+no-such-part", "navigator/no-such"])
+def test_a_variant_with_an_unknown_part_or_two_rates_is_refused(
+        run: str, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown variant"):
+        run_bench([], [run], tmp_path)
