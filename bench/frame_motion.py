@@ -46,7 +46,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from breathvl.blas import limit_blas_threads
 from breathvl.geometry import rotation_angle
 from breathvl.io.case import read_case
 from breathvl.io.video import read_frames
@@ -56,6 +55,7 @@ from breathvl.perception.frame_motion import (
     FrameMotionSettings,
     swing_twist,
 )
+from breathvl.thread_pools import limit_thread_pools
 
 WINDOW = 30
 
@@ -233,7 +233,7 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 
 
 def main() -> int:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", required=True, help="comma-separated case folders")
     ap.add_argument("--out", type=Path, default=Path("out/bench/frame-motion"))

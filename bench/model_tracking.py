@@ -19,8 +19,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from breathvl.blas import limit_blas_threads
 from breathvl.evaluation.bench import run_bench
+from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.run import TrackOptions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -31,7 +31,7 @@ CONFIGS = ("learned-depth", "learned-all")
 
 
 def main() -> int:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", type=Path, action="append", required=True,
                     help="a folder with depth.onnx and landmarks.onnx (repeat)")

@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from breathvl.airway.real_sources import real_data_dir
-from breathvl.blas import limit_blas_threads
 from breathvl.evaluation.bench import run_bench
 from breathvl.perception.shipped import SHIPPED, shipped_model
+from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.run import TrackOptions
 from breathvl.training.cases import default_plan, generate_all
 
@@ -55,7 +55,7 @@ def _row(config: str, method: str, m: dict[str, Any]) -> str:
 
 
 def main() -> int:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--seeds", default="101,102,103,104,105")

@@ -20,17 +20,17 @@ from typing import Any
 
 import numpy as np
 
-from breathvl.blas import limit_blas_threads
 from breathvl.geometry import rotation_angle
 from breathvl.io.case import read_case
 from breathvl.io.video import read_frames
 from breathvl.perception.stage import LocalPerception
 from breathvl.registration.stage import LocalRegistrar
+from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.run import TrackOptions, build_tracker
 
 
 def main() -> None:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", type=Path, required=True)
     ap.add_argument("--method", default="breath-vl")

@@ -60,9 +60,9 @@ sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 from case_sets import cached_phantom  # noqa: E402
 
-from breathvl.blas import limit_blas_threads  # noqa: E402
 from breathvl.io.case import read_camera, write_camera  # noqa: E402
 from breathvl.io.tum import read_tum  # noqa: E402
+from breathvl.thread_pools import limit_thread_pools  # noqa: E402
 from breathvl_wire.v1 import tracking_pb2, tracking_pb2_grpc  # noqa: E402
 from services.common import wire  # noqa: E402
 from services.common.map_caches import caches_done  # noqa: E402
@@ -250,7 +250,7 @@ def first_pose_ms(gateway: str, token: str, patient: str, version: int, case: Pa
 
 
 def main() -> None:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--seeds", default="101,102,103,104,105")

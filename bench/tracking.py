@@ -19,10 +19,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from breathvl.blas import limit_blas_threads
 from breathvl.evaluation.bench import run_bench
 from breathvl.evaluation.bench_summary import format_summary
 from breathvl.registration.options import RegistrationOptions
+from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.methods import METHODS
 from breathvl.tracking.run import TrackOptions
 from breathvl.tracking.tracker import TrackerSettings
@@ -32,7 +32,7 @@ from case_sets import SETS, cached_case, set_cases  # noqa: E402  (a sibling scr
 
 
 def main() -> int:
-    limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1, as the breathvl command
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as the breathvl command
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--set", default="all",

@@ -19,7 +19,6 @@ import sys
 from collections.abc import Sequence
 
 from breathvl import __version__
-from breathvl.blas import limit_blas_threads
 from breathvl.cli import (
     camera,
     evaluation,
@@ -32,6 +31,7 @@ from breathvl.cli import (
     vqa,
 )
 from breathvl.errors import BreathVLError
+from breathvl.thread_pools import limit_thread_pools
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,7 +103,7 @@ def _main(argv: Sequence[str] | None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("breathvl").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     try:
-        limit_blas_threads()  # BREATHVL_BLAS_THREADS, default 1 (breathvl.blas)
+        limit_thread_pools()  # BREATHVL_BLAS_THREADS, BREATHVL_OPENCV_THREADS: 1 each
         return int(args.func(args))
     except BreathVLError as e:
         print(f"breathvl: error: {one_line(str(e))}", file=sys.stderr)

@@ -8,7 +8,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from breathvl.blas import limit_blas_threads
+from breathvl.thread_pools import limit_thread_pools
 from services.common.grpc_server import Server
 from services.common.logs import configure_logging
 from services.common.metrics import serve_metrics
@@ -35,7 +35,7 @@ def run_service(name: str, settings: CommonSettings, serve: Callable[[Any], Serv
     """The body of ``python -m services.<name>`` for a gRPC service: JSON logs,
     ``/metrics`` on ``metrics_port``, the server, then block until a signal."""
     log = configure_logging(name, settings.log_level)
-    limit_blas_threads(settings.blas_threads)
+    limit_thread_pools(settings.blas_threads, settings.opencv_threads)
     serve_metrics(settings.metrics_port, settings.bind)
     server = serve(settings)
     log.info("serving", extra={"port": server.port, **details})

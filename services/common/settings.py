@@ -43,8 +43,9 @@ class CommonSettings(BaseSettings):
         tls_ca: PEM file of the CA that signed the internal services' certificates
             (the gateway verifies them with it; required with ``internal_tls``).
         internal_tls: the gateway talks TLS to the internal services.
-        blas_threads: numpy's BLAS threads in the process (0 = the BLAS library's
-            default, all cores); :func:`breathvl.blas.limit_blas_threads`.
+        blas_threads, opencv_threads: threads of numpy's BLAS and of OpenCV in the
+            process (0 = the library's default, one per core);
+            :func:`breathvl.thread_pools.limit_thread_pools`.
     """
 
     # hide_input_in_errors: a validation error never prints the values (the API token)
@@ -61,6 +62,7 @@ class CommonSettings(BaseSettings):
     tls_ca: Path | None = None
     internal_tls: bool = False
     blas_threads: int = Field(default=1, ge=0, le=256)
+    opencv_threads: int = Field(default=1, ge=0, le=256)
 
     @model_validator(mode="after")
     def _redis_password_into_url(self) -> CommonSettings:

@@ -14,7 +14,7 @@ from types import FrameType
 import redis
 import uvicorn
 
-from breathvl.blas import limit_blas_threads
+from breathvl.thread_pools import limit_thread_pools
 from breathvl_wire.v1 import tracking_pb2
 from services.common.auth import BearerTokenInterceptor, MissingToken, load_token
 from services.common.grpc_server import Server, start_server
@@ -64,7 +64,7 @@ def _drain_follows(signum: int, frame: FrameType | None) -> None:
 def main() -> None:
     settings = load_settings(GatewaySettings, "gateway")
     log = configure_logging("gateway", settings.log_level)
-    limit_blas_threads(settings.blas_threads)
+    limit_thread_pools(settings.blas_threads, settings.opencv_threads)
     try:
         token = load_token(settings.api_token, settings.api_token_file)
     except MissingToken as e:

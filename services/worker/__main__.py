@@ -23,7 +23,7 @@ import redis
 from rq import Queue, Worker
 from rq.job import Job
 
-from breathvl.blas import limit_blas_threads
+from breathvl.thread_pools import limit_thread_pools
 from services.common.jobs import (
     JOB_MONITORING_INTERVAL_S,
     QUEUE_NAME,
@@ -102,7 +102,7 @@ def _die_with_parent(parent: int) -> None:
 def main() -> int:
     settings = load_settings(WorkerSettings, "worker")
     log = configure_logging("worker", settings.log_level)
-    limit_blas_threads(settings.blas_threads)
+    limit_thread_pools(settings.blas_threads, settings.opencv_threads)
     connection = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=5.0)
     try:
         connection.ping()

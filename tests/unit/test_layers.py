@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 LAYERS: list[tuple[str, list[str]]] = [
     ("wire contract", ["breathvl_wire"]),
     ("base", ["breathvl", "breathvl.geometry", "breathvl.errors", "breathvl.progress"]),
-    ("process settings", ["breathvl.blas"]),
+    ("process settings", ["breathvl.thread_pools"]),
     ("files", ["breathvl.io"]),
     ("airway map", ["breathvl.airway"]),
     ("CT", ["breathvl.ct"]),
