@@ -4,10 +4,10 @@ BLAS (OpenBLAS) and OpenCV.
 The tracker's work per call is small (3x3 rotations, a few hundred points, 64x64
 depth maps, 200x200 images), where a pool of one thread per core only adds cost:
 the idle pool threads spin on the cores that the renderer, perception and the other
-sessions need. On the 2-core development machine, one BLAS thread took the
-in-process ``navigator`` from about 105 to about 80 CPU-s per 300 frames, with the
-same poses to the byte; in ``make up``'s stack, three live 15 fps sessions went from
-21-37 % of frames dropped to none once both pools had one thread (docs/load.md).
+sessions need. On the 2-core development machine, ``breathvl track`` of 300 frames
+with the ``navigator`` took 24 instead of 32 s of user CPU and ran at about 30
+instead of 23 fps, with the same poses to the byte; through the stack, three live
+15 fps sessions dropped 9-28 % of frames instead of 37-50 % (docs/load.md).
 So every entry point (the ``breathvl`` command, the services, the benches) sets
 them once at start with :func:`limit_thread_pools`; code that imports the library
 as a package keeps its own setting.
