@@ -4,18 +4,8 @@ H. Anno, K. Katada, "Recognition of bronchus in three-dimensional X-ray CT image
 with applications to virtualized bronchoscopy system", Proc. 13th ICPR, 1996 (a
 start point found in the trachea from its shape).
 
-1. Body and lungs (:func:`find_trachea_seed`): per axial slice (the voxel axis
-   nearest the world's superior axis), air connected to the slice border is outside
-   the body; inside it, voxels of -950..-500 HU are lung-like and must add up to
-   ``min_lung_ml`` ("not a chest CT" otherwise).
-2. Trachea seed: in each axial slice, 2-D components below -900 HU inside the body,
-   of 100-600 mm2, roughly round (ellipse axis ratio and fill), within
-   ``midline_mm`` of the body's left-right middle; components in consecutive slices
-   whose centres lie within each other's radius form tracks. The longest track of at
-   least ``min_track_mm`` that starts above the lungs' middle and ends among the
-   lungs is the trachea; the seed is its cross-section ``seed_depth_mm`` below its
-   top, and at most ``apex_margin_mm`` above the lungs' apex ("no trachea found"
-   otherwise).
+What it does is steps 1 (body and lungs) and 2 (the trachea seed) of the method
+in :mod:`breathvl.ct.segment`'s docstring.
 
 The segmentation (:func:`breathvl.ct.segment.segment_airway`) takes the body
 outline, the superior axis and the seed's cross-section from here (``_survey``,

@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
@@ -29,22 +26,6 @@ from tests.stack.rest import AUTH, MB, make_settings, upload
 
 
 # ---- fixtures ------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("data")
-
-
-@pytest.fixture
-def client(redis_url: str, data_dir: Path) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(redis_url, data_dir))) as c:
-        yield c
-
-
-@pytest.fixture
-def pid() -> str:
-    return f"P-{uuid.uuid4().hex[:12]}"
-
-
 # ---- patients --------------------------------------------------------------------------
 def test_every_v1_route_needs_the_token(client: TestClient, pid: str) -> None:
     for method, url in (("GET", "/v1/patients"), ("GET", f"/v1/patients/{pid}"),

@@ -40,22 +40,6 @@ FRAMES = 20
 
 # ---- fixtures ------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("data")
-
-
-@pytest.fixture
-def client(redis_url: str, data_dir: Path) -> Iterator[TestClient]:
-    with TestClient(create_app(make_settings(redis_url, data_dir))) as c:
-        yield c
-
-
-@pytest.fixture
-def pid() -> str:
-    return f"P-{uuid.uuid4().hex[:12]}"
-
-
-@pytest.fixture(scope="module")
 def phantom_case(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("rest_case")
     generate_case(out, CaseSettings(seed=11, frames=FRAMES, degradations="none"))
