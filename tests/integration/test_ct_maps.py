@@ -15,7 +15,6 @@ import gzip
 import io
 import json
 import logging
-import time
 import uuid
 import zipfile
 from collections.abc import Iterator
@@ -41,6 +40,7 @@ from services.common.jobs import JobPaths
 from services.gateway.rest import create_app
 from services.gateway.settings import GatewaySettings
 from tests.stack.processes import ServiceProcess, free_port
+from tests.stack.rest import poll_job
 
 TOKEN = "m" * 32
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -124,16 +124,7 @@ def upload(client: TestClient, pid: str, path: Path, name: str | None = None) ->
 
 def wait(client: TestClient, pid: str, job_id: str, timeout: float = 300.0
          ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    seen: list[dict[str, Any]] = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        r = client.get(f"/v1/patients/{pid}/ct/{job_id}", headers=AUTH)
-        assert r.status_code == 200, r.text
-        seen.append(r.json())
-        if seen[-1]["status"] in ("finished", "failed"):
-            return seen[-1], seen
-        time.sleep(0.1)
-    raise AssertionError(f"CT job {job_id} not done after {timeout} s: {seen[-1]}")
+    return poll_job(client, f"/v1/patients/{pid}/ct/{job_id}", AUTH, timeout, 0.1)
 
 
 def all_redis_text(url: str) -> str:

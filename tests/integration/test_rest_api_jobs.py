@@ -33,7 +33,7 @@ from services.common.jobs import JOB_FUNCTION, QUEUE_NAME, JobPaths
 from services.common.map_caches import CACHE_QUEUE
 from services.gateway.rest import create_app
 from tests.stack.processes import ServiceProcess
-from tests.stack.rest import AUTH, MB, make_settings, upload
+from tests.stack.rest import AUTH, MB, make_settings, poll_job, upload
 
 FRAMES = 20
 
@@ -80,16 +80,7 @@ def submit(client: TestClient, pid: str, case: Path, gt: bool = True,
 def wait_for_job(client: TestClient, job_id: str, timeout: float = 300.0
                  ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Poll until finished or failed; returns the last status and every one seen."""
-    seen = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        r = client.get(f"/v1/jobs/{job_id}", headers=AUTH)
-        assert r.status_code == 200, r.text
-        seen.append(r.json())
-        if seen[-1]["status"] in ("finished", "failed"):
-            return seen[-1], seen
-        time.sleep(0.25)
-    raise AssertionError(f"job {job_id} not done after {timeout} s: {seen[-1]}")
+    return poll_job(client, f"/v1/jobs/{job_id}", AUTH, timeout, 0.25)
 
 
 def job_folders(data_dir: Path) -> set[str]:

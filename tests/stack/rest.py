@@ -4,6 +4,7 @@ nothing listening at the services' targets, and a map upload."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -31,3 +32,19 @@ def upload(client: TestClient, pid: str, mesh: Path, centerline: Path,
         return client.post(f"/v1/patients/{pid}/map", headers=AUTH, files={
             "mesh": (mesh_name or mesh.name, m), "centerline": ("centerline.json", c)})
 
+
+
+def poll_job(client: TestClient, url: str, headers: dict[str, str], timeout: float,
+             every: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """GET ``url`` every ``every`` s until its ``status`` is finished or failed; the
+    last status and every one seen. AssertionError after ``timeout`` s."""
+    seen: list[dict[str, Any]] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = client.get(url, headers=headers)
+        assert r.status_code == 200, r.text
+        seen.append(r.json())
+        if seen[-1]["status"] in ("finished", "failed"):
+            return seen[-1], seen
+        time.sleep(every)
+    raise AssertionError(f"{url} not done after {timeout} s: {seen[-1] if seen else None}")
