@@ -18,6 +18,12 @@ from skimage.measure import marching_cubes
 
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import Branch, CenterlineTree
+from breathvl.thread_pools import limit_thread_pools
+
+# the test processes track in process as the services and the breathvl command do:
+# one BLAS and one OpenCV thread (a float32 product's last bits depend on the BLAS
+# thread count, and tests compare the library's proposals with the services' exactly)
+limit_thread_pools()
 
 TRACHEA = (np.array([0.0, 0.0, 40.0]), np.array([0.0, 0.0, 0.0]), 5.0)
 RIGHT = (np.array([0.0, 0.0, 0.0]), np.array([15.0, 0.0, -20.0]), 3.5)
