@@ -7,7 +7,7 @@ the idle pool threads spin on the cores that the renderer, perception and the ot
 sessions need. On the 2-core development machine, ``breathvl track`` of 300 frames
 with the ``navigator`` took 24 instead of 32 s of user CPU and ran at about 30
 instead of 23 fps, with the same poses to the byte; through the stack, three live
-15 fps sessions dropped 9-28 % of frames instead of 37-50 % (docs/load.md). One
+15 fps sessions dropped 0-28 % of frames instead of 37-50 % (docs/load.md). One
 thread also makes the results independent of the machine's core count: a float32
 product's last bits depend on the BLAS thread count.
 So every entry point (the ``breathvl`` command, the services, the benches) sets
