@@ -127,17 +127,29 @@ def _stage_values(result_dir: Path) -> dict[str, list[float]]:
     return out
 
 
+def run_parts(run: str) -> tuple[str, list[str], str | None]:
+    """A bench row's name ``method[/part+part...]`` as (method, its :data:`ABLATIONS`
+    in order, its :data:`SEMANTIC_RATES` rate or None). ValueError for an unknown
+    part or more than one rate."""
+    method, _, variant = run.partition("/")
+    parts = variant.split("+") if variant else []
+    unknown = [p for p in parts if p not in ABLATIONS and p not in SEMANTIC_RATES]
+    rates = [p for p in parts if p in SEMANTIC_RATES]
+    if unknown or len(rates) > 1:
+        raise ValueError(f"unknown variant {variant!r} in {run!r} (parts joined by '+', "
+                         f"at most one rate); known: "
+                         f"{', '.join([*ABLATIONS, *SEMANTIC_RATES])}")
+    return method, [p for p in parts if p in ABLATIONS], rates[0] if rates else None
+
+
 def _bench_run(work: tuple[str, list[str], str, TrackOptions, bool]) -> dict[str, Any]:
     """One row of the bench: ``run`` (a method or ``method/variant``) on every case."""
     run, case_dirs, out_dir, base, progress = work
     out = Path(out_dir)
-    method, _, variant = run.partition("/")
+    method, ablations, rate = run_parts(run)
     opts = replace(base, method=method)
-    parts = variant.split("+") if variant else []
-    for part in parts:
-        if part in ABLATIONS:
-            opts = ABLATIONS[part](opts)
-    rate = next((part for part in parts if part in SEMANTIC_RATES), None)
+    for part in ablations:
+        opts = ABLATIONS[part](opts)
     per_case: dict[str, Any] = {}
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
     pooled: list[FrameQuality] = []
@@ -218,13 +230,7 @@ def run_bench(case_dirs: Sequence[str | Path], methods: Sequence[str], out_dir: 
         rates = [*SEMANTIC_RATES, "semantic-1s+late-replay"]
         runs[at:at] = [f"navigator/{a}" for a in rates if f"navigator/{a}" not in runs]
     for run in runs:
-        _, _, variant = run.partition("/")
-        parts = variant.split("+") if variant else []
-        unknown = [p for p in parts if p not in ABLATIONS and p not in SEMANTIC_RATES]
-        if unknown or sum(p in SEMANTIC_RATES for p in parts) > 1:
-            raise ValueError(f"unknown variant {variant!r} in {run!r} (parts joined by '+', "
-                             f"at most one rate); known: "
-                             f"{', '.join([*ABLATIONS, *SEMANTIC_RATES])}")
+        run_parts(run)  # refuses an unknown variant before anything is tracked
     report: dict[str, Any] = {"machine": _machine(), "cases": [str(c) for c in case_dirs],
                               "methods": {}}
     work = [(run, [str(c) for c in case_dirs], str(out), base, progress) for run in runs]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from breathvl.evaluation.bench import SEMANTIC_RATES
+from breathvl.evaluation.bench import SEMANTIC_RATES, run_parts
 
 KINDS = ("default", "heavy", "real", "divergence")
 
@@ -69,16 +69,13 @@ def _rate_table(reports: Mapping[str, Mapping[str, Any]]) -> list[str]:
     rows: list[str] = []
     base_runs = {run for rep in reports.values() for run in rep["methods"]
                  if "/" not in run}
-    runs_seen = [run for rep in reports.values() for run in rep["methods"]]
+    parsed = {run: run_parts(run) for rep in reports.values() for run in rep["methods"]}
     for base in sorted(base_runs):
-        # each rate, then the rate with parts switched off (``semantic-1s+no-late-replay``)
-        variants = [v for rate in SEMANTIC_RATES for v in dict.fromkeys(
-            [rate, *(r.partition("/")[2] for r in runs_seen
-                     if r.startswith(f"{base}/{rate}+"))])]
-        for variant in variants:
-            run = f"{base}/{variant}"
-            if not any(run in rep["methods"] for rep in reports.values()):
-                continue
+        # each rate, alone first, then joined to other parts (``semantic-1s+late-replay``)
+        at_rates = [run for rate in SEMANTIC_RATES for run in sorted(
+            (r for r, (m, parts, at) in parsed.items() if m == base and at == rate),
+            key=lambda r: len(parsed[r][1]))]
+        for run in at_rates:
             cells = []
             for name in names:
                 methods = reports[name]["methods"]

@@ -17,6 +17,7 @@ from pathlib import Path
 import grpc
 import redis
 
+from breathvl.semantic.backend import VLM_BACKENDS
 from services.common.grpc_server import channel
 from services.common.healthcheck import check_job_workers, serving_status
 from services.gateway.settings import GatewaySettings
@@ -108,7 +109,7 @@ def describe_semantic(target: str, timeout: float = READY_TIMEOUT_S, tls: bool =
     except (OSError, ValueError) as e:
         return {"error": f"cannot check: {e}"}
     out = {"backend": d.backend}
-    if d.backend in ("openai", "atlas+openai"):
+    if d.backend in VLM_BACKENDS:
         out.update(model=d.model, base_url=d.base_url, prompt=d.prompt,
                    model_server=d.model_server)
     return out

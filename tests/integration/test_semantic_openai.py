@@ -369,6 +369,14 @@ def _service(settings: VlmSettings, store: MapStore) -> Iterator[tuple[Any, str]
         ch.close()
 
 
+def _frame_21_request() -> semantic_pb2.ProposeRequest:
+    """Frame 21 (``FRAME``) of patient P9's map, after Trachea and RMB."""
+    return semantic_pb2.ProposeRequest(
+        map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
+        image=wire.encode_image(FRAME), frame=21, has_context=True,
+        context=common_pb2.MotionContext(branches=["Trachea", "RMB"]))
+
+
 def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
         fake: FakeOpenAI, redis_url: str, small_map: AirwayMap) -> None:
     from prometheus_client import REGISTRY, generate_latest
@@ -378,10 +386,7 @@ def test_the_vlm_service_with_backend_openai_asks_the_configured_server(
                            vlm_model=MODEL, vlm_api_key="sk-test-not-logged")
     assert "sk-test" not in repr(settings)
     with _service(settings, store) as (stub, _):
-        req = semantic_pb2.ProposeRequest(
-            map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
-            image=wire.encode_image(FRAME), frame=21, has_context=True,
-            context=common_pb2.MotionContext(branches=["Trachea", "RMB"]))
+        req = _frame_21_request()
         res = stub.Propose(req, timeout=10)
         assert (res.backend, res.branch, res.frame, res.rejected) == ("openai", "Trachea", 21, "")
         assert fake.problems == [] and len(fake.requests) == 1
@@ -407,10 +412,7 @@ def test_the_vlm_service_with_backend_atlas_openai_fuses_the_atlas_and_the_serve
     settings = VlmSettings(semantic_backend="atlas+openai", vlm_base_url=fake.base_url,
                            vlm_model=MODEL)
     with _service(settings, store) as (stub, _):
-        req = semantic_pb2.ProposeRequest(
-            map=common_pb2.MapRef(patient_id="P9"), camera=wire.intrinsics_to_proto(K),
-            image=wire.encode_image(FRAME), frame=21, has_context=True,
-            context=common_pb2.MotionContext(branches=["Trachea", "RMB"]))
+        req = _frame_21_request()
         # a flat frame: the atlas refuses it, the VLM's answer stands, saying so
         res = stub.Propose(req, timeout=60)
         assert (res.backend, res.frame, res.rejected) == ("atlas+openai", 21, "")
