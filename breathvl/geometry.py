@@ -277,3 +277,16 @@ class Intrinsics:
         return Intrinsics(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]),
                           cy=float(K[1, 2]), width=int(d["width"]),  # type: ignore[call-overload]
                           height=int(d["height"]), distortion=dist)  # type: ignore[call-overload,arg-type]
+
+
+def rotate_rays(rotations: FloatArray, rays: FloatArray) -> FloatArray:
+    """(N, M, 3): each of M camera-frame ``rays`` (M, 3) turned by each of N
+    ``rotations`` (N, 3, 3), ``R @ ray``.
+
+    Bit for bit ``np.einsum("nij,mj->nmi", rotations, rays)``, which this replaced
+    (tests/unit/test_depth_render.py checks it), at a fifth of its time: numpy's
+    einsum adds the products of columns 0 and 2 first, then that of column 1.
+    """
+    r = rotations[:, None, :, :]
+    x, y, z = (rays[None, :, None, j] for j in range(3))
+    return (r[..., 0] * x + r[..., 2] * z) + r[..., 1] * y

@@ -19,6 +19,12 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 
+def ray_lengths(d: FloatArray) -> FloatArray:
+    """(N,) Euclidean lengths of (N, 3) vectors: ``np.linalg.norm(d, axis=1)`` bit for
+    bit (the same sum, in the same order; tests/unit/test_depth_render.py), faster."""
+    return np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])
+
+
 class CastsRays(Protocol):
     """Anything with :meth:`RayCaster.cast` (also :class:`~breathvl.airway.
     deformable_raycast.DeformableRayCaster`)."""
@@ -65,8 +71,7 @@ class RayCaster:
         """
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        norm = np.linalg.norm(d, axis=1, keepdims=True)
-        d = d / np.maximum(norm, 1e-12)
+        d = d / np.maximum(ray_lengths(d), 1e-12)[:, None]
         if len(o) != len(d):
             raise ValueError(f"{len(o)} origins for {len(d)} directions")
         if len(o) == 0:

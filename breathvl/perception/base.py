@@ -74,7 +74,10 @@ def response_along_rays(response: DepthResponse, distance: NDArray[np.floating],
     if b != 0.0:
         hit = faces >= 0
         cos = np.ones(len(q))
-        cos[hit] = np.abs(np.einsum("ij,ij->i", face_normals[faces[hit]], directions[hit]))
+        n, d = face_normals[faces[hit]], directions[hit]
+        # np.einsum("ij,ij->i", n, d) bit for bit, faster: on contiguous rows of three
+        # its sum adds the products of columns 0 and 2 first
+        cos[hit] = np.abs((n[:, 0] * d[:, 0] + n[:, 2] * d[:, 2]) + n[:, 1] * d[:, 1])
         q = q * np.maximum(cos, MIN_INCIDENCE_COS) ** b
     if c != 0.0:
         q = q * np.asarray(ray_cos, dtype=np.float64) ** c

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap
-from breathvl.geometry import Intrinsics, Pose
+from breathvl.geometry import Intrinsics, Pose, rotate_rays
 from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, response_along_rays
 
 FloatArray = NDArray[np.float64]
@@ -50,6 +50,7 @@ class DepthRenderer:
         self.intrinsics = intrinsics.resized(width, h)
         self.max_depth = float(max_depth)
         self.rays = self.intrinsics.pixel_rays()   # (h*w, 3) unit, camera frame
+        self._depth_cap = self.max_depth / self.rays[:, 2]   # (h*w,) distance at max_depth
         self._raycaster = amap.raycaster
         self.threads = max(1, int(threads))
         self.response = DepthResponse(*(float(v) for v in response))
@@ -83,12 +84,12 @@ class DepthRenderer:
 
     def _render(self, rot: FloatArray, pos: FloatArray) -> NDArray[np.float32]:
         n, m = len(rot), len(self.rays)
-        dirs = np.einsum("nij,mj->nmi", rot, self.rays).reshape(-1, 3)
+        dirs = rotate_rays(rot, self.rays).reshape(-1, 3)
         origins = np.repeat(pos, m, axis=0)
         dist, prim = self._raycaster.cast(origins, dirs)
-        dist = np.minimum(dist, np.tile(self.max_depth / self.rays[:, 2], n))
+        dist = np.minimum(dist.reshape(n, m), self._depth_cap).reshape(-1)
         q = response_along_rays(self.response, dist, dirs, prim, self._normals,
-                                np.tile(self.rays[:, 2], n))
+                                np.broadcast_to(self.rays[:, 2], (n, m)).reshape(-1))
         h, w = self.shape
         return q.reshape(n, h, w).astype(np.float32)
 

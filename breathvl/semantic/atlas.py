@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from breathvl.airway.map import AirwayMap
 from breathvl.airway.tree import CenterlineTree
-from breathvl.geometry import Intrinsics, Pose
+from breathvl.geometry import Intrinsics, Pose, rotate_rays
 from breathvl.perception.base import (
     Z_DEPTH_RESPONSE,
     DepthEstimator,
@@ -256,7 +256,7 @@ class AtlasBackend:
 
         def one(start: int) -> None:
             rot = rotations[start:start + chunk]
-            dirs = np.einsum("nij,mj->nmi", rot, rays).reshape(-1, 3)
+            dirs = rotate_rays(rot, rays).reshape(-1, 3)
             origins = np.repeat(positions[start:start + chunk], len(rays), axis=0)
             dist, prim = caster.cast(origins, dirs)
             q = response_along_rays(self.depth_response, np.minimum(dist, _MAX_DEPTH), dirs,
