@@ -24,8 +24,10 @@ neither a pose nor an error when the stream closed; the target is zero), the
 end-to-end latency p50/p95/p99 (frame handed to gRPC -> its ``PoseUpdate``
 received, on the client), the gateway's own p50 (frame received -> tracked), the
 frames per second the stack tracked in total (poses over the time from the first
-frame sent to the last answer) and the longest close (last frame sent -> the
-stream's end). Frames sent in each session's
+frame sent to the last answer), the longest close (last frame sent -> the
+stream's end), and the CPU of each process over the level per pose received (ms;
+user + system time from Linux's /proc, this bench's own process as ``client``)
+with the cores they kept busy. Frames sent in each session's
 first ``--warmup`` s are left out of the latency and drop figures (they are sent
 and answered all the same). It stops after the first N whose p95 passes
 ``--p95-ms`` or whose drops pass ``--max-drop-pct`` (unless ``--keep-going``), at
@@ -164,14 +166,38 @@ class Session:
             self.channel.close()
 
 
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; nan when
+    it is gone or there is no /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stack_pids(stack: Stack) -> dict[str, int]:
+    """The pid of each process of the stack, by name (redis-server, the services)."""
+    pids = {name: svc.proc.pid for name, svc in stack.services.items() if svc.proc is not None}
+    if stack.redis.proc is not None:
+        pids["redis-server"] = stack.redis.proc.pid
+    return pids
+
+
 def median(values: list[float]) -> float:
     """The p50 of ``values`` (nan when there are none)."""
     return summarize_values(values, ("p50",), empty=math.nan)["p50"]
 
 
 def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any], n: int,
-              fps: float, duration_s: float, warmup_s: float) -> dict[str, Any]:
-    """N concurrent paced sessions; their figures together."""
+              fps: float, duration_s: float, warmup_s: float,
+              pids: dict[str, int] | None = None) -> dict[str, Any]:
+    """N concurrent paced sessions; their figures together. With ``pids`` (name ->
+    process), also each process's CPU over the level per pose received, ms (this
+    bench's own process as ``client``)."""
+    pids = dict(pids or {})
+    cpu_before = {name: process_cpu_s(pid) for name, pid in pids.items()}
+    cpu_before["client"] = sum(os.times()[:2])
     start = time.perf_counter() + 0.5
     sessions = [Session(target, open_req, images, fps, duration_s, warmup_s,
                         start + k / (fps * n)) for k in range(n)]
@@ -180,6 +206,8 @@ def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any
     for s in sessions:
         s.thread.join(duration_s + 180)
     wall = time.perf_counter() - start
+    cpu_s = {name: process_cpu_s(pid) - cpu_before[name] for name, pid in pids.items()}
+    cpu_s["client"] = sum(os.times()[:2]) - cpu_before["client"]
     rs = [s.result for s in sessions]
     lat = [x for r in rs for x in r.latency_ms]
     gw = [x for r in rs for x in r.gateway_ms if x == x]
@@ -202,6 +230,10 @@ def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any
         "close_s_max": max(r.ended - r.last_sent for r in rs),
         "closed_cleanly": all(r.closed and not r.status_error for r in rs),
         "stream_errors": [r.status_error for r in rs if r.status_error],
+        # CPU per pose received, ms, of each process over the whole level
+        "cpu_ms_per_pose": {name: 1000.0 * v / poses if poses else float("nan")
+                            for name, v in sorted(cpu_s.items())},
+        "cpu_cores": sum(cpu_s.values()) / wall,
     }
 
 
@@ -223,16 +255,29 @@ def start(workdir: Path, max_n: int, stages: str = "remote") -> Stack:
 
 def table(rows: list[dict[str, Any]]) -> list[str]:
     lines = ["| sessions | frames sent | poses | dropped % | other errors | held "
-             "| latency p50 / p95 / p99 ms | gateway p50 ms | stack fps | close s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| latency p50 / p95 / p99 ms | gateway p50 ms | stack fps | close s "
+             "| CPU ms per pose (cores busy) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lt = r["latency_ms"]
         lines.append(f"| {r['sessions']} | {r['frames_sent']} | {r['poses']} | "
                      f"{r['dropped_pct']:.1f} | {r['other_frame_errors']} | {r['held']} | "
                      f"{lt['p50']:.0f} / {lt['p95']:.0f} / {lt['p99']:.0f} | "
                      f"{r['gateway_ms_p50']:.0f} | {r['stack_fps']:.1f} | "
-                     f"{r['close_s_max']:.1f} |")
+                     f"{r['close_s_max']:.1f} | {cpu_cell(r)} |")
     return lines
+
+
+def cpu_cell(row: dict[str, Any]) -> str:
+    """``48.1 (1.42): gateway 16.6, registration 15.0, ...``: the CPU per pose of every
+    process (the client's included), the cores they kept busy, and each process's
+    share, largest first."""
+    per = row.get("cpu_ms_per_pose") or {}
+    if not per:
+        return "-"
+    parts = ", ".join(f"{name} {ms:.1f}" for name, ms in
+                      sorted(per.items(), key=lambda kv: -kv[1]))
+    return f"{sum(per.values()):.1f} ({row['cpu_cores']:.2f}): {parts}"
 
 
 def main() -> None:
@@ -291,7 +336,7 @@ def main() -> None:
                 print(f"stopping before N={n}: --max-total-s {args.max_total_s:g} s", flush=True)
                 break
             row = run_level(stack.gateway, open_req, images, n, args.fps, args.duration,
-                            args.warmup)
+                            args.warmup, stack_pids(stack))
             row["met_limits"] = (row["latency_ms"]["p95"] <= args.p95_ms
                                  and row["dropped_pct"] <= args.max_drop_pct
                                  and row["closed_cleanly"])
