@@ -45,8 +45,9 @@ class JobWorker(Worker):
 
     - a registration that expires :data:`~services.common.jobs.WORKER_TTL_S` after the
       last heartbeat, a heartbeat every :data:`JOB_MONITORING_INTERVAL_S` s during a
-      job, and maintenance every :data:`RECOVERY_INTERVAL_S` s, which first recovers
-      abandoned jobs (:func:`recover_abandoned_jobs`);
+      job, and maintenance every :data:`RECOVERY_INTERVAL_S` s, which recovers
+      abandoned jobs (:func:`recover_abandoned_jobs`) before and after RQ's own
+      registry cleanup;
     - a work horse that dies with the worker (Linux ``PR_SET_PDEATHSIG``): a killed
       worker leaves no horse running on, which would race the job's retry;
     - a pub/sub thread that polls every second instead of every 60 s.
@@ -67,11 +68,17 @@ class JobWorker(Worker):
         self.worker_pid = os.getpid()
 
     def run_maintenance_tasks(self) -> None:
+        self._recover_abandoned_jobs()
+        super().run_maintenance_tasks()
+        # RQ's registry cleanup just above may have failed an abandoned job with a bare
+        # AbandonedJobError: it gets its reason now, not one maintenance later
+        self._recover_abandoned_jobs()
+
+    def _recover_abandoned_jobs(self) -> None:
         try:
             recover_abandoned_jobs(self.connection)
-        except redis.RedisError as e:  # RQ's own maintenance below reconnects
+        except redis.RedisError as e:  # RQ's own maintenance reconnects
             self.log.warning("Worker %s: recovering abandoned jobs failed: %s", self.name, e)
-        super().run_maintenance_tasks()
 
     def main_work_horse(self, job: Job, queue: Queue) -> None:
         _die_with_parent(self.worker_pid)

@@ -168,7 +168,11 @@ def test_a_job_abandoned_twice_fails_with_the_reason(
     assert meta["frames_done"] < 45, "its progress was reset for the retry"
     kill_worker_and_horse(worker)
     worker.start()
-    status, meta = wait_for(conn, job_id, lambda s, m: s != "started", "failed")
+    # RQ's own registry cleanup, when the new worker starts, may fail the job first
+    # with a bare AbandonedJobError; the recovery then gives it its reason
+    status, meta = wait_for(conn, job_id,
+                            lambda s, m: s != "started" and (s != "failed" or "error" in m),
+                            "failed with its reason")
     assert status == "failed"
     assert meta["error"] == ABANDONED_ERROR == "worker died while running the job; retried once"
     assert meta["retries"] == 1
