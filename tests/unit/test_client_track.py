@@ -28,7 +28,7 @@ from breathvl.io.case import FrameEstimate, read_jsonl, write_camera
 from breathvl.io.tum import read_tum
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.tracking.quality import TrackingQuality, TrackingState
-from breathvl_client import cli
+from breathvl_client import cli, connection
 from breathvl_client.grpc_track import TrackConfig, TrackStream
 from breathvl_client.results import TrackCollector
 from breathvl_wire.v1 import common_pb2, tracking_pb2, tracking_pb2_grpc
@@ -510,6 +510,8 @@ def test_missing_token_is_a_usage_error(case_files: tuple[Path, Path], tmp_path:
     monkeypatch.delenv("BREATHVL_API_TOKEN", raising=False)
     monkeypatch.delenv("BREATHVL_API_TOKEN_FILE", raising=False)
     monkeypatch.chdir(tmp_path)
+    # nor the token file of a `make up` run in this checkout
+    monkeypatch.setattr(connection, "_checkout", lambda: None)
     video, cam = case_files
     rc = cli.main(["track", "--patient", "P", "--video", str(video), "--camera", str(cam),
                    "--out", str(tmp_path / "r")])
