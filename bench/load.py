@@ -195,7 +195,7 @@ def run_level(target: str, open_req: tracking_pb2.TrackRequest, images: list[Any
     """N concurrent paced sessions; their figures together. With ``pids`` (name ->
     process), also each process's CPU over the level per pose received, ms (this
     bench's own process as ``client``)."""
-    pids = dict(pids or {})
+    pids = pids or {}
     cpu_before = {name: process_cpu_s(pid) for name, pid in pids.items()}
     cpu_before["client"] = sum(os.times()[:2])
     start = time.perf_counter() + 0.5

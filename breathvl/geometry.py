@@ -279,14 +279,21 @@ class Intrinsics:
                           height=int(d["height"]), distortion=dist)  # type: ignore[call-overload,arg-type]
 
 
+def einsum_sum3(p0: FloatArray, p1: FloatArray, p2: FloatArray) -> FloatArray:
+    """``p0 + p1 + p2``, added as numpy's einsum adds a three-term reduction over a
+    contiguous axis: ``(p0 + p2) + p1``. Code that replaces such an einsum by the
+    products of each coordinate keeps its bits with it (tests/unit/test_depth_render.py,
+    tests/unit/test_airway_tree_search.py). Over a strided axis einsum adds in order
+    instead (``rot[:, :, 2]``, ``"ij,njk->nik"``): not for those."""
+    return (p0 + p2) + p1
+
+
 def rotate_rays(rotations: FloatArray, rays: FloatArray) -> FloatArray:
     """(N, M, 3): each of M camera-frame ``rays`` (M, 3) turned by each of N
     ``rotations`` (N, 3, 3), ``R @ ray``.
 
-    Bit for bit ``np.einsum("nij,mj->nmi", rotations, rays)``, which this replaced
-    (tests/unit/test_depth_render.py checks it), at a fifth of its time: numpy's
-    einsum adds the products of columns 0 and 2 first, then that of column 1.
+    Bit for bit ``np.einsum("nij,mj->nmi", rotations, rays)``, which this replaced,
+    at a fifth of its time.
     """
     r = rotations[:, None, :, :]
-    x, y, z = (rays[None, :, None, j] for j in range(3))
-    return (r[..., 0] * x + r[..., 2] * z) + r[..., 1] * y
+    return einsum_sum3(*(r[..., j] * rays[None, :, None, j] for j in range(3)))

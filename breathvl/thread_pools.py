@@ -10,9 +10,10 @@ instead of 23 fps, with the same poses to the byte; through the stack, three liv
 15 fps sessions dropped 0-28 % of frames instead of 37-50 % (docs/load.md). A float32
 product's last bits depend on the BLAS thread count, so one thread makes the results
 independent of the machine's core count, and some cases' poses differ from those
-with the default pools (``breath-vl`` on seed 201: docs/load.md). So every entry point (the ``breathvl`` command, the services, the benches) sets
-them once at start with :func:`limit_thread_pools`; code that imports the library
-as a package keeps its own setting.
+with the default pools (``breath-vl`` on seed 201: docs/load.md). So every entry
+point (the ``breathvl`` command, the services, the benches) sets them once at start
+with :func:`limit_thread_pools`; code that imports the library as a package keeps
+its own setting.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from breathvl.errors import InvalidAirwayMap, UnknownBranch
+from breathvl.geometry import einsum_sum3
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -241,14 +242,13 @@ class CenterlineTree:
         chunk = max(1, 2_000_000 // max(len(idx), 1))
         for start in range(0, len(q), chunk):
             qq = q[start:start + chunk]
-            # per coordinate, with each sum in the order of the einsums this replaced
-            # (columns 0 and 2 first): every (point, segment) value is bit for bit the
-            # same, whichever segments are searched
+            # per coordinate, summed as the einsums this replaced: every (point,
+            # segment) value is bit for bit the same, whichever segments are searched
             rel = [qq[:, None, k] - a[None, :, k] for k in range(3)]
-            dot = (rel[0] * u[None, :, 0] + rel[2] * u[None, :, 2]) + rel[1] * u[None, :, 1]
-            t = np.clip(dot, 0.0, ln[None, :])
+            t = np.clip(einsum_sum3(*(rel[k] * u[None, :, k] for k in range(3))),
+                        0.0, ln[None, :])
             diff = [rel[k] - t * u[None, :, k] for k in range(3)]
-            d2 = (diff[0] * diff[0] + diff[2] * diff[2]) + diff[1] * diff[1]
+            d2 = einsum_sum3(*(diff[k] * diff[k] for k in range(3)))
             j = np.argmin(d2, axis=1)
             rows = np.arange(len(qq))
             best[start:start + chunk] = idx[j]

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from breathvl.errors import BadFrame
+from breathvl.geometry import einsum_sum3
 
 
 def check_frame(frame: object, width: int | None = None, height: int | None = None
@@ -75,9 +76,8 @@ def response_along_rays(response: DepthResponse, distance: NDArray[np.floating],
         hit = faces >= 0
         cos = np.ones(len(q))
         n, d = face_normals[faces[hit]], directions[hit]
-        # np.einsum("ij,ij->i", n, d) bit for bit, faster: on contiguous rows of three
-        # its sum adds the products of columns 0 and 2 first
-        cos[hit] = np.abs((n[:, 0] * d[:, 0] + n[:, 2] * d[:, 2]) + n[:, 1] * d[:, 1])
+        # np.einsum("ij,ij->i", n, d) bit for bit, faster
+        cos[hit] = np.abs(einsum_sum3(*(n[:, k] * d[:, k] for k in range(3))))
         q = q * np.maximum(cos, MIN_INCIDENCE_COS) ** b
     if c != 0.0:
         q = q * np.asarray(ray_cos, dtype=np.float64) ** c

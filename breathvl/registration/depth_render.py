@@ -89,7 +89,7 @@ class DepthRenderer:
         dist, prim = self._raycaster.cast(origins, dirs)
         dist = np.minimum(dist.reshape(n, m), self._depth_cap).reshape(-1)
         q = response_along_rays(self.response, dist, dirs, prim, self._normals,
-                                np.broadcast_to(self.rays[:, 2], (n, m)).reshape(-1))
+                                np.tile(self.rays[:, 2], n))
         h, w = self.shape
         return q.reshape(n, h, w).astype(np.float32)
 
