@@ -53,6 +53,13 @@ class BeliefSettings:
         spacing: distance between places along a centerline, mm.
         motion_mm: standard deviation of the distance the scope moves per frame, mm.
         relocalize: probability per frame of a jump anywhere (the uniform floor).
+            Chosen on the tuning set (``bench/sweep.py``): 1e-4 tracked 6.83 mm
+            against 8.05 at 1e-3, and the held-out set confirmed it (6.98 against
+            7.93 mm; heavy degradations 7.32 against 11.08). The floor is what lets
+            a run of proposals that all say the same wrong branch (a blurred frame
+            looks like the trachea to the atlas) pull the pose away from a good
+            track, so a lower floor asks for more of them; a lost track is spread
+            by the navigator's own ``relocalize_spread``.
         proposal_power: exponent on the backend's branch posterior (< 1 tempers an
             over-confident backend).
         proposal_floor: likelihood given to branches the backend gave (almost) no
@@ -84,7 +91,7 @@ class BeliefSettings:
 
     spacing: float = 2.0
     motion_mm: float = 2.5
-    relocalize: float = 1e-3
+    relocalize: float = 1e-4
     proposal_power: float = 1.0
     proposal_floor: float = 0.02
     depth_sigma_mm: float = 6.0

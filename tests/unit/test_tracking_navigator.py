@@ -19,6 +19,7 @@ from breathvl.perception.stage import LocalPerception
 from breathvl.registration.stage import Registered, ScoredHypotheses
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
+from breathvl.tracking.belief import BeliefSettings
 from breathvl.tracking.methods import get_method
 from breathvl.tracking.navigator import (
     Hypothesis,
@@ -309,7 +310,10 @@ class _SecondRefinesBetter(_DistanceRegistrar):
 
 def test_a_single_hypothesis_keeps_the_best_refinement(small_map: AirwayMap) -> None:
     target = _look((0.0, 0.0, 17.0))
-    s = NavigatorSettings(**CLASSIC, hypotheses=1, refine=2, rotation_weight=0.0, belief_places=12)
+    # a floor of 1e-3 keeps every place's belief cost on this small tree below the
+    # first refinement's cost (the shipped 1e-4 puts the farthest places above it)
+    s = NavigatorSettings(**CLASSIC, hypotheses=1, refine=2, rotation_weight=0.0, belief_places=12,
+                          belief=BeliefSettings(relocalize=1e-3))
     nav = Navigator(small_map, K, A, s, known_start=True)
     reg = _SecondRefinesBetter(target, to_target=False)
     step = _step(nav, reg)

@@ -1,0 +1,168 @@
+"""One tracker setting tried on a bench case set (issue 26: settings are chosen on the
+tuning set and confirmed on the held-out set, never chosen there).
+
+    python bench/sweep.py --out out/bench --set tuning [--rate semantic-1s]
+        [--method navigator] [--jobs 2] [--only CASE,...] [--baseline]
+        navigator.belief.relocalize=1e-4 [PATH=VALUE ...]
+
+Every case of the set (bench/case_sets.py, generated once and cached under
+OUT/cases/) is tracked with the settings overridden, the cases in ``--jobs``
+parallel processes, with the bench's options (the paper's Powell optimizer for the
+paper's methods; the navigator's own registration). A PATH is a field of
+:class:`~breathvl.tracking.tracker.TrackerSettings`, dotted through its nested
+settings (``navigator.belief.proposal_power``, ``navigator.max_evaluations``,
+``use_motion_context``); a VALUE is JSON (``1e-4``, ``true``) of the field's type.
+``--baseline`` tracks the shipped settings too, on the same cases, beside it.
+
+Writes OUT/sweep/<label>/<set>[-<rate>]/<case>/ (poses.tum, frames.jsonl,
+metrics.json) and OUT/sweep/<label>/<set>[-<rate>].json, and prints one line per
+run: the mean ATE, rotation, SR-10, branch accuracy and every case's ATE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from breathvl.evaluation.bench import SEMANTIC_RATES, semantic_rate_options
+from breathvl.io.case import read_camera
+from breathvl.registration.options import RegistrationOptions
+from breathvl.thread_pools import limit_thread_pools
+from breathvl.tracking.run import TrackOptions, track_case
+from breathvl.tracking.tracker import TrackerSettings
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from case_sets import SETS, cached_case, set_cases  # noqa: E402  (a sibling script)
+
+SUMMARY_KEYS = ("ate_trans_mm", "ate_rot_deg", "sr10", "branch_acc")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``PATH=VALUE`` as (path, value); ValueError naming what is wrong."""
+    path, sep, raw = text.partition("=")
+    if not sep or not re.fullmatch(r"[a-z_][a-z0-9_]*(\.[a-z_][a-z0-9_]*)*", path):
+        raise ValueError(f"{text!r}: a setting is PATH=VALUE, e.g. "
+                         "navigator.belief.relocalize=1e-4")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        raise ValueError(f"{text!r}: the value must be JSON (a number, true, false, "
+                         "null or a quoted string)") from None
+    return path, value
+
+
+def with_setting(settings: Any, path: str, value: Any) -> Any:
+    """``settings`` (a frozen dataclass) with the field at dotted ``path`` set to
+    ``value``. ValueError for a path that names no field, or a value whose type is
+    not the field's (an int is taken for a float field)."""
+    head, _, rest = path.partition(".")
+    known = {f.name for f in fields(settings)}
+    if head not in known:
+        raise ValueError(f"{type(settings).__name__} has no setting {head!r} "
+                         f"(it has: {', '.join(sorted(known))})")
+    current = getattr(settings, head)
+    if rest:
+        if not is_dataclass(current):
+            raise ValueError(f"{head!r} is a value, not a group of settings: {path!r}")
+        return replace(settings, **{head: with_setting(current, rest, value)})
+    if is_dataclass(current):
+        raise ValueError(f"{head!r} is a group of settings; name one of its fields")
+    if isinstance(current, bool) != isinstance(value, bool) or (
+            current is not None and not isinstance(value, type(current))
+            and not (isinstance(current, float) and isinstance(value, int))):
+        raise ValueError(f"{path}: expected a {type(current).__name__}, got {value!r}")
+    if isinstance(current, float):
+        value = float(value)
+    return replace(settings, **{head: value})
+
+
+def sweep_options(method: str, overrides: list[tuple[str, Any]]) -> TrackOptions:
+    """The bench's options for ``method`` (``bench/tracking.py``: the Powell optimizer
+    for the paper's methods) with ``overrides`` applied to its tracker settings."""
+    settings = TrackerSettings(registration=RegistrationOptions(optimizer="powell"))
+    for path, value in overrides:
+        settings = with_setting(settings, path, value)
+    return TrackOptions(method=method, settings=settings)
+
+
+def _track(work: tuple[str, str, str, str | None]) -> tuple[str, dict[str, Any]]:
+    case, out, options_json, rate = work
+    limit_thread_pools()
+    method, overrides = json.loads(options_json)
+    opts = sweep_options(method, [tuple(o) for o in overrides])
+    if rate is not None:
+        _, fps = read_camera(Path(case) / "camera.json")
+        opts = semantic_rate_options(opts, rate, fps)
+    summary = track_case(case, out, opts)
+    m = summary.metrics or {}
+    return Path(case).name, {k: m.get(k) for k in SUMMARY_KEYS}
+
+
+def run_sweep(cases: list[Path], out: Path, method: str,
+              overrides: list[tuple[str, Any]], rate: str | None,
+              jobs: int) -> dict[str, dict[str, Any]]:
+    """Every case tracked with ``overrides``, ``jobs`` at a time; case -> metrics."""
+    sweep_options(method, overrides)  # refuse a bad setting before anything runs
+    spec = json.dumps([method, [list(o) for o in overrides]])
+    work = [(str(c), str(out / c.name), spec, rate) for c in cases]
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        return dict(pool.map(_track, work))
+
+
+def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
+    """``label``: the mean of every summary metric over the cases, then each case's ATE."""
+    def mean(k: str) -> float:
+        vals = [m[k] for m in per_case.values() if m.get(k) is not None]
+        return sum(vals) / len(vals) if vals else float("nan")
+    cases = " ".join(f"{name}:{m['ate_trans_mm']:.2f}" for name, m in per_case.items())
+    return (f"{label}: ATE {mean('ate_trans_mm'):.2f} mm, rot {mean('ate_rot_deg'):.1f} deg, "
+            f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f} | {cases}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("out/bench"))
+    ap.add_argument("--set", required=True, choices=sorted(SETS))
+    ap.add_argument("--rate", default=None, choices=sorted(SEMANTIC_RATES),
+                    help="the semantic loop's replay rate (default: the method's own)")
+    ap.add_argument("--method", default="navigator")
+    ap.add_argument("--jobs", type=int, default=2, help="cases tracked in parallel")
+    ap.add_argument("--only", default="", help="only these cases of the set")
+    ap.add_argument("--baseline", action="store_true",
+                    help="also track the shipped settings on the same cases")
+    ap.add_argument("settings", nargs="*", metavar="PATH=VALUE")
+    args = ap.parse_args()
+    try:
+        overrides = [parse_override(s) for s in args.settings]
+        sweep_options(args.method, overrides)
+    except ValueError as e:
+        ap.error(str(e))
+    only = {c for c in args.only.split(",") if c}
+    chosen = [c for c in set_cases(args.set) if not only or c.name in only]
+    if not chosen:
+        ap.error(f"no case of set {args.set} is named in --only")
+    cases = [cached_case(args.out, c) for c in chosen]
+    runs: list[tuple[str, list[tuple[str, Any]]]] = [("shipped", [])] if args.baseline else []
+    if overrides:
+        runs.append(("+".join(args.settings), overrides))
+    if not runs:
+        ap.error("give at least one PATH=VALUE, or --baseline")
+    part = args.set + (f"-{args.rate}" if args.rate else "")
+    for label, ov in runs:
+        folder = args.out / "sweep" / re.sub(r"[^A-Za-z0-9_.=+-]", "_", label)
+        per_case = run_sweep(cases, folder / part, args.method, ov, args.rate, args.jobs)
+        (folder / f"{part}.json").write_text(json.dumps(
+            {"method": args.method, "set": args.set, "rate": args.rate,
+             "settings": dict(ov), "per_case": per_case}, indent=2) + "\n")
+        print(summary_line(f"{args.method} {part} {label}", per_case), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""bench/sweep.py's settings: PATH=VALUE parsed, applied through the nested tracker
+settings, and refused with a message that names the problem."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from breathvl.tracking.tracker import TrackerSettings
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    sys.path.insert(0, str(REPO / "bench"))
+    spec = importlib.util.spec_from_file_location("bench_sweep", REPO / "bench" / "sweep.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_sweep"] = module
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        del sys.modules["bench_sweep"]
+        sys.path.remove(str(REPO / "bench"))
+
+
+def test_a_nested_setting_is_set_and_nothing_else(sweep):
+    path, value = sweep.parse_override("navigator.belief.relocalize=1e-3")
+    assert (path, value) == ("navigator.belief.relocalize", 1e-3)
+    base = TrackerSettings()
+    s = sweep.with_setting(base, path, value)
+    assert s.navigator.belief.relocalize == 1e-3
+    assert s.navigator.belief.proposal_power == base.navigator.belief.proposal_power
+    assert s.navigator.max_evaluations == base.navigator.max_evaluations
+    assert base.navigator.belief.relocalize == 1e-4  # the shipped settings are untouched
+
+
+def test_an_int_is_taken_for_a_float_and_bools_stay_bools(sweep):
+    s = sweep.with_setting(TrackerSettings(), "navigator.belief.proposal_power", 1)
+    assert s.navigator.belief.proposal_power == 1.0
+    assert isinstance(s.navigator.belief.proposal_power, float)
+    s = sweep.with_setting(TrackerSettings(), "navigator.frame_motion", False)
+    assert s.navigator.frame_motion is False
+    with pytest.raises(ValueError, match="expected a bool"):
+        sweep.with_setting(TrackerSettings(), "navigator.frame_motion", 0)
+    with pytest.raises(ValueError, match="expected a float"):
+        sweep.with_setting(TrackerSettings(), "navigator.belief.relocalize", "small")
+
+
+@pytest.mark.parametrize("path, message", [
+    ("navigator.belief.relocalise", "no setting 'relocalise'"),
+    ("navigator.belief", "a group of settings"),
+    ("navigator.max_evaluations.x", "is a value, not a group"),
+])
+def test_a_path_that_names_no_setting_is_refused(sweep, path, message):
+    with pytest.raises(ValueError, match=message):
+        sweep.with_setting(TrackerSettings(), path, 1)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("navigator.belief.relocalize", "PATH=VALUE"),
+    ("navigator.belief.relocalize=1e-4x", "must be JSON"),
+    ("Navigator=1", "PATH=VALUE"),
+])
+def test_a_malformed_setting_is_refused(sweep, text, message):
+    with pytest.raises(ValueError, match=message):
+        sweep.parse_override(text)
+
+
+def test_the_options_are_the_bench_s(sweep):
+    opts = sweep.sweep_options("navigator", [("navigator.belief.proposal_power", 0.5)])
+    assert opts.method == "navigator"
+    assert opts.settings.registration.optimizer == "powell"  # bench/tracking.py's
+    assert opts.settings.navigator.belief.proposal_power == 0.5
