@@ -30,12 +30,11 @@ from dataclasses import fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from breathvl.evaluation.bench import SEMANTIC_RATES, semantic_rate_options
+from breathvl.evaluation.bench import SEMANTIC_RATES, bench_options, semantic_rate_options
 from breathvl.io.case import read_camera
-from breathvl.registration.options import RegistrationOptions
+from breathvl.metrics.evaluate import aggregate_metrics
 from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.run import TrackOptions, track_case
-from breathvl.tracking.tracker import TrackerSettings
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from case_sets import SETS, cached_case, set_cases  # noqa: E402  (a sibling script)
@@ -83,19 +82,17 @@ def with_setting(settings: Any, path: str, value: Any) -> Any:
 
 
 def sweep_options(method: str, overrides: list[tuple[str, Any]]) -> TrackOptions:
-    """The bench's options for ``method`` (``bench/tracking.py``: the Powell optimizer
-    for the paper's methods) with ``overrides`` applied to its tracker settings."""
-    settings = TrackerSettings(registration=RegistrationOptions(optimizer="powell"))
+    """The bench's options for ``method`` (:func:`~breathvl.evaluation.bench.bench_options`)
+    with ``overrides`` applied to its tracker settings; ValueError for a bad one."""
+    opts = bench_options()
+    settings = opts.settings
     for path, value in overrides:
         settings = with_setting(settings, path, value)
-    return TrackOptions(method=method, settings=settings)
+    return replace(opts, method=method, settings=settings)
 
 
-def _track(work: tuple[str, str, str, str | None]) -> tuple[str, dict[str, Any]]:
-    case, out, options_json, rate = work
-    limit_thread_pools()
-    method, overrides = json.loads(options_json)
-    opts = sweep_options(method, [tuple(o) for o in overrides])
+def _track(work: tuple[str, str, TrackOptions, str | None]) -> tuple[str, dict[str, Any]]:
+    case, out, opts, rate = work
     if rate is not None:
         _, fps = read_camera(Path(case) / "camera.json")
         opts = semantic_rate_options(opts, rate, fps)
@@ -104,22 +101,21 @@ def _track(work: tuple[str, str, str, str | None]) -> tuple[str, dict[str, Any]]
     return Path(case).name, {k: m.get(k) for k in SUMMARY_KEYS}
 
 
-def run_sweep(cases: list[Path], out: Path, method: str,
-              overrides: list[tuple[str, Any]], rate: str | None,
+def run_sweep(cases: list[Path], out: Path, opts: TrackOptions, rate: str | None,
               jobs: int) -> dict[str, dict[str, Any]]:
-    """Every case tracked with ``overrides``, ``jobs`` at a time; case -> metrics."""
-    sweep_options(method, overrides)  # refuse a bad setting before anything runs
-    spec = json.dumps([method, [list(o) for o in overrides]])
-    work = [(str(c), str(out / c.name), spec, rate) for c in cases]
+    """Every case tracked with ``opts``, ``jobs`` at a time; case -> metrics."""
+    work = [(str(c), str(out / c.name), opts, rate) for c in cases]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         return dict(pool.map(_track, work))
 
 
 def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
     """``label``: the mean of every summary metric over the cases, then each case's ATE."""
+    agg = aggregate_metrics(list(per_case.values()))
+
     def mean(k: str) -> float:
-        vals = [m[k] for m in per_case.values() if m.get(k) is not None]
-        return sum(vals) / len(vals) if vals else float("nan")
+        m = agg.get(k, {}).get("mean")
+        return float("nan") if m is None else float(m)
     cases = " ".join(f"{name}:{m['ate_trans_mm']:.2f}" for name, m in per_case.items())
     return (f"{label}: ATE {mean('ate_trans_mm'):.2f} mm, rot {mean('ate_rot_deg'):.1f} deg, "
             f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f} | {cases}")
@@ -138,9 +134,10 @@ def main() -> int:
                     help="also track the shipped settings on the same cases")
     ap.add_argument("settings", nargs="*", metavar="PATH=VALUE")
     args = ap.parse_args()
+    limit_thread_pools()  # one BLAS and one OpenCV thread, as bench/tracking.py
     try:
         overrides = [parse_override(s) for s in args.settings]
-        sweep_options(args.method, overrides)
+        options = sweep_options(args.method, overrides)
     except ValueError as e:
         ap.error(str(e))
     only = {c for c in args.only.split(",") if c}
@@ -148,15 +145,17 @@ def main() -> int:
     if not chosen:
         ap.error(f"no case of set {args.set} is named in --only")
     cases = [cached_case(args.out, c) for c in chosen]
-    runs: list[tuple[str, list[tuple[str, Any]]]] = [("shipped", [])] if args.baseline else []
+    runs: list[tuple[str, list[tuple[str, Any]], TrackOptions]] = []
+    if args.baseline:
+        runs.append(("shipped", [], sweep_options(args.method, [])))
     if overrides:
-        runs.append(("+".join(args.settings), overrides))
+        runs.append(("+".join(args.settings), overrides, options))
     if not runs:
         ap.error("give at least one PATH=VALUE, or --baseline")
     part = args.set + (f"-{args.rate}" if args.rate else "")
-    for label, ov in runs:
+    for label, ov, opts in runs:
         folder = args.out / "sweep" / re.sub(r"[^A-Za-z0-9_.=+-]", "_", label)
-        per_case = run_sweep(cases, folder / part, args.method, ov, args.rate, args.jobs)
+        per_case = run_sweep(cases, folder / part, opts, args.rate, args.jobs)
         (folder / f"{part}.json").write_text(json.dumps(
             {"method": args.method, "set": args.set, "rate": args.rate,
              "settings": dict(ov), "per_case": per_case}, indent=2) + "\n")

@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from breathvl.evaluation.bench import run_bench
+from breathvl.evaluation.bench import bench_options, run_bench
 from breathvl.evaluation.bench_summary import format_summary
 from breathvl.registration.options import RegistrationOptions
 from breathvl.thread_pools import limit_thread_pools
@@ -53,8 +53,7 @@ def main() -> int:
     sets = list(SETS) if args.set == "all" else args.set.split(",")
     only = {c for c in args.only.split(",") if c}
     methods = [m for m in args.methods.split(",") if m]
-    powell = TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
-        optimizer="powell")))
+    powell = bench_options()
     reports: dict[str, dict] = {}
     kinds: dict[str, str] = {}
     pairs: dict[str, str] = {}

@@ -46,11 +46,21 @@ from breathvl.metrics.evaluate import (
 )
 from breathvl.metrics.summary import summarize_values
 from breathvl.registration.cost import CostWeights
+from breathvl.registration.options import RegistrationOptions
 from breathvl.tracking.run import TrackOptions, track_case
 from breathvl.tracking.schedule import frames_spanned
+from breathvl.tracking.tracker import TrackerSettings
 
 NO_CONTEXT = "/no-context"
 STAGES = ("perception", "registration", "semantic", "frame")
+
+
+def bench_options() -> TrackOptions:
+    """The options every bench row starts from (``bench/tracking.py``,
+    ``bench/sweep.py``): the paper's Powell optimizer for the paper's methods; the
+    navigator registers with its own."""
+    return TrackOptions(settings=TrackerSettings(registration=RegistrationOptions(
+        optimizer="powell")))
 
 
 def _navigator(opts: TrackOptions, **changes: Any) -> TrackOptions:

@@ -2,29 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import bench_script
 
 
 @pytest.fixture(scope="module")
 def load():
-    spec = importlib.util.spec_from_file_location("bench_load", REPO / "bench" / "load.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_load"] = module  # its dataclasses look their module up
-    try:
-        spec.loader.exec_module(module)
+    with bench_script("load") as module:
         yield module
-    finally:
-        del sys.modules["bench_load"]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads Linux's /proc")

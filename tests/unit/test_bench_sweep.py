@@ -3,30 +3,16 @@ settings, and refused with a message that names the problem."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
 from breathvl.tracking.tracker import TrackerSettings
-
-REPO = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import bench_script
 
 
 @pytest.fixture(scope="module")
 def sweep():
-    sys.path.insert(0, str(REPO / "bench"))
-    spec = importlib.util.spec_from_file_location("bench_sweep", REPO / "bench" / "sweep.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_sweep"] = module
-    try:
-        spec.loader.exec_module(module)
+    with bench_script("sweep") as module:
         yield module
-    finally:
-        del sys.modules["bench_sweep"]
-        sys.path.remove(str(REPO / "bench"))
 
 
 def test_a_nested_setting_is_set_and_nothing_else(sweep):
@@ -77,3 +63,13 @@ def test_the_options_are_the_bench_s(sweep):
     assert opts.method == "navigator"
     assert opts.settings.registration.optimizer == "powell"  # bench/tracking.py's
     assert opts.settings.navigator.belief.proposal_power == 0.5
+
+
+def test_the_summary_line_is_the_mean_over_the_cases_that_have_each_metric(sweep):
+    per_case = {
+        "a": {"ate_trans_mm": 2.0, "ate_rot_deg": 10.0, "sr10": 0.9, "branch_acc": None},
+        "b": {"ate_trans_mm": 4.0, "ate_rot_deg": 20.0, "sr10": 0.7, "branch_acc": 0.8},
+    }
+    line = sweep.summary_line("navigator tuning x", per_case)
+    assert line == ("navigator tuning x: ATE 3.00 mm, rot 15.0 deg, SR-10 80.0 %, "
+                    "branch 0.800 | a:2.00 b:4.00")
