@@ -10,7 +10,7 @@ OUT/maps/<source>/ (the real data is read in place, never copied).
 | set | cases | frames | degradations | map |
 |---|---|---|---|---|
 | tuning | seeds 101-110 | 600 | default | phantom of the seed |
-| tuning | seeds 151-152 | 400 | heavy | phantom of the seed |
+| tuning | seeds 151-155 | 400 | heavy | phantom of the seed |
 | tuning | seed 171 | 300 | default | real: ai-copilot |
 | held-out | seeds 201-220 | 600 | default | phantom of the seed |
 | held-out | seeds 251-255 | 400 | heavy | phantom of the seed |
@@ -71,7 +71,7 @@ def _phantoms(seeds: range, frames: int, degradations: str = "default") -> list[
 
 
 SETS: dict[str, list[BenchCase]] = {
-    "tuning": [*_phantoms(range(101, 111), 600), *_phantoms(range(151, 153), 400, "heavy"),
+    "tuning": [*_phantoms(range(101, 111), 600), *_phantoms(range(151, 156), 400, "heavy"),
                BenchCase("real-ai-copilot-171", 171, 300, source="ai-copilot")],
     "held-out": [*_phantoms(range(201, 221), 600), *_phantoms(range(251, 256), 400, "heavy"),
                  *[BenchCase(f"real-lidc-patient{i}-{270 + i}", 270 + i, 300,

@@ -47,6 +47,7 @@ from breathvl.metrics.evaluate import (
 from breathvl.metrics.summary import summarize_values
 from breathvl.registration.cost import CostWeights
 from breathvl.registration.options import RegistrationOptions
+from breathvl.tracking.orientation_anchor import AnchorSettings
 from breathvl.tracking.run import TrackOptions, track_case
 from breathvl.tracking.schedule import frames_spanned
 from breathvl.tracking.tracker import TrackerSettings
@@ -76,10 +77,12 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "lumen-roll": lambda o: _navigator(o, lumen_roll=True),
     "no-frame-motion": lambda o: _navigator(o, frame_motion=False),
     "no-roll-belief": lambda o: _navigator(o, roll_belief=False, inject_rolls_found=8),
+    "no-anchor": lambda o: _navigator(o, anchor=AnchorSettings(weight=0.0)),
     "late-replay": lambda o: _navigator(o, belief=replace(o.settings.navigator.belief,
                                                           max_lag_frames=45)),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
-                                            inject_rolls_found=8, spread_mass=0.0),
+                                            inject_rolls_found=8, spread_mass=0.0,
+                                            anchor=AnchorSettings(weight=0.0)),
 }
 """``variant -> options with that part off``: ``no-context`` (the backend gets no
 motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
@@ -89,16 +92,18 @@ belief's 12 strongest places costed every frame: the shipped settings keep one),
 ``lumen-roll`` (part 3, roll from the lumens, switched *on*: it is off in the
 shipped settings because it made the rotation worse), ``no-frame-motion`` (part 6:
 no motion read from the frames), ``no-roll-belief`` (part 7: the roll is the
-cheapest candidate's, re-injected places at 8 rolls), ``late-replay`` (switched
+cheapest candidate's, re-injected places at 8 rolls), ``no-anchor`` (part 9: no
+orientation carried by the frame motion through untrusted frames), ``late-replay`` (switched
 *on*: a proposal 3 to 45 frames late is applied at its own frame and the frames
 since replayed, ``belief.max_lag_frames`` 45; it matters with a slow semantic
 rate, ``navigator/semantic-1s+late-replay``; off in the shipped settings because
-the tuning set did not confirm it), ``before-issue-26`` (both,
+the tuning set did not confirm it), ``before-issue-26`` (parts 6, 7 and 9 off,
 and the spread of the hypotheses: the navigator as it was). A variant may join
 parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""
 
-NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "before-issue-26", "no-belief",
-                       "several-hypotheses", "lumen-roll", "paper-cost", "no-context")
+NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "no-anchor", "before-issue-26",
+                       "no-belief", "several-hypotheses", "lumen-roll", "paper-cost",
+                       "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""
 
 SEMANTIC_RATES: dict[str, tuple[float, float]] = {

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from breathvl.airway.map import VisibleLandmark
+from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.lumens import Lumen
 
@@ -82,3 +82,23 @@ def fit_roll(lumens: Sequence[Lumen], branches: Sequence[VisibleLandmark],
         if best is None or residual < best.residual:
             best = RollFit(float(np.angle(np.exp(1j * roll))), residual, len(rows))
     return best
+
+
+def roll_from_lumens(amap: AirwayMap, intrinsics: Intrinsics, pose: Pose,
+                     lumens: Sequence[Lumen], max_residual: float,
+                     min_roll: float) -> Pose | None:
+    """``pose`` rolled as the lumens say (:func:`fit_roll` against the visible
+    children of the pose's branch), a candidate for the next frame; None when the
+    lumens do not say (a fit whose residual is above ``max_residual`` rad), or agree
+    already (a roll below ``min_roll`` rad)."""
+    tree = amap.tree
+    names, _ = tree.locate(pose.position[None, :])
+    children = set(tree.children(names[0]))
+    if len(children) < 2:
+        return None
+    exclude = {b.name for b in tree} - children
+    ahead = amap.visible_branches(pose, intrinsics, exclude=exclude)
+    fit = fit_roll(lumens, ahead, intrinsics)
+    if fit is None or fit.residual > max_residual or abs(fit.roll) < min_roll:
+        return None
+    return fit.apply(pose)

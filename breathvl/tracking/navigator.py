@@ -41,7 +41,8 @@ from breathvl.registration.cost import CostWeights
 from breathvl.registration.stage import Registrar
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.belief import BeliefSettings, PlaceBelief
-from breathvl.tracking.lumen_roll import fit_roll
+from breathvl.tracking.lumen_roll import roll_from_lumens
+from breathvl.tracking.orientation_anchor import AnchorSettings, OrientationAnchor
 from breathvl.tracking.quality import TrackingQuality, TrackingState
 from breathvl.tracking.roll_belief import RollBelief, RollSettings
 
@@ -154,6 +155,8 @@ class NavigatorSettings:
             ``tracking``, and the pose turns to another roll only when the
             distribution has settled there (off: the cheapest candidate's roll).
         roll: the roll belief's settings.
+        anchor: part 9: the orientation carried by the frame motion while the track
+            is not trusted (:mod:`breathvl.tracking.orientation_anchor`).
         belief: the place belief's settings.
     """
 
@@ -195,6 +198,7 @@ class NavigatorSettings:
     spread_scale: float = 1.3
     roll_belief: bool = True
     roll: RollSettings = field(default_factory=RollSettings)
+    anchor: AnchorSettings = field(default_factory=AnchorSettings)
     belief: BeliefSettings = field(default_factory=BeliefSettings)
 
 
@@ -245,6 +249,7 @@ class Navigator:
         self.frames = 0
         self._rolled: Pose | None = None
         self.roll = RollBelief(s.roll)
+        self.anchor = OrientationAnchor(s.anchor)
 
     # -- candidates ----------------------------------------------------------------
     def _injected(self, places: Sequence[int], up: FloatArray, rolls: int) -> list[Pose]:
@@ -342,6 +347,8 @@ class Navigator:
         b = self.belief
         self.frames += 1
         motion = self.usable_motion(motion)
+        turned = None if motion is None else motion.rotation
+        anchored = self.anchor.ahead(turned)
         if s.use_belief:
             self.predict_belief(motion)
             if self.lost:
@@ -372,16 +379,15 @@ class Navigator:
             extra = self.roll.rolled(roll_base)
             cands.extend(extra)
             owner.extend([-2] * len(extra))
+        up = -(self.hypotheses[0].pose.rotation if anchored is None else anchored)[:, 1]
         if s.use_belief and s.belief_places > 0:
             # the belief's strongest places, at the reported pose's roll: their cost is
             # the registration's evidence about the places, and they re-inject
-            up = -self.hypotheses[0].pose.rotation[:, 1]
             extra = self._injected(b.modes(s.belief_places, s.place_separation_mm), up,
                                    rolls=1)
             cands.extend(extra)
             owner.extend([-1] * len(extra))
         if proposal is not None or self.lost:
-            up = -self.hypotheses[0].pose.rotation[:, 1]
             extra = self._injected(self._inject_places(proposal), up,
                                    rolls=s.inject_rolls if self.lost else s.inject_rolls_found)
             cands.extend(extra)
@@ -399,6 +405,9 @@ class Navigator:
             ahead = self.hypotheses[0].pose.rotation @ motion.rotation
             angles = np.array([rotation_angle(ahead, c.rotation) for c in cands])
             prior = prior + motion.quality * s.motion_rotation_weight * angles ** 2
+        if anchored is not None:
+            angles = np.array([rotation_angle(anchored, c.rotation) for c in cands])
+            prior = prior + self.anchor.weight() * angles ** 2
         selectable = np.array([o != -2 for o in owner])
         prior = np.where(selectable, prior, np.inf)
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
@@ -442,8 +451,11 @@ class Navigator:
         pts = np.stack([h.pose.position for h in new])
         wts = np.array([h.weight for h in new])
         quality = self._quality(reported.pose, pts, wts, reported.cost)
+        self.anchor.advance(quality.state is TrackingState.TRACKING, reported.pose.rotation,
+                            turned)
         if s.lumen_roll and lumens:
-            self._rolled = self._roll_from_lumens(reported.pose, lumens)
+            self._rolled = roll_from_lumens(self.amap, self.intrinsics, reported.pose, lumens,
+                                            s.lumen_roll_residual, s.lumen_roll_min)
         if s.use_belief and s.belief_from_registration:
             costed = [c.position for c, ok in zip(cands, selectable, strict=True) if ok] + \
                 [r.pose.position for r in scored.refined]
@@ -468,32 +480,19 @@ class Navigator:
         turn = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
         return [replace(h, pose=Pose(h.pose.rotation @ turn, h.pose.position)) for h in new]
 
-    def _roll_from_lumens(self, pose: Pose, lumens: Sequence[Lumen]) -> Pose | None:
-        """The pose rolled as the lumens say (:func:`fit_roll` against the visible
-        children of the pose's branch), a candidate for the next frame; None when
-        the lumens do not say, or agree already."""
-        s = self.settings
-        names, _ = self.tree.locate(pose.position[None, :])
-        children = set(self.tree.children(names[0]))
-        if len(children) < 2:
-            return None
-        exclude = {b.name for b in self.tree} - children
-        ahead = self.amap.visible_branches(pose, self.intrinsics, exclude=exclude)
-        fit = fit_roll(lumens, ahead, self.intrinsics)
-        if fit is None or fit.residual > s.lumen_roll_residual or \
-                abs(fit.roll) < s.lumen_roll_min:
-            return None
-        return fit.apply(pose)
-
     def hold(self, motion: MotionEstimate | None = None) -> TrackingQuality:
         """A frame that is not registered (no structure, a stage unavailable): the
         belief diffuses (or moves by the frame motion's advance), the pose is held;
         returns the quality of the held pose."""
+        motion = self.usable_motion(motion)
         if self.settings.use_belief:
-            self.predict_belief(self.usable_motion(motion))
-        pts = np.stack([h.pose.position for h in self.hypotheses])
+            self.predict_belief(motion)
+        held, pts = self.hypotheses[0], np.stack([h.pose.position for h in self.hypotheses])
         wts = np.array([h.weight for h in self.hypotheses])
-        return self._quality(self.hypotheses[0].pose, pts, wts, self.hypotheses[0].cost)
+        quality = self._quality(held.pose, pts, wts, held.cost)
+        self.anchor.advance(quality.state is TrackingState.TRACKING, held.pose.rotation,
+                            None if motion is None else motion.rotation)
+        return quality
 
     def fit(self, cost: float) -> float:
         """How well the reported pose explains the frame, in [0, 1]: 1 up to a cost
@@ -552,7 +551,7 @@ class Navigator:
                             "weight": h.weight, "cost": h.cost} for h in self.hypotheses],
             "lost": self.lost, "frames": self.frames,
             "rolled": None if self._rolled is None else self._rolled.matrix.tolist(),
-            "roll": self.roll.state()}
+            "roll": self.roll.state(), "anchor": self.anchor.state()}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Take back what :meth:`state` returned. Raises InvalidCheckpoint when it does
@@ -580,6 +579,7 @@ class Navigator:
             if state.get("roll") is not None:  # absent: a checkpoint from before it
                 roll.restore(state["roll"])
             self.roll = roll
+            self.anchor.restore(state.get("anchor"))  # absent: from before it, or none
             self.belief.probability = p
             self.belief.forget_frames()
             self.hypotheses = hyps

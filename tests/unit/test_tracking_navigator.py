@@ -28,6 +28,7 @@ from breathvl.tracking.navigator import (
     NavigatorStep,
 )
 from breathvl.tracking.navigator_method import NavigatorStrategy
+from breathvl.tracking.orientation_anchor import AnchorSettings
 from breathvl.tracking.quality import TrackingState
 from breathvl.tracking.schedule import ReplaySchedule
 from breathvl.tracking.start import StartHint
@@ -427,3 +428,32 @@ def test_a_frame_without_structure_holds_the_pose_with_a_quality(
     assert str(u.status) == "held:no-structure"
     assert u.pose is before and u.cost is None
     assert u.quality is not None and u.quality.state != TrackingState.LOST
+
+
+def test_an_anchor_carried_through_untrusted_frames_prices_turning_away(
+        small_map: AirwayMap) -> None:
+    anchor = AnchorSettings(weight=0.05, fade_frames=30.0)
+    on = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC, anchor=anchor),
+                   known_start=True)
+    off = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC), known_start=True)
+    flipped = Pose(A.rotation @ Rotation.from_rotvec([0.0, 0.0, np.pi]).as_matrix(), A.position)
+    for nav in (on, off):
+        nav.hypotheses.append(Hypothesis(flipped, np.zeros(3), 0.0, np.inf))
+    # A was a tracking frame's rotation; one untrusted frame without a measured
+    # rotation since
+    on.anchor.advance(True, A.rotation, None)
+    on.anchor.advance(False, flipped.rotation, None)
+    regs = [_DistanceRegistrar(A), _DistanceRegistrar(A)]
+    _step(on, regs[0])
+    _step(off, regs[1])
+    poses, prior_on, _ = regs[0].calls[0]
+    _, prior_off, _ = regs[1].calls[0]
+    weight = 0.05 / (1 + 1 / 30)
+    expected = np.array([weight * rotation_angle(A.rotation, p.rotation) ** 2 for p in poses])
+    np.testing.assert_allclose(prior_on - prior_off, expected, atol=1e-12)
+    assert any(_same(p, flipped) for p in poses)
+    assert max(prior_on - prior_off) == pytest.approx(weight * np.pi ** 2)
+    # the anchor is part of the checkpoint
+    again = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC, anchor=anchor))
+    again.restore(on.state())
+    assert again.anchor.state() == on.anchor.state()
