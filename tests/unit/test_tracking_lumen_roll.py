@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from breathvl.airway.map import VisibleLandmark
+from breathvl.airway.map import AirwayMap, VisibleLandmark
 from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.lumens import Lumen
 from breathvl.tracking.lumen_roll import fit_roll
@@ -121,3 +121,34 @@ def test_points_within_the_central_radius_are_ignored() -> None:
     assert fit_roll(lumens, [*branches, inner], K) == reference
     # one lumen outside and one inside: fewer than two count
     assert fit_roll([lumens[0], central], branches, K) is None
+
+
+def test_the_navigators_candidate_is_the_pose_rolled_as_the_childrens_lumens_say(
+        small_map: AirwayMap) -> None:
+    from breathvl.tracking.lumen_roll import roll_from_lumens
+
+    k = Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=32.0, width=64, height=64)
+    # the Y airway with a landmark a quarter of the way down each main bronchus, the
+    # left one off its axis: two children opposite each other would say a roll only
+    # up to a half turn
+    tree = small_map.tree.with_landmarks({"RMB": np.array([3.75, 0.0, -5.0]),
+                                          "LMB": np.array([-3.75, 1.5, -5.0])})
+    amap = AirwayMap(small_map.mesh, tree, {"source": "tests/conftest.py"})
+    # mid-trachea, looking down it at both main bronchi
+    pose = Pose.look_at(np.array([0.0, 0.0, 20.0]), np.array([0.0, 0.0, -1.0]),
+                        np.array([0.0, -1.0, 0.0]))
+    children = amap.visible_branches(pose, k, exclude={"Trachea"})
+    assert len(children) == 2
+    theta = 0.6
+    # a camera rolled by theta sees the children turned by -theta about (cx, cy)
+    turn = np.array([[np.cos(-theta), -np.sin(-theta)], [np.sin(-theta), np.cos(-theta)]])
+    seen = [turn @ np.array([v.x - k.cx, v.y - k.cy]) + np.array([k.cx, k.cy])
+            for v in children]
+    lumens = [_lumen(i, float(x), float(y)) for i, (x, y) in enumerate(seen)]
+    rolled = roll_from_lumens(amap, k, pose, lumens, max_residual=0.2, min_roll=0.17)
+    assert rolled is not None
+    np.testing.assert_allclose(rolled.position, pose.position)
+    assert rotation_angle(pose.rotation, rolled.rotation) == pytest.approx(theta, abs=HALF_STEP)
+    # lumens that agree with the pose already give no candidate
+    agree = [_lumen(i, v.x, v.y) for i, v in enumerate(children)]
+    assert roll_from_lumens(amap, k, pose, agree, max_residual=0.2, min_roll=0.17) is None
