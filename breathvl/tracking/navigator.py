@@ -397,17 +397,17 @@ class Navigator:
         if s.use_belief:
             log_p = b.place_log_prior(positions)
             prior = -s.belief_weight * (log_p - log_p.max())
+
+        def turn2(rotation: FloatArray) -> FloatArray:  # rad² from it to every candidate
+            return np.array([rotation_angle(rotation, c.rotation) for c in cands]) ** 2
+        last = self.hypotheses[0].pose.rotation
         if s.rotation_weight > 0:
-            last = self.hypotheses[0].pose.rotation
-            angles = np.array([rotation_angle(last, c.rotation) for c in cands])
-            prior = prior + s.rotation_weight * angles ** 2
+            prior = prior + s.rotation_weight * turn2(last)
         if motion is not None and s.motion_rotation_weight > 0:
-            ahead = self.hypotheses[0].pose.rotation @ motion.rotation
-            angles = np.array([rotation_angle(ahead, c.rotation) for c in cands])
-            prior = prior + motion.quality * s.motion_rotation_weight * angles ** 2
+            prior = prior + motion.quality * s.motion_rotation_weight * turn2(
+                last @ motion.rotation)
         if anchored is not None:
-            angles = np.array([rotation_angle(anchored, c.rotation) for c in cands])
-            prior = prior + self.anchor.weight() * angles ** 2
+            prior = prior + self.anchor.weight() * turn2(anchored)
         selectable = np.array([o != -2 for o in owner])
         prior = np.where(selectable, prior, np.inf)
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
