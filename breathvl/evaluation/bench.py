@@ -80,6 +80,7 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "no-anchor": lambda o: _navigator(o, anchor=AnchorSettings(weight=0.0)),
     "late-replay": lambda o: _navigator(o, belief=replace(o.settings.navigator.belief,
                                                           max_lag_frames=45)),
+    "refine-prior": lambda o: _navigator(o, refine_prior=True, refine_position_weight=2e-4),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
                                             inject_rolls_found=8, spread_mass=0.0,
                                             anchor=AnchorSettings(weight=0.0)),
@@ -97,7 +98,10 @@ orientation carried by the frame motion through untrusted frames), ``late-replay
 *on*: a proposal 3 to 45 frames late is applied at its own frame and the frames
 since replayed, ``belief.max_lag_frames`` 45; it matters with a slow semantic
 rate, ``navigator/semantic-1s+late-replay``; off in the shipped settings because
-the tuning set did not confirm it), ``before-issue-26`` (parts 6, 7 and 9 off,
+the tuning set did not confirm it), ``refine-prior`` (switched *on*: the
+refinement minimizes the cost plus the rotation priors and 2e-4 per mm² from the
+predicted position, ``NavigatorSettings.refine_prior``; off in the shipped settings
+because the held-out set did not confirm it), ``before-issue-26`` (parts 6, 7 and 9 off,
 and the spread of the hypotheses: the navigator as it was). A variant may join
 parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""
 

@@ -27,6 +27,7 @@ from breathvl.errors import BreathVLError
 from breathvl.geometry import Pose
 from breathvl.registration.fam import FamCost, FrameObservation
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
+from breathvl.registration.refine_prior import RefinePrior
 
 FloatArray = NDArray[np.float64]
 
@@ -195,14 +196,17 @@ class BatchedPatternSearch:
 def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pose],
                 max_evaluations: int, space: SearchSpace | None = None,
                 min_step_fraction: float = 0.06,
-                initial_costs: NDArray[np.floating] | None = None) -> list[RegistrationResult]:
+                initial_costs: NDArray[np.floating] | None = None,
+                prior: RefinePrior | None = None) -> list[RegistrationResult]:
     """The compass search of :class:`BatchedPatternSearch` run from several initial
     poses in lockstep: every iteration costs the 12 axis moves (and the momentum
     move) of *every* start in one render call. Each start has ``max_evaluations``
     of its own; a start whose steps have shrunk below ``min_step_fraction`` of the
     initial steps stops. ``initial_costs``: the starts' costs when the caller has
-    them already (not computed again). Returns one result per initial pose, in
-    order."""
+    them already (not computed again). With ``prior``
+    (:class:`~breathvl.registration.refine_prior.RefinePrior`) the search minimizes
+    cost + prior; the results' costs are the costs alone. Returns one result per
+    initial pose, in order."""
     t0 = time.perf_counter()
     space = space or SearchSpace()
     k = len(initials)
@@ -219,6 +223,8 @@ def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pos
     else:
         fx = cost.evaluate(rot, pos, observation).total.astype(np.float64)
     f0 = fx.copy()
+    # the prior of each start's current pose (what the search compares: fx + px)
+    px = np.zeros(k) if prior is None else prior.cost(rot, pos)
     evaluations = np.ones(k, dtype=np.int64)
     active = np.ones(k, dtype=bool)
     axes = np.vstack([np.eye(6), -np.eye(6)])
@@ -245,13 +251,17 @@ def refine_many(cost: FamCost, observation: FrameObservation, initials: list[Pos
             sel = own == i
             r_all[sel], p_all[sel] = poses_from_params(initials[i], cand[sel])
         values = cost.evaluate(r_all, p_all, observation).total
+        pv = None if prior is None else prior.cost(r_all, p_all)
+        searched = values if pv is None else values + pv
         for i in np.unique(own):
             sel = np.flatnonzero(own == i)
             evaluations[i] += len(sel)
-            j = sel[int(np.argmin(values[sel]))]
-            if values[j] < fx[i] - 1e-9:
+            j = sel[int(np.argmin(searched[sel]))]
+            if searched[j] < fx[i] + px[i] - 1e-9:
                 momentum[i] = cand[j] - x[i]
                 x[i], fx[i] = cand[j], float(values[j])
+                if pv is not None:
+                    px[i] = float(pv[j])
             else:
                 momentum[i] = 0.0
                 steps[i] *= 0.5

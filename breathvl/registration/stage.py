@@ -24,6 +24,7 @@ from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import FamCost, FrameObservation, fov_cells
 from breathvl.registration.optimizer import Optimizer, optimizer_for, refine_many
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
+from breathvl.registration.refine_prior import RefinePrior
 
 
 @dataclass(frozen=True)
@@ -78,13 +79,16 @@ class Registrar(Protocol):
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         """Cost one frame at every pose of ``poses`` (one render call), then refine
         the ``refine`` poses of lowest ``cost + prior_cost`` (``prior_cost``: (N,)
         extra cost the caller puts on each pose, e.g. its branch belief; None = 0)
         with the lockstep compass search (:func:`refine_many`), ``max_evaluations``
-        each, one render call per iteration for all of them. The centerline term
-        searches the whole tree (the hypotheses may lie anywhere)."""
+        each, one render call per iteration for all of them, minimizing the cost
+        plus ``refine_prior`` (None: the cost alone; the costs returned are the
+        cost alone either way). The centerline term searches the whole tree (the
+        hypotheses may lie anywhere)."""
         ...
 
 
@@ -213,7 +217,8 @@ class LocalRegistrar:
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         check_depth_shape(depth, self.intrinsics, self.render_width)
         if not poses:
             raise ValueError("register_hypotheses needs at least one pose")
@@ -229,7 +234,7 @@ class LocalRegistrar:
         order = np.argsort(costs + prior, kind="stable")[: max(0, int(refine))]
         space = getattr(self.optimizer, "space", None)
         results = refine_many(cost, observation, [poses[i] for i in order], max_evaluations,
-                              space=space, initial_costs=costs[order])
+                              space=space, initial_costs=costs[order], prior=refine_prior)
         refined = tuple(Registered(pose=r.pose, cost=r.cost, initial_cost=r.initial_cost,
                                    evaluations=r.evaluations, landmarks=observation.landmarks)
                         for r in results)

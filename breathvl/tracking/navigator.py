@@ -26,7 +26,7 @@ from __future__ import annotations
 import base64
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,37 +38,17 @@ from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
+from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import Registrar
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.belief import BeliefSettings, PlaceBelief
 from breathvl.tracking.lumen_roll import roll_from_lumens
+from breathvl.tracking.motion_estimate import MotionEstimate
 from breathvl.tracking.orientation_anchor import AnchorSettings, OrientationAnchor
 from breathvl.tracking.quality import TrackingQuality, TrackingState
 from breathvl.tracking.roll_belief import RollBelief, RollSettings
 
 FloatArray = NDArray[np.float64]
-
-
-class MotionEstimate(Protocol):
-    """The camera's motion between two consecutive frames, read from the images
-    (:class:`breathvl.perception.frame_motion.FrameMotion`)."""
-
-    @property
-    def rotation(self) -> FloatArray:
-        """(3, 3) rotation of the camera at this frame relative to the previous one,
-        in the previous camera's axes (``R_prev^T R_now``)."""
-        ...
-
-    @property
-    def quality(self) -> float:
-        """How far to trust it, in [0, 1]."""
-        ...
-
-    @property
-    def translation_mm(self) -> FloatArray | None:
-        """(3,) the camera's centre in the previous camera's axes, mm (None:
-        unknown)."""
-        ...
 
 
 @dataclass(frozen=True)
@@ -97,6 +77,15 @@ class NavigatorSettings:
         belief_places: the belief's strongest places costed every frame (at the
             reported roll), at least ``place_separation_mm`` apart: the
             registration's evidence about the belief, and candidates.
+        refine_prior, refine_position_weight: the compass search minimizes the cost
+            plus the candidates' rotation priors (from the last pose, the frame
+            motion's prediction, the orientation anchor) and
+            ``refine_position_weight`` per mm² from the frame motion's predicted
+            position (:class:`~breathvl.registration.refine_prior.RefinePrior`), so
+            that it does not drift along a direction the cost cannot see (roll in a
+            round tube, depth along the trachea). Off by default: on the tuning set
+            2e-4 per mm² tracked 5.25 mm against 5.66, on the held-out set 7.84
+            against 6.58 (docs/navigator.md).
         belief_from_registration: the costs re-weight the belief (off: the belief
             hears only the semantic loop).
         rotation_weight: extra cost per rad² of rotation from the last reported
@@ -170,6 +159,8 @@ class NavigatorSettings:
     inject_rolls_found: int = 1
     inject_separation_mm: float = 6.0
     belief_places: int = 0
+    refine_prior: bool = False
+    refine_position_weight: float = 0.0
     place_separation_mm: float = 4.0
     belief_from_registration: bool = True
     rotation_weight: float = 0.005
@@ -401,18 +392,27 @@ class Navigator:
         def turn2(rotation: FloatArray) -> FloatArray:  # rad² from it to every candidate
             return np.array([rotation_angle(rotation, c.rotation) for c in cands]) ** 2
         last = self.hypotheses[0].pose.rotation
+        rot_ahead = last if motion is None else last @ motion.rotation
+        motion_weight = 0.0 if motion is None else motion.quality * s.motion_rotation_weight
+        anchor_w = 0.0 if anchored is None else self.anchor.weight()
         if s.rotation_weight > 0:
             prior = prior + s.rotation_weight * turn2(last)
-        if motion is not None and s.motion_rotation_weight > 0:
-            prior = prior + motion.quality * s.motion_rotation_weight * turn2(
-                last @ motion.rotation)
+        if motion_weight > 0:
+            prior = prior + motion_weight * turn2(rot_ahead)
         if anchored is not None:
-            prior = prior + self.anchor.weight() * turn2(anchored)
+            prior = prior + anchor_w * turn2(anchored)
         selectable = np.array([o != -2 for o in owner])
         prior = np.where(selectable, prior, np.inf)
+        refine_prior = None
+        if s.refine_prior:  # the rotation priors, and the predicted position
+            refine_prior = RefinePrior.of(
+                [(last, s.rotation_weight), (rot_ahead, motion_weight), (anchored, anchor_w)],
+                None if motion is None else cands[base_index].position,
+                s.refine_position_weight)
         scored = registrar.register_hypotheses(depth, response, landmarks, cands, prior,
                                                refine=min(s.refine, len(cands)),
-                                               max_evaluations=s.max_evaluations)
+                                               max_evaluations=s.max_evaluations,
+                                               refine_prior=refine_prior)
         # the new hypotheses: refined first, then the best unrefined ones
         chosen: list[tuple[Pose, float, float, int]] = []
         for idx, r in zip(scored.refined_index, scored.refined, strict=True):

@@ -43,6 +43,7 @@ from breathvl.registration.cost import CostWeights
 from breathvl.registration.fam import fov_cells
 from breathvl.registration.optimizer import optimizer_for
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
+from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import (
     Registered,
     ScoredHypotheses,
@@ -230,7 +231,8 @@ class RemoteRegistrar:
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         """The service's ``RegisterHypotheses`` (same results as
         :meth:`LocalRegistrar.register_hypotheses` on the same map and camera);
         StageUnavailable when it does not answer or refuses the call."""
@@ -243,6 +245,8 @@ class RemoteRegistrar:
             prior_cost=[] if prior_cost is None else [float(c) for c in prior_cost],
             refine=max(0, int(refine)), max_evaluations=max(0, int(max_evaluations)),
             weights=self.weights, render_width=self.render_width)
+        if refine_prior is not None:
+            request.refine_prior.CopyFrom(wire.refine_prior_to_proto(refine_prior))
         res = self._call(self.stub.RegisterHypotheses, request)
         used = tuple(wire.landmark_from_proto(m) for m in res.landmarks)
         refined = tuple(Registered(pose=wire.pose_from_proto(r.pose), cost=r.cost,

@@ -181,6 +181,8 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
             poses = wire.poses_from_proto(request.poses)
             prior = np.asarray(request.prior_cost, dtype=np.float64) if request.prior_cost \
                 else None
+            refine_prior = (wire.refine_prior_from_proto(request.refine_prior)
+                            if request.HasField("refine_prior") else None)
             slot = self._slot(patient_id, version, k, weights,
                               hypotheses_options(request, self.settings))
             with slot.lock:
@@ -188,7 +190,8 @@ class RegistrationServicer(registration_pb2_grpc.RegistrationServicer):
                     depth, wire.response_from_proto(request.depth_response),
                     [wire.landmark_from_proto(m) for m in request.landmarks], poses, prior,
                     int(request.refine),
-                    request.max_evaluations or DEFAULT_REGISTRATION.max_evaluations)
+                    request.max_evaluations or DEFAULT_REGISTRATION.max_evaluations,
+                    refine_prior=refine_prior)
         except Exception as e:
             abort_for(context, e, SERVICE, "registration", log)
         elapsed = time.perf_counter() - t0

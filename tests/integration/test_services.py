@@ -316,6 +316,39 @@ def test_remote_hypotheses_equal_the_local_registrars(store: MapStore,
     assert len(ruled_out.refined_index) == 5 and 0 not in ruled_out.refined_index
 
 
+def test_remote_hypotheses_with_a_refine_prior_equal_the_local_registrars(
+        store: MapStore, small_map: AirwayMap) -> None:
+    """The refinement's prior crosses to the service: the same refined poses, bit for
+    bit, as the local registrar's with it, and other ones than without it."""
+    from breathvl.perception.base import DepthResponse
+    from breathvl.registration.cost import CostWeights
+    from breathvl.registration.refine_prior import RefinePrior
+    from breathvl.registration.stage import LocalRegistrar
+    from services.gateway.stages import RemoteRegistrar
+
+    store.put("P7", small_map, "blob")
+    amap, _ = store.get("P7")
+    weights = CostWeights(depth=0.5, landmarks=0.0, centerline=0.05, barrier=2.0)
+    depth, response = _tube_depth(), DepthResponse(1.0, 0.0, 0.0)
+    poses = _hypotheses()
+    prior = RefinePrior.of([(poses[0].rotation, 0.5)], poses[0].position + 2.0, 0.01)
+    local = LocalRegistrar(amap, K, weights)
+    expected = local.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                         max_evaluations=30, refine_prior=prior)
+    free = local.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                     max_evaluations=30)
+    with _registration(store) as ch:
+        remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P7"),
+                                 SessionCamera.of(K), weights, timeout=30)
+        got = remote.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                         max_evaluations=30, refine_prior=prior)
+    assert got.refined_index == expected.refined_index
+    for g, e in zip(got.refined, expected.refined, strict=True):
+        assert np.array_equal(g.pose.matrix, e.pose.matrix) and g.cost == e.cost
+    assert any(not np.array_equal(e.pose.matrix, f.pose.matrix)
+               for e, f in zip(expected.refined, free.refined, strict=True))
+
+
 def test_remote_registration_inside_a_field_of_view_equals_the_local_registrars(
         store: MapStore, small_map: AirwayMap) -> None:
     """The gateway's registrar with a field of view (the grid sent with NaN outside
@@ -381,7 +414,11 @@ def test_register_hypotheses_refusals_and_an_unreachable_service(
                 (lambda r: r.prior_cost.extend([0.0, 1.0]), "prior_cost has 2 values for 6 poses"),
                 (lambda r: r.prior_cost.extend([math.nan] * 6), "got NaN"),
                 (lambda r: r.ClearField("poses"), "between 1 and 4096 hypotheses, got 0"),
-                (lambda r: setattr(r, "max_evaluations", 5000), "at most 1000")):
+                (lambda r: setattr(r, "max_evaluations", 5000), "at most 1000"),
+                (lambda r: r.refine_prior.rotations.add(rotation=[1.0] * 8, weight=1.0),
+                 "a rotation prior needs 9 values, got 8"),
+                (lambda r: setattr(r.refine_prior, "position_weight", 1.0),
+                 "a position weight needs a position")):
             bad = registration_pb2.RegisterHypothesesRequest()
             bad.CopyFrom(req)
             change(bad)

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from breathvl.airway.map import AirwayMap
 from breathvl.geometry import Pose, rotation_angle
 from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
+from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import ScoredHypotheses
 from breathvl.tracking.navigator import Navigator, NavigatorSettings
 from breathvl.tracking.quality import TrackingState
@@ -82,9 +83,10 @@ class _RollRegistrar(_DistanceRegistrar):
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         scored = super().register_hypotheses(depth, response, landmarks, poses, prior_cost,
-                                             refine, max_evaluations)
+                                             refine, max_evaluations, refine_prior)
         extra = np.array([self.ROLL_COST * (1.0 - np.cos(rotation_angle(
             self.target.rotation, p.rotation))) for p in poses])
         costs = scored.costs + extra

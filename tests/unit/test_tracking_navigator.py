@@ -5,6 +5,7 @@ registrar whose cost is the distance to a chosen pose, and end to end through
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
 from breathvl.perception.depth import ShadingDepthEstimator
 from breathvl.perception.stage import LocalPerception
+from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import Registered, ScoredHypotheses
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import SemanticProposal
@@ -65,6 +67,7 @@ class _DistanceRegistrar:
         self.target = target
         self.to_target = to_target
         self.calls: list[tuple[list[Pose], NDArray[np.float64], NDArray[np.float64]]] = []
+        self.refine_priors: list[RefinePrior | None] = []
 
     def register(self, depth: NDArray[np.floating], response: DepthResponse,
                  landmarks: Sequence[LandmarkDetection], start: Pose,
@@ -74,7 +77,8 @@ class _DistanceRegistrar:
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         costs = np.array([MM_COST * np.linalg.norm(p.position - self.target.position)
                           for p in poses])
         prior = np.zeros(len(poses)) if prior_cost is None else np.asarray(prior_cost,
@@ -86,6 +90,7 @@ class _DistanceRegistrar:
             refined = tuple(Registered(poses[i], float(costs[i]), float(costs[i]), 1, ())
                             for i in order)
         self.calls.append((list(poses), prior.copy(), costs))
+        self.refine_priors.append(refine_prior)
         return ScoredHypotheses(costs, tuple(order), refined)
 
 
@@ -299,9 +304,10 @@ class _SecondRefinesBetter(_DistanceRegistrar):
     def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
                             landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
                             prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int) -> ScoredHypotheses:
+                            max_evaluations: int, refine_prior: RefinePrior | None = None
+                            ) -> ScoredHypotheses:
         scored = super().register_hypotheses(depth, response, landmarks, poses, prior_cost,
-                                             refine, max_evaluations)
+                                             refine, max_evaluations, refine_prior)
         first, second = scored.refined_index
         cost = float(scored.costs[first])
         refined = (Registered(poses[first], cost, cost, 1, ()),
@@ -457,3 +463,37 @@ def test_an_anchor_carried_through_untrusted_frames_prices_turning_away(
     again = Navigator(small_map, K, A, NavigatorSettings(**CLASSIC, anchor=anchor))
     again.restore(on.state())
     assert again.anchor.state() == on.anchor.state()
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """A frame motion (the navigator's MotionEstimate)."""
+
+    rotation: NDArray[np.float64]
+    quality: float
+    translation_mm: NDArray[np.float64] | None
+
+
+def test_the_refinement_is_given_the_rotation_priors_and_the_predicted_position(
+        small_map: AirwayMap) -> None:
+    turn = Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix()
+    motion = _Motion(turn, 0.8, np.array([0.0, 0.0, 2.0]))
+    s = NavigatorSettings(**CLASSIC, refine_prior=True, refine_position_weight=2e-4)
+    nav = Navigator(small_map, K, A, s, known_start=True)
+    reg = _DistanceRegistrar(A)
+    nav.step(reg, DEPTH, Z_DEPTH_RESPONSE, (), None, (), motion)
+    [prior] = reg.refine_priors
+    assert prior is not None
+    assert [r.weight for r in prior.rotations] == [s.rotation_weight,
+                                                   0.8 * s.motion_rotation_weight]
+    np.testing.assert_array_equal(prior.rotations[0].rotation, A.rotation)
+    np.testing.assert_allclose(prior.rotations[1].rotation, A.rotation @ turn, atol=1e-12)
+    assert prior.position is not None
+    np.testing.assert_allclose(prior.position, A.position + A.rotation @ [0.0, 0.0, 2.0])
+    assert prior.position_weight == 2e-4
+    # without a frame motion there is no predicted position; switched off, no prior
+    _step(nav, reg)
+    last = reg.refine_priors[-1]
+    assert last is not None and last.position is None and last.position_weight == 0.0
+    _step(Navigator(small_map, K, A, NavigatorSettings(**CLASSIC), known_start=True), reg)
+    assert reg.refine_priors[-1] is None

@@ -60,6 +60,8 @@ from services.common.wire.values import (
     proposal_to_proto,
     quality_fields,
     quality_from_proto,
+    refine_prior_from_proto,
+    refine_prior_to_proto,
     response_from_proto,
     response_to_proto,
     start_from_proto,
@@ -79,7 +81,8 @@ __all__ = [
     "lumen_to_proto", "mask_to_png", "optics_camera", "optics_from_proto", "optics_to_proto",
     "pose_from_proto", "pose_to_proto", "poses_from_proto", "poses_to_proto",
     "proposal_from_proto", "proposal_to_dict", "proposal_to_proto", "quality_fields",
-    "quality_from_proto", "response_from_proto", "response_to_proto", "start_from_proto",
+    "quality_from_proto", "refine_prior_from_proto", "refine_prior_to_proto",
+    "response_from_proto", "response_to_proto", "start_from_proto",
     "start_to_proto", "vignetting_from_proto", "vignetting_to_proto", "weights_from_proto",
     "weights_to_proto",
 ]

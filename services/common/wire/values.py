@@ -20,6 +20,7 @@ from breathvl.geometry import Intrinsics, Pose
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.registration.cost import CostWeights
+from breathvl.registration.refine_prior import RefinePrior, RotationPrior
 from breathvl.semantic.context import MotionContext
 from breathvl.semantic.proposal import ProposedLandmark, SemanticProposal
 from breathvl.tracking.quality import TrackingQuality, TrackingState
@@ -30,14 +31,15 @@ from breathvl_wire.camera import camera_from_proto, camera_to_proto
 from breathvl_wire.images import depth_from_proto, depth_to_proto
 from breathvl_wire.poses import ROTATION_TOLERANCE
 from breathvl_wire.v1 import common_pb2 as pb
-from breathvl_wire.v1 import tracking_pb2
+from breathvl_wire.v1 import registration_pb2, tracking_pb2
 
 __all__ = ["ROTATION_TOLERANCE", "context_from_proto", "context_to_proto", "depth_from_proto",
            "depth_to_proto", "intrinsics_from_proto", "intrinsics_to_proto",
            "landmark_from_proto", "landmark_to_proto", "lumen_from_proto", "lumen_to_proto",
            "pose_from_proto", "pose_to_proto", "poses_from_proto", "poses_to_proto",
            "proposal_from_proto", "proposal_to_proto", "quality_fields",
-           "quality_from_proto", "response_from_proto", "response_to_proto",
+           "quality_from_proto", "refine_prior_from_proto", "refine_prior_to_proto",
+           "response_from_proto", "response_to_proto",
            "start_from_proto", "start_to_proto", "weights_from_proto", "weights_to_proto"]
 
 
@@ -110,6 +112,34 @@ def response_to_proto(r: DepthResponse) -> pb.DepthResponse:
 
 def response_from_proto(msg: pb.DepthResponse) -> DepthResponse:
     return DepthResponse(float(msg.distance), float(msg.incidence), float(msg.ray))
+
+
+def refine_prior_to_proto(prior: RefinePrior) -> registration_pb2.RefinePrior:
+    """The refinement's prior; its rotations bit for bit (row-major doubles)."""
+    msg = registration_pb2.RefinePrior(
+        rotations=[registration_pb2.RotationPrior(
+            rotation=np.asarray(r.rotation, dtype=np.float64).ravel().tolist(), weight=r.weight)
+            for r in prior.rotations],
+        position_weight=prior.position_weight)
+    if prior.position is not None:
+        x, y, z = (float(v) for v in prior.position)
+        msg.position.CopyFrom(pb.Vec3(x=x, y=y, z=z))
+    return msg
+
+
+def refine_prior_from_proto(msg: registration_pb2.RefinePrior) -> RefinePrior:
+    """The refinement's prior; ValueError naming what is wrong (a rotation that is
+    not 9 values, a negative weight, a position weight without a position)."""
+    rotations = []
+    for r in msg.rotations:
+        if len(r.rotation) != 9:
+            raise ValueError(f"a rotation prior needs 9 values, got {len(r.rotation)}")
+        rotations.append(RotationPrior(np.asarray(r.rotation, dtype=np.float64).reshape(3, 3),
+                                       float(r.weight)))
+    position = None
+    if msg.HasField("position"):
+        position = np.array([msg.position.x, msg.position.y, msg.position.z], dtype=np.float64)
+    return RefinePrior(tuple(rotations), position, float(msg.position_weight))
 
 
 def weights_to_proto(w: CostWeights) -> pb.CostWeights:

@@ -62,7 +62,7 @@ class RegisterResponse(_message.Message):
     def __init__(self, pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., cost: _Optional[float] = ..., initial_cost: _Optional[float] = ..., evaluations: _Optional[int] = ..., latency_ms: _Optional[float] = ..., map_version: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ...) -> None: ...
 
 class RegisterHypothesesRequest(_message.Message):
-    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "poses", "prior_cost", "refine", "max_evaluations", "weights", "render_width")
+    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "poses", "prior_cost", "refine", "max_evaluations", "weights", "render_width", "refine_prior")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     DEPTH_FIELD_NUMBER: _ClassVar[int]
@@ -74,6 +74,7 @@ class RegisterHypothesesRequest(_message.Message):
     MAX_EVALUATIONS_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     RENDER_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    REFINE_PRIOR_FIELD_NUMBER: _ClassVar[int]
     map: _common_pb2.MapRef
     camera: _common_pb2.CameraIntrinsics
     depth: _common_pb2.DepthMap
@@ -85,7 +86,26 @@ class RegisterHypothesesRequest(_message.Message):
     max_evaluations: int
     weights: _common_pb2.CostWeights
     render_width: int
-    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., poses: _Optional[_Iterable[_Union[_common_pb2.Pose, _Mapping]]] = ..., prior_cost: _Optional[_Iterable[float]] = ..., refine: _Optional[int] = ..., max_evaluations: _Optional[int] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ...) -> None: ...
+    refine_prior: RefinePrior
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., poses: _Optional[_Iterable[_Union[_common_pb2.Pose, _Mapping]]] = ..., prior_cost: _Optional[_Iterable[float]] = ..., refine: _Optional[int] = ..., max_evaluations: _Optional[int] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ..., refine_prior: _Optional[_Union[RefinePrior, _Mapping]] = ...) -> None: ...
+
+class RotationPrior(_message.Message):
+    __slots__ = ("rotation", "weight")
+    ROTATION_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    rotation: _containers.RepeatedScalarFieldContainer[float]
+    weight: float
+    def __init__(self, rotation: _Optional[_Iterable[float]] = ..., weight: _Optional[float] = ...) -> None: ...
+
+class RefinePrior(_message.Message):
+    __slots__ = ("rotations", "position", "position_weight")
+    ROTATIONS_FIELD_NUMBER: _ClassVar[int]
+    POSITION_FIELD_NUMBER: _ClassVar[int]
+    POSITION_WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    rotations: _containers.RepeatedCompositeFieldContainer[RotationPrior]
+    position: _common_pb2.Vec3
+    position_weight: float
+    def __init__(self, rotations: _Optional[_Iterable[_Union[RotationPrior, _Mapping]]] = ..., position: _Optional[_Union[_common_pb2.Vec3, _Mapping]] = ..., position_weight: _Optional[float] = ...) -> None: ...
 
 class RegisteredPose(_message.Message):
     __slots__ = ("pose", "cost", "initial_cost", "evaluations")
