@@ -81,9 +81,11 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "late-replay": lambda o: _navigator(o, belief=replace(o.settings.navigator.belief,
                                                           max_lag_frames=45)),
     "refine-prior": lambda o: _navigator(o, refine_prior=True, refine_position_weight=2e-4),
+    "area-sampling": lambda o: _navigator(o, depth_sampling="area"),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
                                             inject_rolls_found=8, spread_mass=0.0,
-                                            anchor=AnchorSettings(weight=0.0)),
+                                            anchor=AnchorSettings(weight=0.0),
+                                            depth_sampling="area"),
 }
 """``variant -> options with that part off``: ``no-context`` (the backend gets no
 motion context), ``no-belief`` (part 1: no place belief; proposals re-inject at
@@ -101,11 +103,15 @@ rate, ``navigator/semantic-1s+late-replay``; off in the shipped settings because
 the tuning set did not confirm it), ``refine-prior`` (switched *on*: the
 refinement minimizes the cost plus the rotation priors and 2e-4 per mm² from the
 predicted position, ``NavigatorSettings.refine_prior``; off in the shipped settings
-because the held-out set did not confirm it), ``before-issue-26`` (parts 6, 7 and 9 off,
-and the spread of the hypotheses: the navigator as it was). A variant may join
+because the held-out set did not confirm it), ``area-sampling`` (the frame's depth
+averaged over each grid cell, as the paper's methods do, instead of sampled at the
+renderer's rays, ``NavigatorSettings.depth_sampling``), ``before-issue-26`` (parts
+6, 7 and 9 off, the spread of the hypotheses and the area sampling: the navigator as
+it was). A variant may join
 parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""
 
-NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "no-anchor", "before-issue-26",
+NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "no-anchor", "area-sampling",
+                       "before-issue-26",
                        "no-belief", "several-hypotheses", "lumen-roll", "paper-cost",
                        "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""

@@ -25,6 +25,7 @@ from breathvl.registration.cost import (
     landmark_term,
 )
 from breathvl.registration.depth_render import DepthRenderer
+from breathvl.registration.options import check_depth_sampling
 
 FloatArray = NDArray[np.float64]
 
@@ -53,6 +54,27 @@ class FrameObservation:
 
 MIN_VALID_CELLS = 4
 """Fewest depth grid cells the depth term compares."""
+
+
+def depth_grid(depth: NDArray[np.floating], shape: tuple[int, int],
+               sampling: str = "area") -> NDArray[np.float32]:
+    """An (H, W) relative depth map resampled to the registration grid ``shape``
+    (h, w), float32; a map already at ``shape`` is returned as it is, so that
+    resampling a grid again gives the same grid (what a remote registrar is sent).
+
+    ``sampling`` (:data:`~breathvl.registration.options.DEPTH_SAMPLINGS`): ``area``,
+    the mean over each cell (cv2.INTER_AREA); ``center``, the map bilinearly
+    interpolated at each cell's centre (cv2.INTER_LINEAR), the point through which
+    the renderer casts the cell's ray, so that a cell across a lumen's edge compares
+    the depth along the same ray rather than a mean of the wall's and the lumen's.
+    ValueError for another ``sampling``."""
+    check_depth_sampling(sampling)
+    d = np.asarray(depth, dtype=np.float32)
+    if d.shape == tuple(shape):
+        return d
+    interpolation = cv2.INTER_AREA if sampling == "area" else cv2.INTER_LINEAR
+    return np.asarray(cv2.resize(d, (shape[1], shape[0]), interpolation=interpolation),
+                      dtype=np.float32)
 
 
 def fov_cells(fov: NDArray[np.bool_], shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -91,6 +113,8 @@ class FamCost:
         render_width: width of the depth grid, px.
         renderer: a ready renderer (then ``render_width`` and ``response`` are unused).
         response: what the depth estimator returns, rendered for the depth term.
+        depth_sampling: how :meth:`observe` resamples a depth map to the grid
+            (:func:`depth_grid`).
         fov: (H, W) bool at the camera's size, the scope's field of view: the depth
             term compares only the grid cells that lie wholly inside it (a real
             scope's black corners carry no depth; :func:`fov_cells`). None = the
@@ -103,7 +127,8 @@ class FamCost:
                  weights: CostWeights | None = None, render_width: int = 32,
                  renderer: DepthRenderer | None = None,
                  response: DepthResponse = Z_DEPTH_RESPONSE,
-                 fov: NDArray[np.bool_] | None = None) -> None:
+                 fov: NDArray[np.bool_] | None = None, depth_sampling: str = "area") -> None:
+        self.depth_sampling = check_depth_sampling(depth_sampling)
         self.amap = amap
         self.intrinsics = intrinsics
         self.weights = weights or CostWeights()
@@ -128,8 +153,7 @@ class FamCost:
         :data:`MIN_VALID_CELLS` are left).
         """
         h, w = self.renderer.shape
-        small = np.asarray(cv2.resize(np.asarray(depth_full, dtype=np.float32), (w, h),
-                                      interpolation=cv2.INTER_AREA), dtype=np.float32)
+        small = depth_grid(depth_full, (h, w), self.depth_sampling)
         valid = self.valid
         finite = np.isfinite(small)
         if not finite.all():

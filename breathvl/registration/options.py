@@ -14,6 +14,17 @@ OPTIMIZER_NAMES = ("powell", "batched")
 """The optimizers :func:`breathvl.registration.optimizer.make_optimizer` knows, in
 the order error messages list them."""
 
+DEPTH_SAMPLINGS = ("area", "center")
+"""How a depth map is resampled to the registration grid
+(:func:`breathvl.registration.fam.depth_grid`), in the order error messages list them."""
+
+
+def check_depth_sampling(name: str) -> str:
+    """``name`` when it is one of :data:`DEPTH_SAMPLINGS`, else ValueError naming them."""
+    if name not in DEPTH_SAMPLINGS:
+        raise ValueError(f"unknown depth sampling {name!r}; known: {', '.join(DEPTH_SAMPLINGS)}")
+    return name
+
 
 @dataclass(frozen=True)
 class RegistrationOptions:
@@ -30,12 +41,20 @@ class RegistrationOptions:
             directions by the cost (0 = the tracker never reorients; a registrar
             asked to reorient tries at least one roll,
             :meth:`registrar_rolls`).
+        depth_sampling: how the frame's depth map is resampled to the grid
+            (:data:`DEPTH_SAMPLINGS`): ``area``, the mean over each cell (the
+            paper's methods), or ``center``, bilinear at each cell's centre, where
+            the renderer casts that cell's ray (the navigator's).
     """
 
     optimizer: str = "powell"
     max_evaluations: int = 60
     render_width: int = 24
     reorient_rolls: int = 12
+    depth_sampling: str = "area"
+
+    def __post_init__(self) -> None:
+        check_depth_sampling(self.depth_sampling)
 
     @property
     def reorients(self) -> bool:

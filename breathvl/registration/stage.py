@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -99,18 +98,6 @@ def grid_shape(intrinsics: Intrinsics, width: int) -> tuple[int, int]:
     return max(2, round(width * intrinsics.height / intrinsics.width)), int(width)
 
 
-def depth_grid(depth: NDArray[np.floating], shape: tuple[int, int]) -> NDArray[np.float32]:
-    """An (H, W) relative depth map resampled to the registration grid ``shape``
-    (cv2.INTER_AREA on float32, as :meth:`FamCost.observe` does: resampling the
-    grid again is a copy, so a registrar given the grid computes the same cost as
-    one given the full map). What a remote registrar is sent."""
-    d = np.asarray(depth, dtype=np.float32)
-    if d.shape == tuple(shape):
-        return d
-    return np.asarray(cv2.resize(d, (shape[1], shape[0]), interpolation=cv2.INTER_AREA),
-                      dtype=np.float32)
-
-
 def check_depth_shape(depth: NDArray[np.floating], k: Intrinsics, width: int) -> None:
     """ValueError unless ``depth`` is (H, W) at the frame's size, at its working size
     (:func:`breathvl.perception.working.working_factor`) or the registration grid of
@@ -195,7 +182,7 @@ class LocalRegistrar:
             renderer = DepthRenderer(self.amap, self.intrinsics, width=self.render_width,
                                      threads=self.threads, response=response)
             cost = FamCost(self.amap, self.intrinsics, self.weights, renderer=renderer,
-                           fov=self.fov)
+                           fov=self.fov, depth_sampling=self.options.depth_sampling)
             self._costs[response] = cost
         return cost
 

@@ -59,11 +59,9 @@ class NavigatorSettings:
         use_belief: part 1: the place belief (off: no belief cost, no re-injection
             from it; proposals re-inject at their own branch and depth).
         hypotheses: part 2: hypotheses kept from frame to frame. One by default:
-            on the five bench cases (900 frames) keeping three (with ``refine`` 2
-            and ``belief_places`` 12) tracked worse, 8.6 mm against 6.0 mm ATE,
-            better on one case of five: the extra hypotheses at the belief's places
-            let a pose jump to a look-alike place. Candidates are still re-injected
-            at the belief's modes on every proposal frame and while lost.
+            three (``refine`` 2, ``belief_places`` 12) tracked worse on the five
+            900-frame bench cases (8.6 against 6.0 mm): they let a pose jump to a
+            look-alike place. Candidates are still re-injected at the belief's modes.
         refine: candidates refined per frame.
         max_evaluations: compass-search budget per refined candidate.
         belief_weight: weight of ``-log belief`` in the candidates' cost.
@@ -116,9 +114,10 @@ class NavigatorSettings:
             centerline prior and the lumen barrier; ``CostWeights()`` = the
             paper's, the cost ablation).
         render_width: width of the navigator's depth grid, px (16: 16×12 rays per
-            pose on a 4:3 camera; the paper's methods use 24). On bench cases 101
-            and 102 it tracked as well as 24 (3.1 and 8.9 mm against 3.8 and
-            6.8 mm) at 25 frames/s against 14.
+            pose on a 4:3 camera; the paper's methods use 24): on cases 101 and 102
+            as good as 24 (3.1, 8.9 against 3.8, 6.8 mm) at 25 frames/s against 14.
+        depth_sampling: how the frame's depth is resampled to that grid (``center``:
+            at the renderer's rays; :attr:`RegistrationOptions.depth_sampling`).
         frame_motion: part 6: the motion read from the frames
             (:class:`MotionEstimate`) predicts each hypothesis
             (its rotation, roll included, and its advance along the view), the
@@ -180,6 +179,7 @@ class NavigatorSettings:
     lumen_roll_min: float = 0.17
     weights: CostWeights | None = None
     render_width: int = 16
+    depth_sampling: str = "center"
     frame_motion: bool = True
     motion_rotation_weight: float = 0.05
     motion_sigma_mm: float = 1.0

@@ -101,11 +101,13 @@ class NavigatorStrategy:
                      ) -> tuple[CostWeights, RegistrationOptions]:
         """The navigator's weights when set (``settings.navigator.weights``, the cost
         ablation), else the method's; ``settings.registration`` at the navigator's
-        depth grid width (``settings.navigator.render_width``)."""
+        depth grid width and sampling (``settings.navigator.render_width``,
+        ``depth_sampling``)."""
         assert method.weights is not None, f"method {method.name} registers without weights"
         nav = settings.navigator
         return (nav.weights if nav.weights is not None else method.weights,
-                replace(settings.registration, render_width=nav.render_width))
+                replace(settings.registration, render_width=nav.render_width,
+                        depth_sampling=nav.depth_sampling))
 
     @staticmethod
     def with_options(method: Method, settings: TrackerSettings, optimizer: str | None,

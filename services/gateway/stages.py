@@ -40,14 +40,13 @@ from breathvl.perception.working import (
     lumens_to_frame,
 )
 from breathvl.registration.cost import CostWeights
-from breathvl.registration.fam import fov_cells
+from breathvl.registration.fam import depth_grid, fov_cells
 from breathvl.registration.optimizer import optimizer_for
 from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOptions
 from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import (
     Registered,
     ScoredHypotheses,
-    depth_grid,
     grid_shape,
     optimizer_reach,
 )
@@ -163,8 +162,8 @@ class RemoteRegistrar:
     ``options`` say (the rolls sent: :attr:`RegistrationOptions.registrar_rolls`).
 
     The depth map goes as the grid the registrar samples (:func:`depth_grid` at
-    ``render_width``: the same resampling the registrar does itself, so the same
-    result), not at the frame's size. With a real scope's field of view
+    ``render_width``, as ``options.depth_sampling`` says: the same resampling the
+    registrar does itself, so the same result), not at the frame's size. With a real scope's field of view
     (``camera.fov``) the grid's cells that do not lie wholly inside it
     (:func:`~breathvl.registration.fam.fov_cells`) go as NaN, which the service
     leaves out of the depth term: the comparison of
@@ -195,7 +194,7 @@ class RemoteRegistrar:
 
     def _grid(self, depth: NDArray[np.floating]) -> common_pb2.DepthMap:
         """The depth map as the grid sent, NaN outside the field of view."""
-        grid = depth_grid(depth, self.grid)
+        grid = depth_grid(depth, self.grid, self.options.depth_sampling)
         if self.outside is not None and self.outside.any():
             grid = np.where(self.outside, np.float32(np.nan), grid).astype(np.float32)
         return wire.depth_to_proto(grid)
@@ -222,7 +221,8 @@ class RemoteRegistrar:
             landmarks=[wire.landmark_to_proto(d) for d in landmarks],
             initial=wire.pose_to_proto(start), reorient=reorient, weights=self.weights,
             render_width=self.render_width, optimizer=self.optimizer,
-            max_evaluations=self.max_evaluations, reorient_rolls=self.reorient_rolls)
+            max_evaluations=self.max_evaluations, reorient_rolls=self.reorient_rolls,
+            depth_sampling=self.options.depth_sampling)
         res = self._call(self.stub.Register, request)
         return Registered(pose=wire.pose_from_proto(res.pose), cost=res.cost,
                           initial_cost=res.initial_cost, evaluations=res.evaluations,
@@ -244,7 +244,8 @@ class RemoteRegistrar:
             poses=wire.poses_to_proto(poses),
             prior_cost=[] if prior_cost is None else [float(c) for c in prior_cost],
             refine=max(0, int(refine)), max_evaluations=max(0, int(max_evaluations)),
-            weights=self.weights, render_width=self.render_width)
+            weights=self.weights, render_width=self.render_width,
+            depth_sampling=self.options.depth_sampling)
         if refine_prior is not None:
             request.refine_prior.CopyFrom(wire.refine_prior_to_proto(refine_prior))
         res = self._call(self.stub.RegisterHypotheses, request)

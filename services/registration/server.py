@@ -58,7 +58,7 @@ def registration_options(request: registration_pb2.RegisterRequest,
                          settings: RegistrationSettings) -> RegistrationOptions:
     """The request's registration options; 0 or empty = the default (the grid's
     width: the service's ``render_width`` setting). ValueError for an unknown
-    optimizer."""
+    optimizer or depth sampling."""
     optimizer = request.optimizer or DEFAULT_REGISTRATION.optimizer
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"unknown optimizer {optimizer!r}; known: {', '.join(OPTIMIZERS)}")
@@ -66,15 +66,19 @@ def registration_options(request: registration_pb2.RegisterRequest,
         optimizer=optimizer,
         max_evaluations=request.max_evaluations or DEFAULT_REGISTRATION.max_evaluations,
         render_width=request.render_width or settings.render_width,
-        reorient_rolls=request.reorient_rolls or DEFAULT_REGISTRATION.reorient_rolls)
+        reorient_rolls=request.reorient_rolls or DEFAULT_REGISTRATION.reorient_rolls,
+        depth_sampling=request.depth_sampling or DEFAULT_REGISTRATION.depth_sampling)
 
 
 def hypotheses_options(request: registration_pb2.RegisterHypothesesRequest,
                        settings: RegistrationSettings) -> RegistrationOptions:
     """The registrar options of a RegisterHypotheses request: the grid's width (0 =
-    the service's ``render_width``), the rest at their defaults (the refinement is
-    the lockstep compass search whatever the optimizer)."""
-    return RegistrationOptions(render_width=request.render_width or settings.render_width)
+    the service's ``render_width``) and the depth map's sampling (empty = ``area``),
+    the rest at their defaults (the refinement is the lockstep compass search
+    whatever the optimizer). ValueError for an unknown sampling."""
+    return RegistrationOptions(
+        render_width=request.render_width or settings.render_width,
+        depth_sampling=request.depth_sampling or DEFAULT_REGISTRATION.depth_sampling)
 
 
 def check_hypotheses(request: registration_pb2.RegisterHypothesesRequest) -> None:

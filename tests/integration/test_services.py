@@ -349,6 +349,49 @@ def test_remote_hypotheses_with_a_refine_prior_equal_the_local_registrars(
                for e, f in zip(expected.refined, free.refined, strict=True))
 
 
+def test_the_depth_sampling_crosses_to_the_service(store: MapStore, small_map: AirwayMap
+                                                   ) -> None:
+    """The navigator's ``center`` sampling gives the same hypotheses through the service
+    as in process: the gateway sends the grid sampled so, and a caller that sends the
+    full map names the sampling (``depth_sampling``) and gets the same costs."""
+    from dataclasses import replace
+
+    from breathvl.perception.base import DepthResponse
+    from breathvl.registration.cost import CostWeights
+    from breathvl.registration.options import DEFAULT_REGISTRATION
+    from breathvl.registration.stage import LocalRegistrar
+    from services.gateway.stages import RemoteRegistrar
+
+    store.put("P8", small_map, "blob")
+    amap, _ = store.get("P8")
+    weights = CostWeights(depth=0.5, landmarks=0.0, centerline=0.05, barrier=2.0)
+    depth, response = _tube_depth(), DepthResponse(1.0, 0.0, 0.0)
+    poses = _hypotheses()
+    by_options = {s: replace(DEFAULT_REGISTRATION, render_width=16, depth_sampling=s)
+                  for s in ("area", "center")}
+    local = {s: LocalRegistrar(amap, K, weights, o).register_hypotheses(
+        depth, response, [], poses, None, refine=2, max_evaluations=30)
+        for s, o in by_options.items()}
+    assert local["area"].costs.tobytes() != local["center"].costs.tobytes()
+    with _registration(store) as ch:
+        remote = RemoteRegistrar(ch, common_pb2.MapRef(patient_id="P8"), SessionCamera.of(K),
+                                 weights, timeout=30, options=by_options["center"])
+        got = remote.register_hypotheses(depth, response, [], poses, None, refine=2,
+                                         max_evaluations=30)
+        stub = registration_pb2_grpc.RegistrationStub(ch)
+        raw = {s: stub.RegisterHypotheses(registration_pb2.RegisterHypothesesRequest(
+            map=common_pb2.MapRef(patient_id="P8"), camera=wire.intrinsics_to_proto(K),
+            depth=wire.depth_to_proto(depth), depth_response=wire.response_to_proto(response),
+            poses=wire.poses_to_proto(poses), weights=wire.weights_to_proto(weights),
+            render_width=16, depth_sampling=sent), timeout=30)
+            for s, sent in (("area", ""), ("center", "center"))}
+    assert got.costs.tobytes() == local["center"].costs.tobytes()
+    for g, e in zip(got.refined, local["center"].refined, strict=True):
+        assert np.array_equal(g.pose.matrix, e.pose.matrix) and g.cost == e.cost
+    for s in ("area", "center"):
+        assert np.asarray(raw[s].costs).tobytes() == local[s].costs.tobytes()
+
+
 def test_remote_registration_inside_a_field_of_view_equals_the_local_registrars(
         store: MapStore, small_map: AirwayMap) -> None:
     """The gateway's registrar with a field of view (the grid sent with NaN outside
@@ -418,7 +461,9 @@ def test_register_hypotheses_refusals_and_an_unreachable_service(
                 (lambda r: r.refine_prior.rotations.add(rotation=[1.0] * 8, weight=1.0),
                  "a rotation prior needs 9 values, got 8"),
                 (lambda r: setattr(r.refine_prior, "position_weight", 1.0),
-                 "a position weight needs a position")):
+                 "a position weight needs a position"),
+                (lambda r: setattr(r, "depth_sampling", "nearest"),
+                 "unknown depth sampling 'nearest'; known: area, center")):
             bad = registration_pb2.RegisterHypothesesRequest()
             bad.CopyFrom(req)
             change(bad)

@@ -67,8 +67,7 @@ def test_nan_cells_of_the_grid_are_left_out_as_the_field_of_view_leaves_them(
     """What a remote registrar sends (the grid, NaN outside the field of view) costs
     exactly what the full depth map costs with the field of view."""
     from breathvl.geometry import Pose
-    from breathvl.registration.fam import fov_cells
-    from breathvl.registration.stage import depth_grid
+    from breathvl.registration.fam import depth_grid, fov_cells
 
     k = Intrinsics(fx=64, fy=64, cx=50, cy=50, width=100, height=100)
     yy, xx = np.mgrid[0:100, 0:100]

@@ -18,7 +18,23 @@ from breathvl.tracking.tracker import TrackerSettings
 
 def test_the_registration_defaults_are_the_papers_budget() -> None:
     assert DEFAULT_REGISTRATION == RegistrationOptions(
-        optimizer="powell", max_evaluations=60, render_width=24, reorient_rolls=12)
+        optimizer="powell", max_evaluations=60, render_width=24, reorient_rolls=12,
+        depth_sampling="area")
+
+
+def test_an_unknown_depth_sampling_is_refused_with_the_known_ones() -> None:
+    with pytest.raises(ValueError, match="unknown depth sampling 'nearest'; known: area, center"):
+        RegistrationOptions(depth_sampling="nearest")
+
+
+def test_the_navigator_samples_at_the_rays_and_the_papers_methods_by_area() -> None:
+    from breathvl.tracking.methods import get_method
+
+    settings = TrackerSettings()
+    _, nav = get_method("navigator").registration(settings)
+    _, paper = get_method("breath-vl").registration(settings)
+    assert (nav.depth_sampling, nav.render_width) == ("center", 16)
+    assert paper.depth_sampling == "area" and paper == DEFAULT_REGISTRATION
 
 
 def test_every_consumer_takes_the_one_default() -> None:

@@ -16,7 +16,7 @@ class PrepareMapResponse(_message.Message):
     def __init__(self, map_version: _Optional[int] = ..., load_ms: _Optional[float] = ...) -> None: ...
 
 class RegisterRequest(_message.Message):
-    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "initial", "reorient", "weights", "render_width", "optimizer", "max_evaluations", "reorient_rolls")
+    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "initial", "reorient", "weights", "render_width", "optimizer", "max_evaluations", "reorient_rolls", "depth_sampling")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     DEPTH_FIELD_NUMBER: _ClassVar[int]
@@ -29,6 +29,7 @@ class RegisterRequest(_message.Message):
     OPTIMIZER_FIELD_NUMBER: _ClassVar[int]
     MAX_EVALUATIONS_FIELD_NUMBER: _ClassVar[int]
     REORIENT_ROLLS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SAMPLING_FIELD_NUMBER: _ClassVar[int]
     map: _common_pb2.MapRef
     camera: _common_pb2.CameraIntrinsics
     depth: _common_pb2.DepthMap
@@ -41,7 +42,8 @@ class RegisterRequest(_message.Message):
     optimizer: str
     max_evaluations: int
     reorient_rolls: int
-    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., initial: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., reorient: _Optional[bool] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ..., optimizer: _Optional[str] = ..., max_evaluations: _Optional[int] = ..., reorient_rolls: _Optional[int] = ...) -> None: ...
+    depth_sampling: str
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., initial: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., reorient: _Optional[bool] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ..., optimizer: _Optional[str] = ..., max_evaluations: _Optional[int] = ..., reorient_rolls: _Optional[int] = ..., depth_sampling: _Optional[str] = ...) -> None: ...
 
 class RegisterResponse(_message.Message):
     __slots__ = ("pose", "cost", "initial_cost", "evaluations", "latency_ms", "map_version", "landmarks")
@@ -62,7 +64,7 @@ class RegisterResponse(_message.Message):
     def __init__(self, pose: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., cost: _Optional[float] = ..., initial_cost: _Optional[float] = ..., evaluations: _Optional[int] = ..., latency_ms: _Optional[float] = ..., map_version: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ...) -> None: ...
 
 class RegisterHypothesesRequest(_message.Message):
-    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "poses", "prior_cost", "refine", "max_evaluations", "weights", "render_width", "refine_prior")
+    __slots__ = ("map", "camera", "depth", "depth_response", "landmarks", "poses", "prior_cost", "refine", "max_evaluations", "weights", "render_width", "refine_prior", "depth_sampling")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     DEPTH_FIELD_NUMBER: _ClassVar[int]
@@ -75,6 +77,7 @@ class RegisterHypothesesRequest(_message.Message):
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     RENDER_WIDTH_FIELD_NUMBER: _ClassVar[int]
     REFINE_PRIOR_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SAMPLING_FIELD_NUMBER: _ClassVar[int]
     map: _common_pb2.MapRef
     camera: _common_pb2.CameraIntrinsics
     depth: _common_pb2.DepthMap
@@ -87,7 +90,8 @@ class RegisterHypothesesRequest(_message.Message):
     weights: _common_pb2.CostWeights
     render_width: int
     refine_prior: RefinePrior
-    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., poses: _Optional[_Iterable[_Union[_common_pb2.Pose, _Mapping]]] = ..., prior_cost: _Optional[_Iterable[float]] = ..., refine: _Optional[int] = ..., max_evaluations: _Optional[int] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ..., refine_prior: _Optional[_Union[RefinePrior, _Mapping]] = ...) -> None: ...
+    depth_sampling: str
+    def __init__(self, map: _Optional[_Union[_common_pb2.MapRef, _Mapping]] = ..., camera: _Optional[_Union[_common_pb2.CameraIntrinsics, _Mapping]] = ..., depth: _Optional[_Union[_common_pb2.DepthMap, _Mapping]] = ..., depth_response: _Optional[_Union[_common_pb2.DepthResponse, _Mapping]] = ..., landmarks: _Optional[_Iterable[_Union[_common_pb2.Landmark, _Mapping]]] = ..., poses: _Optional[_Iterable[_Union[_common_pb2.Pose, _Mapping]]] = ..., prior_cost: _Optional[_Iterable[float]] = ..., refine: _Optional[int] = ..., max_evaluations: _Optional[int] = ..., weights: _Optional[_Union[_common_pb2.CostWeights, _Mapping]] = ..., render_width: _Optional[int] = ..., refine_prior: _Optional[_Union[RefinePrior, _Mapping]] = ..., depth_sampling: _Optional[str] = ...) -> None: ...
 
 class RotationPrior(_message.Message):
     __slots__ = ("rotation", "weight")
