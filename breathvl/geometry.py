@@ -138,6 +138,15 @@ def rotation_angle(r_a: FloatArray, r_b: FloatArray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def rotation_angles(r_ref: FloatArray, rotations: FloatArray) -> FloatArray:
+    """(N,) angles in radians of ``r_ref^T R`` for (N, 3, 3) ``rotations``: the
+    :func:`rotation_angle` of each, for many at once (the trace as the sum of the
+    elementwise product, without forming the products; the last bits may differ)."""
+    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    c = (np.einsum("jk,njk->n", np.asarray(r_ref, dtype=np.float64), rot) - 1.0) / 2.0
+    return np.asarray(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 """The 4×4 change of patient frame from LPS (DICOM, ITK) to RAS (3D Slicer's scene)
 and back (it is its own inverse): x and y flip."""

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from breathvl.geometry import rotation_angles
+
 FloatArray = NDArray[np.float64]
 
 
@@ -72,9 +74,7 @@ class RefinePrior:
         rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
         out = np.zeros(len(rot))
         for r in self.rotations:
-            # trace(Rᵢᵀ R) without forming the product: the sum of the elementwise one
-            c = (np.einsum("jk,njk->n", r.rotation, rot) - 1.0) / 2.0
-            out += r.weight * np.arccos(np.clip(c, -1.0, 1.0)) ** 2
+            out += r.weight * rotation_angles(r.rotation, rot) ** 2
         if self.position is not None and self.position_weight > 0:
             d = np.asarray(positions, dtype=np.float64).reshape(-1, 3) - self.position
             out += self.position_weight * np.einsum("ij,ij->i", d, d)

@@ -163,8 +163,8 @@ class RemoteRegistrar:
 
     The depth map goes as the grid the registrar samples (:func:`depth_grid` at
     ``render_width``, as ``options.depth_sampling`` says: the same resampling the
-    registrar does itself, so the same result), not at the frame's size. With a real scope's field of view
-    (``camera.fov``) the grid's cells that do not lie wholly inside it
+    registrar does itself, so the same result), not at the frame's size. With a
+    real scope's field of view (``camera.fov``) the grid's cells that do not lie wholly inside it
     (:func:`~breathvl.registration.fam.fov_cells`) go as NaN, which the service
     leaves out of the depth term: the comparison of
     :class:`~breathvl.registration.stage.LocalRegistrar` with ``fov``. ValueError

@@ -71,3 +71,17 @@ def test_bad_intrinsics_are_rejected(kwargs: dict) -> None:
     base.update(kwargs)
     with pytest.raises(ValueError):
         Intrinsics(**base)
+
+
+def test_rotation_angles_are_each_rotations_angle() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from breathvl.geometry import rotation_angles
+
+    ref = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    turns = [0.0, 0.5, 1.0, np.pi - 1e-9, np.pi]
+    rots = np.stack([ref @ Rotation.from_rotvec([0.0, t, 0.0]).as_matrix() for t in turns])
+    got = rotation_angles(ref, rots)
+    assert got.shape == (5,)
+    np.testing.assert_allclose(got, [rotation_angle(ref, r) for r in rots], atol=1e-7)
+    np.testing.assert_allclose(got, turns, atol=1e-4)
