@@ -3,7 +3,7 @@ tuning set and confirmed on the held-out set, never chosen there).
 
     python bench/sweep.py --out out/bench --set tuning [--rate semantic-1s]
         [--method navigator] [--jobs 2] [--only CASE,...] [--baseline]
-        navigator.belief.relocalize=1e-4 [PATH=VALUE ...]
+        [--start-frames 50] navigator.belief.relocalize=1e-4 [PATH=VALUE ...]
 
 Every case of the set (bench/case_sets.py, generated once and cached under
 OUT/cases/) is tracked with the settings overridden, the cases in ``--jobs``
@@ -14,9 +14,12 @@ settings (``navigator.belief.proposal_power``, ``navigator.max_evaluations``,
 ``use_motion_context``); a VALUE is JSON (``1e-4``, ``true``) of the field's type.
 ``--baseline`` tracks the shipped settings too, on the same cases, beside it.
 
-Writes OUT/sweep/<label>/<set>[-<rate>]/<case>/ (poses.tum, frames.jsonl,
-metrics.json) and OUT/sweep/<label>/<set>[-<rate>].json, and prints one line per
-run: the mean ATE, rotation, SR-10, branch accuracy and every case's ATE.
+Writes OUT/sweep/<method>/<label>/<set>[-<rate>]/<case>/ (poses.tum, frames.jsonl,
+metrics.json) and OUT/sweep/<method>/<label>/<set>[-<rate>].json, and prints one
+line per run: the mean ATE, rotation, SR-10, branch accuracy, the ATE of the first
+``--start-frames`` frames of each case and of the frames after them (a change that
+acts at the start should show there; on 16 cases a change moves the later frames'
+mean by a millimetre or so by chance alone, docs/navigator.md), and every case's ATE.
 """
 
 from __future__ import annotations
@@ -30,9 +33,11 @@ from dataclasses import fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from breathvl.evaluation.bench import SEMANTIC_RATES, bench_options, semantic_rate_options
-from breathvl.io.case import read_camera
-from breathvl.metrics.evaluate import aggregate_metrics
+from breathvl.io.case import read_camera, read_case, read_result
+from breathvl.metrics.evaluate import aggregate_metrics, trajectory_errors
 from breathvl.thread_pools import limit_thread_pools
 from breathvl.tracking.run import TrackOptions, track_case
 
@@ -40,6 +45,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from case_sets import SETS, cached_case, set_cases  # noqa: E402  (a sibling script)
 
 SUMMARY_KEYS = ("ate_trans_mm", "ate_rot_deg", "sr10", "branch_acc")
+START_KEYS = ("ate_start_mm", "ate_after_start_mm")
+"""Each case's mean translation error over its first ``--start-frames`` evaluated
+frames, and over the frames after them (mm; None without such frames)."""
+
+
+def start_split(errors_mm: Any, start_frames: int) -> dict[str, float | None]:
+    """:data:`START_KEYS` of one case's per-frame translation errors (mm, in frame
+    order, NaN where a frame has no estimate, which the means leave out)."""
+    e = np.asarray(errors_mm, dtype=np.float64)
+    n = max(0, int(start_frames))
+
+    def mean(part: Any) -> float | None:
+        part = part[np.isfinite(part)]
+        return float(part.mean()) if part.size else None
+    return {"ate_start_mm": mean(e[:n]), "ate_after_start_mm": mean(e[n:])}
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -91,34 +111,43 @@ def sweep_options(method: str, overrides: list[tuple[str, Any]]) -> TrackOptions
     return replace(opts, method=method, settings=settings)
 
 
-def _track(work: tuple[str, str, TrackOptions, str | None]) -> tuple[str, dict[str, Any]]:
-    case, out, opts, rate = work
+def _track(work: tuple[str, str, TrackOptions, str | None, int]
+           ) -> tuple[str, dict[str, Any]]:
+    case, out, opts, rate, start_frames = work
     if rate is not None:
         _, fps = read_camera(Path(case) / "camera.json")
         opts = semantic_rate_options(opts, rate, fps)
     summary = track_case(case, out, opts)
     m = summary.metrics or {}
-    return Path(case).name, {k: m.get(k) for k in SUMMARY_KEYS}
+    _, traj = trajectory_errors(read_case(case), read_result(out))
+    return Path(case).name, {**{k: m.get(k) for k in SUMMARY_KEYS},
+                             **start_split(traj.trans_errors_mm, start_frames)}
 
 
 def run_sweep(cases: list[Path], out: Path, opts: TrackOptions, rate: str | None,
-              jobs: int) -> dict[str, dict[str, Any]]:
-    """Every case tracked with ``opts``, ``jobs`` at a time; case -> metrics."""
-    work = [(str(c), str(out / c.name), opts, rate) for c in cases]
+              jobs: int, start_frames: int = 50) -> dict[str, dict[str, Any]]:
+    """Every case tracked with ``opts``, ``jobs`` at a time; case -> metrics
+    (:data:`SUMMARY_KEYS` and :data:`START_KEYS`)."""
+    work = [(str(c), str(out / c.name), opts, rate, start_frames) for c in cases]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         return dict(pool.map(_track, work))
 
 
 def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
-    """``label``: the mean of every summary metric over the cases, then each case's ATE."""
+    """``label``: the mean of every summary metric over the cases (the start split
+    when the cases have it), then each case's ATE."""
     agg = aggregate_metrics(list(per_case.values()))
 
     def mean(k: str) -> float:
         m = agg.get(k, {}).get("mean")
         return float("nan") if m is None else float(m)
     cases = " ".join(f"{name}:{m['ate_trans_mm']:.2f}" for name, m in per_case.items())
+    start = ""
+    if any(m.get("ate_start_mm") is not None for m in per_case.values()):
+        start = (f", start {mean('ate_start_mm'):.2f} / after it "
+                 f"{mean('ate_after_start_mm'):.2f} mm")
     return (f"{label}: ATE {mean('ate_trans_mm'):.2f} mm, rot {mean('ate_rot_deg'):.1f} deg, "
-            f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f} | {cases}")
+            f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f}{start} | {cases}")
 
 
 def main() -> int:
@@ -132,6 +161,8 @@ def main() -> int:
     ap.add_argument("--only", default="", help="only these cases of the set")
     ap.add_argument("--baseline", action="store_true",
                     help="also track the shipped settings on the same cases")
+    ap.add_argument("--start-frames", type=int, default=50,
+                    help="the start's frames, reported apart from the rest of each case")
     ap.add_argument("settings", nargs="*", metavar="PATH=VALUE")
     args = ap.parse_args()
     limit_thread_pools()  # one BLAS and one OpenCV thread, as bench/tracking.py
@@ -154,8 +185,9 @@ def main() -> int:
         ap.error("give at least one PATH=VALUE, or --baseline")
     part = args.set + (f"-{args.rate}" if args.rate else "")
     for label, ov, opts in runs:
-        folder = args.out / "sweep" / re.sub(r"[^A-Za-z0-9_.=+-]", "_", label)
-        per_case = run_sweep(cases, folder / part, opts, args.rate, args.jobs)
+        folder = args.out / "sweep" / args.method / re.sub(r"[^A-Za-z0-9_.=+-]", "_", label)
+        per_case = run_sweep(cases, folder / part, opts, args.rate, args.jobs,
+                             args.start_frames)
         (folder / f"{part}.json").write_text(json.dumps(
             {"method": args.method, "set": args.set, "rate": args.rate,
              "settings": dict(ov), "per_case": per_case}, indent=2) + "\n")

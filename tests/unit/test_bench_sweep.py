@@ -73,3 +73,23 @@ def test_the_summary_line_is_the_mean_over_the_cases_that_have_each_metric(sweep
     line = sweep.summary_line("navigator tuning x", per_case)
     assert line == ("navigator tuning x: ATE 3.00 mm, rot 15.0 deg, SR-10 80.0 %, "
                     "branch 0.800 | a:2.00 b:4.00")
+
+
+def test_the_start_is_split_from_the_rest_and_missing_frames_are_left_out(sweep):
+    errors = [10.0, float("nan"), 20.0, 1.0, 3.0]
+    assert sweep.start_split(errors, 3) == {"ate_start_mm": 15.0, "ate_after_start_mm": 2.0}
+    assert sweep.start_split(errors, 10) == {"ate_start_mm": 8.5, "ate_after_start_mm": None}
+    assert sweep.start_split([float("nan")], 1) == {"ate_start_mm": None,
+                                                     "ate_after_start_mm": None}
+
+
+def test_the_summary_line_shows_the_start_split_when_the_cases_have_it(sweep):
+    per_case = {
+        "a": {"ate_trans_mm": 2.0, "ate_rot_deg": 10.0, "sr10": 0.9, "branch_acc": 0.8,
+              "ate_start_mm": 9.0, "ate_after_start_mm": 1.0},
+        "b": {"ate_trans_mm": 4.0, "ate_rot_deg": 20.0, "sr10": 0.7, "branch_acc": 0.8,
+              "ate_start_mm": 5.0, "ate_after_start_mm": 3.0},
+    }
+    line = sweep.summary_line("navigator tuning x", per_case)
+    assert line == ("navigator tuning x: ATE 3.00 mm, rot 15.0 deg, SR-10 80.0 %, "
+                    "branch 0.800, start 7.00 / after it 2.00 mm | a:2.00 b:4.00")
