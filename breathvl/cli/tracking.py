@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 def _add_track_options(p: argparse.ArgumentParser) -> None:
     from breathvl.registration.options import DEFAULT_REGISTRATION as REG
     from breathvl.registration.options import OPTIMIZER_NAMES
-    from breathvl.tracking.navigator import NavigatorSettings
+    from breathvl.tracking.navigator_settings import NavigatorSettings
 
     NAV = NavigatorSettings()  # noqa: N806 - the defaults, read like REG
 

@@ -82,6 +82,7 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
                                                           max_lag_frames=45)),
     "refine-prior": lambda o: _navigator(o, refine_prior=True, refine_position_weight=2e-4),
     "area-sampling": lambda o: _navigator(o, depth_sampling="area"),
+    "dead-reckoning": lambda o: _navigator(o, dead_reckon_cost=0.1),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
                                             inject_rolls_found=8, spread_mass=0.0,
                                             anchor=AnchorSettings(weight=0.0),
@@ -105,7 +106,11 @@ refinement minimizes the cost plus the rotation priors and 2e-4 per mm² from th
 predicted position, ``NavigatorSettings.refine_prior``; off in the shipped settings
 because the held-out set did not confirm it), ``area-sampling`` (the frame's depth
 averaged over each grid cell, as the paper's methods do, instead of sampled at the
-renderer's rays, ``NavigatorSettings.depth_sampling``), ``before-issue-26`` (parts
+renderer's rays, ``NavigatorSettings.depth_sampling``), ``dead-reckoning`` (switched
+*on*: a frame that no candidate explains, refined cost above 0.1, reports the frame
+motion's prediction instead of the refined candidate,
+``NavigatorSettings.dead_reckon_cost``; off in the shipped settings because the
+tuning set's neighbouring thresholds did not confirm it), ``before-issue-26`` (parts
 6, 7 and 9 off, the spread of the hypotheses and the area sampling: the navigator as
 it was). A variant may join
 parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""

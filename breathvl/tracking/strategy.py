@@ -38,7 +38,7 @@ from breathvl.registration.options import DEFAULT_REGISTRATION, RegistrationOpti
 from breathvl.registration.stage import Registrar
 from breathvl.semantic.context import MotionHistory
 from breathvl.semantic.proposal import SemanticProposal
-from breathvl.tracking.navigator import NavigatorSettings
+from breathvl.tracking.navigator_settings import NavigatorSettings
 from breathvl.tracking.quality import TrackingQuality
 from breathvl.tracking.schedule import PAPER_SEMANTIC_LATENCY_S
 from breathvl.tracking.start import StartHint
