@@ -19,7 +19,9 @@ metrics.json) and OUT/sweep/<method>/<label>/<set>[-<rate>].json, and prints one
 line per run: the mean ATE, rotation, SR-10, branch accuracy, the ATE of the first
 ``--start-frames`` frames of each case and of the frames after them (a change that
 acts at the start should show there; on 16 cases a change moves the later frames'
-mean by a millimetre or so by chance alone, docs/navigator.md), and every case's ATE.
+mean by a millimetre or so by chance alone, docs/navigator.md), the ``tracking``
+frames more than 90° off and the spread's coverage (frames pooled over the cases),
+and every case's ATE.
 """
 
 from __future__ import annotations
@@ -48,6 +50,25 @@ SUMMARY_KEYS = ("ate_trans_mm", "ate_rot_deg", "sr10", "branch_acc")
 START_KEYS = ("ate_start_mm", "ate_after_start_mm")
 """Each case's mean translation error over its first ``--start-frames`` evaluated
 frames, and over the frames after them (mm; None without such frames)."""
+STATE_KEYS = ("tracking_frames", "tracking_over_90_frames", "spread_frames",
+              "spread_covered_frames")
+"""Each case's frames (from its metrics): ``tracking``, ``tracking`` more than 90° off
+in rotation, with a spread, and with the error within the spread."""
+
+
+def state_counts(metrics: dict[str, Any]) -> dict[str, int]:
+    """:data:`STATE_KEYS` of one case's metrics (``by_tracking_state``,
+    ``calibration``; 0 where a case has none)."""
+    tracking = (metrics.get("by_tracking_state") or {}).get("tracking") or {}
+    n = int(tracking.get("frames") or 0)
+    calibration = metrics.get("calibration") or {}
+    spread = int(calibration.get("frames") or 0)
+    return {"tracking_frames": n,
+            "tracking_over_90_frames": round(n * float(tracking.get("rot_over_90_fraction")
+                                                       or 0.0)),
+            "spread_frames": spread,
+            "spread_covered_frames": round(spread * float(calibration.get("spread_coverage")
+                                                          or 0.0))}
 
 
 def start_split(errors_mm: Any, start_frames: int) -> dict[str, float | None]:
@@ -121,13 +142,14 @@ def _track(work: tuple[str, str, TrackOptions, str | None, int]
     m = summary.metrics or {}
     _, traj = trajectory_errors(read_case(case), read_result(out))
     return Path(case).name, {**{k: m.get(k) for k in SUMMARY_KEYS},
-                             **start_split(traj.trans_errors_mm, start_frames)}
+                             **start_split(traj.trans_errors_mm, start_frames),
+                             **state_counts(m)}
 
 
 def run_sweep(cases: list[Path], out: Path, opts: TrackOptions, rate: str | None,
               jobs: int, start_frames: int = 50) -> dict[str, dict[str, Any]]:
     """Every case tracked with ``opts``, ``jobs`` at a time; case -> metrics
-    (:data:`SUMMARY_KEYS` and :data:`START_KEYS`)."""
+    (:data:`SUMMARY_KEYS`, :data:`START_KEYS` and :data:`STATE_KEYS`)."""
     work = [(str(c), str(out / c.name), opts, rate, start_frames) for c in cases]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         return dict(pool.map(_track, work))
@@ -135,7 +157,9 @@ def run_sweep(cases: list[Path], out: Path, opts: TrackOptions, rate: str | None
 
 def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
     """``label``: the mean of every summary metric over the cases (the start split
-    when the cases have it), then each case's ATE."""
+    when the cases have it; the ``tracking`` frames more than 90° off and the
+    spread's coverage, frames pooled over the cases, when they have them), then each
+    case's ATE."""
     agg = aggregate_metrics(list(per_case.values()))
 
     def mean(k: str) -> float:
@@ -146,6 +170,13 @@ def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
     if any(m.get("ate_start_mm") is not None for m in per_case.values()):
         start = (f", start {mean('ate_start_mm'):.2f} / after it "
                  f"{mean('ate_after_start_mm'):.2f} mm")
+    pooled = {k: sum(int(m.get(k) or 0) for m in per_case.values()) for k in STATE_KEYS}
+    if pooled["tracking_frames"]:
+        start += (f", tracking > 90 deg off "
+                  f"{100 * pooled['tracking_over_90_frames'] / pooled['tracking_frames']:.1f} %")
+    if pooled["spread_frames"]:
+        start += (f", spread covers "
+                  f"{100 * pooled['spread_covered_frames'] / pooled['spread_frames']:.1f} %")
     return (f"{label}: ATE {mean('ate_trans_mm'):.2f} mm, rot {mean('ate_rot_deg'):.1f} deg, "
             f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f}{start} | {cases}")
 

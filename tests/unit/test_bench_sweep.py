@@ -93,3 +93,22 @@ def test_the_summary_line_shows_the_start_split_when_the_cases_have_it(sweep):
     line = sweep.summary_line("navigator tuning x", per_case)
     assert line == ("navigator tuning x: ATE 3.00 mm, rot 15.0 deg, SR-10 80.0 %, "
                     "branch 0.800, start 7.00 / after it 2.00 mm | a:2.00 b:4.00")
+
+
+def test_the_states_are_counted_from_the_metrics_and_pooled_over_the_cases(sweep):
+    metrics = {"by_tracking_state": {"tracking": {"frames": 200, "rot_over_90_fraction": 0.05}},
+               "calibration": {"frames": 300, "spread_coverage": 0.9}}
+    assert sweep.state_counts(metrics) == {"tracking_frames": 200, "tracking_over_90_frames": 10,
+                                           "spread_frames": 300, "spread_covered_frames": 270}
+    assert sweep.state_counts({}) == dict.fromkeys(sweep.STATE_KEYS, 0)
+    per_case = {
+        "a": {"ate_trans_mm": 2.0, "ate_rot_deg": 10.0, "sr10": 0.9, "branch_acc": 0.8,
+              **sweep.state_counts(metrics)},
+        "b": {"ate_trans_mm": 4.0, "ate_rot_deg": 20.0, "sr10": 0.7, "branch_acc": 0.8,
+              "tracking_frames": 100, "tracking_over_90_frames": 20, "spread_frames": 100,
+              "spread_covered_frames": 50},
+    }
+    line = sweep.summary_line("navigator tuning x", per_case)
+    assert line == ("navigator tuning x: ATE 3.00 mm, rot 15.0 deg, SR-10 80.0 %, "
+                    "branch 0.800, tracking > 90 deg off 10.0 %, spread covers 80.0 % "
+                    "| a:2.00 b:4.00")
