@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,17 +21,10 @@ from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDe
 from breathvl.registration.refine_prior import RefinePrior
 from breathvl.registration.stage import Registered, ScoredHypotheses
 from breathvl.tracking.navigator import Navigator, NavigatorSettings, NavigatorStep
+from tests.unit.test_navigator_motion_roll import _Motion
 from tests.unit.test_tracking_navigator import DEPTH, MM_COST, A, K, _DistanceRegistrar, _look
 
-FloatArray = NDArray[np.float64]
 TURN = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0]).as_matrix()
-
-
-@dataclass(frozen=True)
-class _Motion:
-    rotation: FloatArray
-    quality: float
-    translation_mm: FloatArray | None
 
 
 MOTION = _Motion(Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), 0.5,
