@@ -166,19 +166,19 @@ def summary_line(label: str, per_case: dict[str, dict[str, Any]]) -> str:
         m = agg.get(k, {}).get("mean")
         return float("nan") if m is None else float(m)
     cases = " ".join(f"{name}:{m['ate_trans_mm']:.2f}" for name, m in per_case.items())
-    start = ""
+    extra = ""  # the start split, then the pooled states
     if any(m.get("ate_start_mm") is not None for m in per_case.values()):
-        start = (f", start {mean('ate_start_mm'):.2f} / after it "
+        extra = (f", start {mean('ate_start_mm'):.2f} / after it "
                  f"{mean('ate_after_start_mm'):.2f} mm")
     pooled = {k: sum(int(m.get(k) or 0) for m in per_case.values()) for k in STATE_KEYS}
     if pooled["tracking_frames"]:
-        start += (f", tracking > 90 deg off "
+        extra += (f", tracking > 90 deg off "
                   f"{100 * pooled['tracking_over_90_frames'] / pooled['tracking_frames']:.1f} %")
     if pooled["spread_frames"]:
-        start += (f", spread covers "
+        extra += (f", spread covers "
                   f"{100 * pooled['spread_covered_frames'] / pooled['spread_frames']:.1f} %")
     return (f"{label}: ATE {mean('ate_trans_mm'):.2f} mm, rot {mean('ate_rot_deg'):.1f} deg, "
-            f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f}{start} | {cases}")
+            f"SR-10 {100 * mean('sr10'):.1f} %, branch {mean('branch_acc'):.3f}{extra} | {cases}")
 
 
 def main() -> int:
