@@ -83,6 +83,7 @@ ABLATIONS: dict[str, Callable[[TrackOptions], TrackOptions]] = {
     "refine-prior": lambda o: _navigator(o, refine_prior=True, refine_position_weight=2e-4),
     "area-sampling": lambda o: _navigator(o, depth_sampling="area"),
     "dead-reckoning": lambda o: _navigator(o, dead_reckon_cost=0.1),
+    "no-challengers": lambda o: _navigator(o, challengers=0),
     "before-issue-26": lambda o: _navigator(o, frame_motion=False, roll_belief=False,
                                             inject_rolls_found=8, spread_mass=0.0,
                                             anchor=AnchorSettings(weight=0.0),
@@ -110,13 +111,15 @@ renderer's rays, ``NavigatorSettings.depth_sampling``), ``dead-reckoning`` (swit
 *on*: a frame that no candidate explains, refined cost above 0.1, reports the frame
 motion's prediction instead of the refined candidate,
 ``NavigatorSettings.dead_reckon_cost``; off in the shipped settings because the
-tuning set's neighbouring thresholds did not confirm it), ``before-issue-26`` (parts
+tuning set's neighbouring thresholds did not confirm it), ``no-challengers`` (part 10
+off: no candidate kept beside the reported pose, ``NavigatorSettings.challengers``
+0), ``before-issue-26`` (parts
 6, 7 and 9 off, the spread of the hypotheses and the area sampling: the navigator as
-it was). A variant may join
+it was; the challengers stay). A variant may join
 parts with ``+``, at most one of them a :data:`SEMANTIC_RATES` rate."""
 
-NAVIGATOR_ABLATIONS = ("no-frame-motion", "no-roll-belief", "no-anchor", "area-sampling",
-                       "before-issue-26",
+NAVIGATOR_ABLATIONS = ("no-challengers", "no-frame-motion", "no-roll-belief", "no-anchor",
+                       "area-sampling", "before-issue-26",
                        "no-belief", "several-hypotheses", "lumen-roll", "paper-cost",
                        "no-context")
 """The rows ``run_bench`` adds after ``navigator``, one per part switched off."""

@@ -41,7 +41,7 @@ from breathvl.geometry import Intrinsics, Pose, rotation_angle
 from breathvl.perception.base import DepthResponse, LandmarkDetection
 from breathvl.perception.lumens import Lumen
 from breathvl.registration.refine_prior import RefinePrior
-from breathvl.registration.stage import Registrar
+from breathvl.registration.stage import Registrar, ScoredHypotheses
 from breathvl.semantic.proposal import SemanticProposal
 from breathvl.tracking.belief import PlaceBelief
 from breathvl.tracking.lumen_roll import roll_from_lumens
@@ -274,10 +274,14 @@ class Navigator:
                                                refine=min(s.refine, len(cands)),
                                                max_evaluations=s.max_evaluations,
                                                refine_prior=refine_prior)
+        scored, challenged = self._refine_challengers(registrar, depth, response, landmarks,
+                                                      cands, prior, selectable, scored)
         # the new hypotheses: refined first, then the best unrefined ones
         chosen: list[tuple[Pose, float, float, int]] = []
+        challengers: list[tuple[Pose, float, float, int]] = []
         for idx, r in zip(scored.refined_index, scored.refined, strict=True):
-            chosen.append((r.pose, r.cost, float(prior[idx]), owner[idx]))
+            (challengers if idx in challenged else chosen).append(
+                (r.pose, r.cost, float(prior[idx]), owner[idx]))
         evaluations = len(cands) + sum(r.evaluations for r in scored.refined)
         order = np.argsort(scored.costs + prior, kind="stable")
         for idx in order:
@@ -295,6 +299,10 @@ class Navigator:
             # dead reckoning: the frame motion's prediction of hypothesis 0
             chosen = [(cands[base_index], float(scored.costs[base_index]),
                        float(prior[base_index]), owner[base_index])]
+        for c in challengers:  # kept while they explain the frame better
+            if c[1] < chosen[0][1] and min(np.linalg.norm(c[0].position - h[0].position)
+                                           for h in chosen) >= s.inject_separation_mm:
+                chosen.append(c)
         total = np.array([c[1] + c[2] for c in chosen])
         best = 0
         weights = np.exp(-(total - total.min()) / max(s.cost_temperature, 1e-9))
@@ -327,6 +335,40 @@ class Navigator:
             costs = np.concatenate([scored.costs[selectable], [r.cost for r in scored.refined]])
             b.observe_costs(np.stack(costed), costs)
         return NavigatorStep(reported.pose, reported.cost, quality, evaluations)
+
+    def _refine_challengers(self, registrar: Registrar, depth: NDArray[np.floating],
+                            response: DepthResponse, landmarks: Sequence[LandmarkDetection],
+                            cands: list[Pose], prior: FloatArray,
+                            selectable: NDArray[np.bool_], scored: ScoredHypotheses
+                            ) -> tuple[ScoredHypotheses, set[int]]:
+        """Up to ``challengers`` more candidates refined (in a second call, without the
+        refinement prior, which is the reported pose's): the selectable ones of
+        lowest cost alone that explain the frame better than the best refined
+        candidate did before its refinement, at least ``inject_separation_mm`` from
+        the refined ones and from each other. Returns ``scored`` with their
+        refinements after its own, and their indices (none: ``scored`` itself)."""
+        s = self.settings
+        costs = scored.costs
+        taken = list(scored.refined_index)
+        if s.challengers <= 0 or not taken:
+            return scored, set()
+        picks: list[int] = []
+        for i in np.argsort(costs, kind="stable"):
+            i = int(i)
+            if len(picks) >= s.challengers or costs[i] >= costs[taken[0]]:
+                break
+            if selectable[i] and i not in taken and all(
+                    np.linalg.norm(cands[i].position - cands[j].position)
+                    >= s.inject_separation_mm for j in taken + picks):
+                picks.append(i)
+        if not picks:
+            return scored, set()
+        out = registrar.register_hypotheses(depth, response, landmarks,
+                                            [cands[i] for i in picks], prior[picks],
+                                            refine=len(picks), max_evaluations=s.max_evaluations)
+        index = scored.refined_index + tuple(picks[k] for k in out.refined_index)
+        return (ScoredHypotheses(costs=costs, refined_index=index,
+                                 refined=scored.refined + out.refined), set(picks))
 
     def _settle_roll(self, new: list[Hypothesis], base: Pose, base_cost: float,
                      rolled_costs: FloatArray) -> list[Hypothesis]:

@@ -43,6 +43,19 @@ class NavigatorSettings:
             against 5.75 and the held-out set 6.33 against 6.88, but its neighbours
             on the tuning set (0.06, 0.15) did not, and on both sets more
             ``tracking`` frames were more than 90° off (docs/navigator.md).
+        challengers: candidates kept beside the reported pose (0: none, the
+            bench's ``navigator/no-challengers``). Each frame,
+            up to this many of the candidates that explain it better (lower cost
+            alone) than the reported pose does, away from it (a place re-injected
+            from a proposal or while lost, or a challenger of the frame before), are
+            refined and kept as hypotheses: costed every frame, their cost feeds the
+            belief, and they become the reported pose only when the cost with the
+            belief's prior says so. Without them a place that the belief has all but
+            ruled out is costed only on the frames that re-inject it, and a lost
+            track waits for the semantic loop to move the belief. Chosen on the
+            tuning set: 5.37 mm with 2 against 5.70 with 1, 5.49 with 3 and 5.75
+            with none; the held-out set confirmed it (5.72 against 6.88 mm;
+            docs/navigator.md).
         belief_places: the belief's strongest places costed every frame (at the
             reported roll), at least ``place_separation_mm`` apart: the
             registration's evidence about the belief, and candidates.
@@ -128,6 +141,7 @@ class NavigatorSettings:
     inject_rolls: int = 8
     inject_rolls_found: int = 1
     inject_separation_mm: float = 6.0
+    challengers: int = 2
     belief_places: int = 0
     dead_reckon_cost: float = float("inf")
     refine_prior: bool = False
