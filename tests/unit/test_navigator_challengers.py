@@ -6,17 +6,12 @@ with the fake registrar of test_tracking_navigator.py."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
-from numpy.typing import NDArray
 
 from breathvl.airway.map import AirwayMap
 from breathvl.evaluation.bench import ABLATIONS, NAVIGATOR_ABLATIONS, bench_options
 from breathvl.geometry import Pose
-from breathvl.perception.base import Z_DEPTH_RESPONSE, DepthResponse, LandmarkDetection
-from breathvl.registration.refine_prior import RefinePrior
-from breathvl.registration.stage import Registered, ScoredHypotheses
+from breathvl.perception.base import Z_DEPTH_RESPONSE
 from breathvl.tracking.navigator import Hypothesis, Navigator, NavigatorSettings
 from tests.unit.test_tracking_navigator import DEPTH, A, K, T, _DistanceRegistrar
 
@@ -29,22 +24,10 @@ class _Registrar(_DistanceRegistrar):
     """The distance registrar at LOW_COST per mm, its refinement leaving poses where
     they are (so that only the ranking moves the reported pose)."""
 
+    mm_cost = LOW_COST
+
     def __init__(self, target: Pose) -> None:
         super().__init__(target, to_target=False)
-
-    def register_hypotheses(self, depth: NDArray[np.floating], response: DepthResponse,
-                            landmarks: Sequence[LandmarkDetection], poses: Sequence[Pose],
-                            prior_cost: NDArray[np.floating] | None, refine: int,
-                            max_evaluations: int, refine_prior: RefinePrior | None = None
-                            ) -> ScoredHypotheses:
-        costs = np.array([LOW_COST * np.linalg.norm(p.position - self.target.position)
-                          for p in poses])
-        prior = np.zeros(len(poses)) if prior_cost is None else np.asarray(prior_cost,
-                                                                            dtype=np.float64)
-        order = [int(i) for i in np.argsort(costs + prior, kind="stable")[:refine]]
-        self.calls.append((list(poses), prior.copy(), costs))
-        return ScoredHypotheses(costs, tuple(order), tuple(
-            Registered(poses[i], float(costs[i]), float(costs[i]), 1, ()) for i in order))
 
 
 def _navigator(small_map: AirwayMap, challengers: int) -> Navigator:

@@ -57,11 +57,12 @@ T = _look(0.8 * np.array([15.0, 0.0, -20.0]), RMB_DIR)  # 20 mm down the RMB
 
 
 class _DistanceRegistrar:
-    """Cost = MM_COST · distance (mm) from ``target``. The refinement returns the
-    target itself (cost 0), or with ``to_target=False`` the start unchanged. Records
-    every call's poses, prior and costs."""
+    """Cost = ``mm_cost`` (MM_COST) · distance (mm) from ``target``. The refinement
+    returns the target itself (cost 0), or with ``to_target=False`` the start
+    unchanged. Records every call's poses, prior and costs."""
 
     reach = 20.0
+    mm_cost = MM_COST
 
     def __init__(self, target: Pose, to_target: bool = True) -> None:
         self.target = target
@@ -79,7 +80,7 @@ class _DistanceRegistrar:
                             prior_cost: NDArray[np.floating] | None, refine: int,
                             max_evaluations: int, refine_prior: RefinePrior | None = None
                             ) -> ScoredHypotheses:
-        costs = np.array([MM_COST * np.linalg.norm(p.position - self.target.position)
+        costs = np.array([self.mm_cost * np.linalg.norm(p.position - self.target.position)
                           for p in poses])
         prior = np.zeros(len(poses)) if prior_cost is None else np.asarray(prior_cost,
                                                                             dtype=np.float64)
