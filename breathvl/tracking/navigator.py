@@ -12,8 +12,11 @@ Per frame:
    it, at several rolls);
 3. every candidate is costed in one call (:meth:`Registrar.register_hypotheses`),
    with the belief as an extra cost (``-belief_weight · log belief``); the best
-   ``refine`` are refined by the lockstep compass search;
-4. the refined poses become the new hypotheses; the reported pose is the one of
+   ``refine`` are refined by the lockstep compass search; up to ``challengers``
+   candidates that explain the frame better on their cost alone, away from those,
+   are refined in a second call;
+4. the refined poses become the new hypotheses (the challengers while their
+   refined cost stays below the reported pose's); the reported pose is the one of
    lowest cost + belief cost (or, with dead reckoning switched on, when even that
    one explains the frame poorly and the frame motion was measured, the frame
    motion's prediction); the belief is re-weighted by their positions;
