@@ -92,9 +92,18 @@ def decode_ahead(session: Session, msg: tracking_pb2.Frame) -> Decoded:
 
 @dataclass
 class StreamEnd:
-    """How the stream ended: ``normal`` (the client closed it and the call is still
-    active) or not; ``lost_lease`` when another stream resumed the session."""
+    """How the stream ended: ``by_client`` when the request stream ended without an
+    error; ``normal`` once the ``closed`` status has also gone out on a live call
+    (:meth:`FramePipeline.closed_sent`); ``lost_lease`` when another stream resumed
+    the session.
 
+    A half-close alone is not a normal end: when a client cancels, gRPC can end the
+    request iterator as if it had half-closed and report the call active for a
+    while longer, and the session would be taken for closed and its checkpoint
+    deleted. A cancelled call never takes the next response, so the code after the
+    ``closed`` status never runs there."""
+
+    by_client: bool = False
     normal: bool = False
     lost_lease: bool = False
 
@@ -142,9 +151,13 @@ class FramePipeline:
         return self.reader.next(timeout)
 
     def ended(self, event: StreamEnded) -> None:
-        """The request stream ended: a normal end when the client closed it and the
-        call is still active."""
-        self.end.normal = event.by_client and self.active()
+        """The request stream ended (the client half-closed it, or went away)."""
+        self.end.by_client = event.by_client
+
+    def closed_sent(self) -> None:
+        """The ``closed`` status was taken by a live call: a normal end when the
+        client had half-closed the request stream (see :class:`StreamEnd`)."""
+        self.end.normal = self.end.by_client and self.active()
 
     def handle(self, event: FrameReceived | FrameDropped | RequestRefused
                ) -> Iterator[tracking_pb2.TrackResponse]:

@@ -251,6 +251,7 @@ class TrackerServicer(tracking_pb2_grpc.TrackerServicer):
                     end.lost_lease = True
                     self._abort_resumed(session, context)
             yield tracking_pb2.TrackResponse(status=session.status("closed"))
+            frames.closed_sent()
         finally:
             frames.close()
             self._closed(session, end)
