@@ -9,7 +9,7 @@ OUT/maps/<source>/ (the real data is read in place, never copied).
 
 | set | cases | frames | degradations | map |
 |---|---|---|---|---|
-| tuning | seeds 101-110 | 600 | default | phantom of the seed |
+| tuning | seeds 101-120 | 600 | default | phantom of the seed |
 | tuning | seeds 151-155 | 400 | heavy | phantom of the seed |
 | tuning | seed 171 | 300 | default | real: ai-copilot |
 | held-out | seeds 201-220 | 600 | default | phantom of the seed |
@@ -19,7 +19,9 @@ OUT/maps/<source>/ (the real data is read in place, never copied).
 | held-out-divergence | seeds 201-205 | 600 | default | phantom, `--divergence both` |
 
 The held-out cases share nothing with the tuning cases: other phantoms, other
-trajectories, other real airways.
+trajectories, other real airways. Seeds 111-120 joined the tuning set on 2026-12-25:
+with 16 cases one case that loses its track or not moved a run's mean by about a
+millimetre, more than most changes are worth (docs/navigator.md).
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ def _phantoms(seeds: range, frames: int, degradations: str = "default") -> list[
 
 
 SETS: dict[str, list[BenchCase]] = {
-    "tuning": [*_phantoms(range(101, 111), 600), *_phantoms(range(151, 156), 400, "heavy"),
+    "tuning": [*_phantoms(range(101, 121), 600), *_phantoms(range(151, 156), 400, "heavy"),
                BenchCase("real-ai-copilot-171", 171, 300, source="ai-copilot")],
     "held-out": [*_phantoms(range(201, 221), 600), *_phantoms(range(251, 256), 400, "heavy"),
                  *[BenchCase(f"real-lidc-patient{i}-{270 + i}", 270 + i, 300,

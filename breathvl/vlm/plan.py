@@ -26,7 +26,7 @@ TRAIN_SEEDS = range(3000, 3048)
 """Seeds of the training phantoms."""
 EVAL_SEEDS = range(3900, 3905)
 """Seeds of the unseen evaluation phantoms."""
-RESERVED_SEEDS = (range(101, 111), range(151, 156), range(171, 172), range(201, 221),
+RESERVED_SEEDS = (range(101, 121), range(151, 156), range(171, 172), range(201, 221),
                   range(251, 256), range(271, 276), range(300, 421), range(1000, 1036),
                   range(2001, 2005))
 """Seeds of other sets: the tracking bench's tuning and held-out cases (whose
