@@ -285,7 +285,8 @@ class Navigator:
         for idx, r in zip(scored.refined_index, scored.refined, strict=True):
             (challengers if idx in challenged else chosen).append(
                 (r.pose, r.cost, float(prior[idx]), owner[idx]))
-        evaluations = len(cands) + sum(r.evaluations for r in scored.refined)
+        # the challengers' second call costs its poses again before refining them
+        evaluations = len(cands) + len(challenged) + sum(r.evaluations for r in scored.refined)
         order = np.argsort(scored.costs + prior, kind="stable")
         for idx in order:
             if len(chosen) >= s.hypotheses:

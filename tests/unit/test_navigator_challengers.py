@@ -54,6 +54,8 @@ def test_a_challenger_that_explains_the_frame_better_is_kept_but_not_reported(
     # every candidate costed and the lead refined, then the challenger refined apart
     assert len(reg.calls) == 2
     assert len(reg.calls[1][0]) == 1 and _near(reg.calls[1][0][0], T)
+    # every pose costed counts: both calls' poses and one step of each refinement
+    assert step.evaluations == len(reg.calls[0][0]) + len(reg.calls[1][0]) + 2
     # and on the next frame it is a candidate again
     nav.step(reg, DEPTH, Z_DEPTH_RESPONSE, (), None)
     assert any(_near(p, T) for p in reg.calls[2][0])
