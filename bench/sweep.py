@@ -18,8 +18,9 @@ Writes OUT/sweep/<method>/<label>/<set>[-<rate>]/<case>/ (poses.tum, frames.json
 metrics.json) and OUT/sweep/<method>/<label>/<set>[-<rate>].json, and prints one
 line per run: the mean ATE, rotation, SR-10, branch accuracy, the ATE of the first
 ``--start-frames`` frames of each case and of the frames after them (a change that
-acts at the start should show there; on 16 cases a change moves the later frames'
-mean by a millimetre or so by chance alone, docs/navigator.md), the ``tracking``
+acts at the start should show there; on the 16 tuning cases of before 2026-12-25 a
+change moved the later frames' mean by a millimetre or so by chance alone,
+docs/navigator.md), the ``tracking``
 frames more than 90° off and the spread's coverage (frames pooled over the cases),
 and every case's ATE.
 """

@@ -10,7 +10,7 @@ neither the renderer's look nor one scope's. Evaluation: phantoms of seeds
 "unseen 200-frame phantom").
 
 Neither set shares a seed with the tracking bench (``bench/case_sets.py``: tuning
-101-110, 151-152, 171; held-out 201-220, 251-255, 271-275) nor with the perception
+101-120, 151-155, 171; held-out 201-220, 251-255, 271-275) nor with the perception
 models' cases (:func:`breathvl.training.cases.default_plan`: 1000-1035, 2001-2004
 and the real-map cases 300-420): :func:`check_plan` refuses a plan that does.
 """
